@@ -1,0 +1,82 @@
+"""IOMNavExtractor: s_t = ReLU(cat(image, weighted objects, M_t, F_t) W_a) for the IOM observation Dict."""
+
+from __future__ import annotations
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from torch import nn
+
+from iomnav_sb3.policies.geometry import iom_row_mask
+from iomnav_sb3.policies.grid_map import GridMapEncoder
+from iomnav_sb3.policies.image import ImageEncoder
+from iomnav_sb3.policies.iom import IOMEncoder
+from iomnav_sb3.policies.mean_memory import MeanMemory
+from iomnav_sb3.policies.ntma import NTMA
+from iomnav_sb3.policies.objects import ObjectAttention
+from iomnav_sb3.policies.tamsa import TAMSA
+
+OBSTACLE_MEMORIES = ("iom", "grid_map", "none")
+TARGET_AGGREGATIONS = ("ntma", "mean", "tamsa", "none")
+
+
+def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ValueError(f"Unknown {name} {value!r}; choose from {choices}.")
+
+
+class IOMNavExtractor(BaseFeaturesExtractor):
+    """Features for the IOM observation Dict (keys image, objects, iom, target_memory, target_mask, pose, goal).
+
+    :param observation_space: the env's Dict observation space; sizes are read from it.
+    :param features_dim: size of s_t.
+    :param obstacle_memory: ``"iom"`` (paper), ``"grid_map"`` (40x40 grid + CNN) or ``"none"``.
+    :param target_aggregation: ``"ntma"`` (paper), ``"mean"`` (baseline), ``"tamsa"`` or ``"none"``.
+    :param image_dim: size of the image embedding.
+    :param object_dim: size of the weighted object embedding.
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Dict,
+        features_dim: int = 128,
+        obstacle_memory: str = "iom",
+        target_aggregation: str = "ntma",
+        image_dim: int = 64,
+        object_dim: int = 64,
+    ) -> None:
+        _check_choice("obstacle_memory", obstacle_memory, OBSTACLE_MEMORIES)
+        _check_choice("target_aggregation", target_aggregation, TARGET_AGGREGATIONS)
+        super().__init__(observation_space, features_dim)
+        num_categories = observation_space["goal"].shape[0]
+        self.image = ImageEncoder(observation_space["image"].shape, image_dim)
+        self.objects = ObjectAttention(num_categories, observation_space["objects"].shape[1], object_dim)
+        self.obstacle_memory = {
+            "iom": lambda: IOMEncoder(*observation_space["iom"].shape),
+            "grid_map": GridMapEncoder,
+            "none": lambda: None,
+        }[obstacle_memory]()
+        self.target_memory = {
+            "ntma": lambda: NTMA(num_categories, observation_space["pose"].shape[0]),
+            "mean": MeanMemory,
+            "tamsa": TAMSA,
+            "none": lambda: None,
+        }[target_aggregation]()
+        parts = (self.image, self.objects, self.obstacle_memory, self.target_memory)
+        fused_dim = sum(part.out_dim for part in parts if part is not None)
+        self.fuse = nn.Sequential(nn.Linear(fused_dim, features_dim), nn.ReLU())
+
+    @property
+    def attention(self) -> th.Tensor | None:
+        """NTMA's last weight map over the target-memory rows (B, tau), or None for other aggregations."""
+        return self.target_memory.last_attention if isinstance(self.target_memory, NTMA) else None
+
+    def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:
+        goal, pose = observations["goal"], observations["pose"]
+        parts = [self.image(observations["image"]), self.objects(observations["objects"], goal)]
+        if self.obstacle_memory is not None:
+            iom = observations["iom"]
+            parts.append(self.obstacle_memory(iom, pose, iom_row_mask(iom)))
+        if self.target_memory is not None:
+            parts.append(self.target_memory(observations["target_memory"], observations["target_mask"], pose, goal))
+        return self.fuse(th.cat(parts, dim=-1))

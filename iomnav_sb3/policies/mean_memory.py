@@ -1,0 +1,21 @@
+"""Baseline target aggregation: the masked mean of T-hat over the filled memory rows."""
+
+from __future__ import annotations
+
+import torch as th
+from torch import nn
+
+from iomnav_sb3.policies.target_embedding import TargetEmbedding
+
+
+class MeanMemory(nn.Module):
+    """Mean of T-hat over the filled rows; an empty memory gives zeros."""
+
+    def __init__(self, dim: int = 32) -> None:
+        super().__init__()
+        self.out_dim = dim
+        self.memory = TargetEmbedding(dim)
+
+    def forward(self, memory: th.Tensor, mask: th.Tensor, pose: th.Tensor, goal: th.Tensor) -> th.Tensor:
+        t_hat = self.memory(memory, pose) * mask.unsqueeze(-1)
+        return t_hat.sum(dim=1) / mask.sum(dim=1, keepdim=True).clamp(min=1.0)

@@ -1,0 +1,24 @@
+"""T-hat: target-memory rows, relative to the current pose, through Linear(11->16)+ReLU, Linear(16->32)+ReLU."""
+
+from __future__ import annotations
+
+import torch as th
+from torch import nn
+
+from iomnav_sb3.policies.geometry import RELATIVE_MEMORY_SIZE, relative_memory
+
+
+class TargetEmbedding(nn.Module):
+    """Embed each target-memory row (B, tau, 9) given ``pose`` (B, 4) into (B, tau, ``out_dim``)."""
+
+    def __init__(self, out_dim: int = 32, hidden_dim: int = 16) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(RELATIVE_MEMORY_SIZE, hidden_dim),
+            nn.ReLU(),
+            nn.Linear(hidden_dim, out_dim),
+            nn.ReLU(),
+        )
+
+    def forward(self, memory: th.Tensor, pose: th.Tensor) -> th.Tensor:
+        return self.net(relative_memory(memory, pose))
