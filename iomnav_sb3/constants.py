@@ -1,0 +1,32 @@
+"""Task constants shared by every backend: actions, categories, motion grid (see NOTES.md)."""
+
+from __future__ import annotations
+
+ACTIONS: tuple[str, ...] = ("MoveAhead", "RotateLeft", "RotateRight", "LookDown", "LookUp", "Done")
+MOVE_AHEAD, ROTATE_LEFT, ROTATE_RIGHT, LOOK_DOWN, LOOK_UP, DONE = range(len(ACTIONS))
+NUM_MOTION_ACTIONS = DONE  # every action but Done moves the simulator
+
+TARGET_CATEGORIES: tuple[str, ...] = (
+    "AlarmClock", "Book", "Bowl", "CellPhone", "Chair", "CoffeeMachine", "DeskLamp", "FloorLamp",
+    "Fridge", "GarbageCan", "Kettle", "Laptop", "LightSwitch", "Microwave", "Pan", "Plate", "Pot",
+    "RemoteControl", "Sink", "StoveBurner", "Television", "Toaster",
+)
+NUM_CATEGORIES = len(TARGET_CATEGORIES)
+CATEGORY_INDEX: dict[str, int] = {name: i for i, name in enumerate(TARGET_CATEGORIES)}
+
+GRID_SIZE = 0.25  # metres per MoveAhead along an axis
+NUM_HEADINGS = 8  # world headings, 45 degrees apart; heading index = yaw / 45
+ROTATION_STEP = 45  # degrees; RotateRight adds, RotateLeft subtracts
+HORIZON_STEP = 30  # degrees; LookDown adds (positive looks down), LookUp subtracts
+DEFAULT_HORIZONS: tuple[int, ...] = (0, 30)
+
+# Unit grid step (dx, dz) of MoveAhead for each heading: yaw 0 faces +z, yaw 90 faces +x.
+HEADING_STEPS: tuple[tuple[int, int], ...] = ((0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1), (-1, 0), (-1, 1))
+
+IMAGE_SIZE = 300  # detector frame, pixels
+CONFIDENCE_THRESHOLD = 0.4  # C: a detection enters the target memory above this
+VISIBILITY_DISTANCE = 1.5  # metres, AI2-THOR's default
+IOM_ROWS = 14  # e
+MEMORY_SIZE = 27  # tau
+
+ROOM_TYPES: tuple[str, ...] = ("kitchen", "living_room", "bedroom", "bathroom")

@@ -1,0 +1,158 @@
+"""The two episodic memories of the paper, updated from the agent's own experience.
+
+* :class:`ImplicitObstacleMap` (IOM): per visited position, 8 heading codes (+1 passable,
+  -1 impassable, 0 unknown) learned by trial and error, plus the position.
+* :class:`TargetMemory` (NTMA's input): the target detections D_t seen with confidence above C.
+
+Both keep their rows compact (filled rows first, in insertion order, zeros after), which is what
+the observation shows.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from iomnav_sb3.constants import CONFIDENCE_THRESHOLD, GRID_SIZE, IOM_ROWS, MEMORY_SIZE, NUM_HEADINGS
+
+IOM_RETENTIONS = ("nearest", "recent")
+MEMORY_EVICTIONS = ("farthest", "fifo")
+IOM_ROW_SIZE = NUM_HEADINGS + 2  # 8 heading codes, then x, z
+MEMORY_ROW_SIZE = 9  # bbox x1, y1, x2, y2 (/300), confidence, x, z, yaw, pitch
+PASSABLE, IMPASSABLE = 1.0, -1.0
+
+
+def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ValueError(f"Unknown {name} {value!r}; choose from {choices}.")
+
+
+def _check_size(name: str, value: int) -> None:
+    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}.")
+
+
+class ImplicitObstacleMap:
+    """At most ``rows`` rows ``[z_0..z_7, x, z]``, one per visited position.
+
+    Rules (NOTES.md): a newly reached position adds a row of unknowns; after MoveAhead, a blocked move
+    marks the current heading of the current position impassable, a successful one marks the heading
+    of the position just left passable. When a new row would exceed ``rows``, ``retention="nearest"``
+    (the paper) drops the row farthest from the new position and ``"recent"`` (the reference code)
+    drops the oldest row.
+    """
+
+    def __init__(self, rows: int = IOM_ROWS, retention: str = "nearest") -> None:
+        _check_size("iom_rows", rows)
+        _check_choice("iom_retention", retention, IOM_RETENTIONS)
+        self.rows = rows
+        self.retention = retention
+        self.table = np.zeros((rows, IOM_ROW_SIZE), dtype=np.float32)
+        self._keys: list[tuple[int, int]] = []
+        self._index: dict[tuple[int, int], int] = {}
+
+    def __len__(self) -> int:
+        return len(self._keys)
+
+    @staticmethod
+    def _key(x: float, z: float) -> tuple[int, int]:
+        return round(x / GRID_SIZE), round(z / GRID_SIZE)
+
+    def reset(self, x: float, z: float) -> None:
+        """Forget everything and add the start position (coordinates relative to the episode start)."""
+        self.table.fill(0.0)
+        self._keys.clear()
+        self._index.clear()
+        self.visit(x, z)
+
+    def visit(self, x: float, z: float) -> None:
+        """Add a row for a position not in the map (evicting one if full)."""
+        key = self._key(x, z)
+        if key in self._index:
+            return
+        if len(self._keys) == self.rows:
+            self._evict(x, z)
+        slot = len(self._keys)
+        self.table[slot, :NUM_HEADINGS] = 0.0
+        self.table[slot, NUM_HEADINGS] = x
+        self.table[slot, NUM_HEADINGS + 1] = z
+        self._keys.append(key)
+        self._index[key] = slot
+
+    def _evict(self, x: float, z: float) -> None:
+        if self.retention == "recent":
+            slot = 0
+        else:
+            offsets = self.table[:, NUM_HEADINGS:] - np.array([x, z], dtype=np.float32)
+            slot = int(np.argmax(np.einsum("ij,ij->i", offsets, offsets)))
+        self.table[slot:-1] = self.table[slot + 1:].copy()
+        self.table[-1] = 0.0
+        del self._keys[slot]
+        self._index = {key: i for i, key in enumerate(self._keys)}
+
+    def record_move(self, x: float, z: float, heading: int, new_x: float, new_z: float, moved: bool) -> None:
+        """Apply a MoveAhead taken at (x, z) facing world ``heading`` that ended at (new_x, new_z)."""
+        slot = self._index.get(self._key(x, z))
+        if not moved:
+            if slot is not None:
+                self.table[slot, heading] = IMPASSABLE
+            return
+        if slot is not None:
+            self.table[slot, heading] = PASSABLE
+        self.visit(new_x, new_z)
+
+    def has_impassable(self, x: float, z: float) -> bool:
+        """Whether the row of (x, z) holds an impassable heading."""
+        slot = self._index.get(self._key(x, z))
+        return slot is not None and bool((self.table[slot, :NUM_HEADINGS] == IMPASSABLE).any())
+
+    def codes(self, x: float, z: float) -> np.ndarray | None:
+        """The 8 heading codes of (x, z), or None if the position has no row."""
+        slot = self._index.get(self._key(x, z))
+        return None if slot is None else self.table[slot, :NUM_HEADINGS].copy()
+
+
+class TargetMemory:
+    """At most ``size`` target detections D_t (9 values each) whose confidence exceeds ``threshold``.
+
+    When full, ``eviction="farthest"`` (the paper) drops the stored entry farthest (Euclidean, over
+    all 9 values) from the new D_t; ``"fifo"`` (the reference code) drops the oldest.
+    """
+
+    def __init__(
+        self, size: int = MEMORY_SIZE, eviction: str = "farthest", threshold: float = CONFIDENCE_THRESHOLD
+    ) -> None:
+        _check_size("memory_size", size)
+        _check_choice("memory_eviction", eviction, MEMORY_EVICTIONS)
+        if not 0.0 <= threshold < 1.0:
+            raise ValueError(f"confidence_threshold must be in [0, 1), got {threshold!r}.")
+        self.size = size
+        self.eviction = eviction
+        self.threshold = threshold
+        self.table = np.zeros((size, MEMORY_ROW_SIZE), dtype=np.float32)
+        self.mask = np.zeros(size, dtype=np.float32)
+        self.count = 0
+
+    def __len__(self) -> int:
+        return self.count
+
+    def reset(self) -> None:
+        self.table.fill(0.0)
+        self.mask.fill(0.0)
+        self.count = 0
+
+    def add(self, entry: np.ndarray) -> bool:
+        """Store D_t if its confidence (entry[4]) exceeds the threshold; returns whether it did."""
+        if entry[4] <= self.threshold:
+            return False
+        if self.count == self.size:
+            if self.eviction == "fifo":
+                slot = 0
+            else:
+                offsets = self.table - entry
+                slot = int(np.argmax(np.einsum("ij,ij->i", offsets, offsets)))
+            self.table[slot:-1] = self.table[slot + 1:].copy()
+            self.count -= 1
+        self.table[self.count] = entry
+        self.mask[self.count] = 1.0
+        self.count += 1
+        return True

@@ -1,0 +1,307 @@
+"""``ObjectNav-IOM-v0``: object-goal navigation with the implicit obstacle map and target memory."""
+
+from __future__ import annotations
+
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from iomnav_sb3.constants import (
+    ACTIONS, CATEGORY_INDEX, CONFIDENCE_THRESHOLD, DONE, IOM_ROWS, MEMORY_SIZE, MOVE_AHEAD,
+    NUM_CATEGORIES, ROTATION_STEP, TARGET_CATEGORIES,
+)
+from iomnav_sb3.envs.backends import make_scene_loader
+from iomnav_sb3.envs.memories import IOM_ROW_SIZE, MEMORY_ROW_SIZE, ImplicitObstacleMap, TargetMemory
+from iomnav_sb3.envs.metrics import sae, spl
+from iomnav_sb3.envs.rewards import REWARDS, StepOutcome
+from iomnav_sb3.envs.scene_graph import Scene
+from iomnav_sb3.envs.scenes import APARTMENT, parse_scene, split_scenes
+
+POSITION_LIMIT = 50.0  # metres from the episode start; bounds of every position in the observation
+LONG_ROOM_TYPES = ("living_room", APARTMENT)
+DEFAULT_MAX_STEPS, LONG_MAX_STEPS = 100, 200
+
+
+def _box(low: Any, high: Any, shape: tuple[int, ...]) -> spaces.Box:
+    return spaces.Box(np.broadcast_to(np.asarray(low, np.float32), shape).copy(),
+                      np.broadcast_to(np.asarray(high, np.float32), shape).copy(), dtype=np.float32)
+
+
+class ObjectNavEnv(gym.Env):
+    """Find an instance of a target category and issue Done while it is visible.
+
+    Actions: ``Discrete(6)``: MoveAhead, RotateLeft, RotateRight, LookDown, LookUp, Done.
+    Observation (a Dict of float32 Boxes): ``image`` features; ``objects`` (22 x [bbox/300, confidence,
+    is-target]); ``iom`` (``iom_rows`` x [8 heading codes, x, z]); ``target_memory`` (``memory_size`` x
+    D_t); ``target_mask``; ``pose`` (x, z from the episode start in metres, yaw, pitch in radians);
+    ``goal`` (one-hot target category).
+
+    Args:
+        dataset: ``"ithor"`` or ``"robothor"``: which scene names ``split`` means.
+        split: ``"train"``, ``"val"`` or ``"test"`` (ignored when ``scenes`` is given).
+        scenes: explicit scene names to draw episodes from.
+        room_types: restrict an iTHOR split to these room types.
+        targets: restrict target categories to these names.
+        reward: ``"iom"`` (the paper's RM) or ``"sparse"`` (the baseline).
+        max_steps: step limit; None: 100, or 200 in living rooms and apartments.
+        iom_rows: e, rows of the implicit obstacle map.
+        iom_retention: ``"nearest"`` (the paper) or ``"recent"`` (the reference code).
+        memory_size: tau, rows of the target memory.
+        memory_eviction: ``"farthest"`` (the paper) or ``"fifo"`` (the reference code).
+        confidence_threshold: C, detections above it enter the target memory.
+        backend: ``"procedural"`` (embedded simulator) or another name in ``backends.BACKENDS``.
+        render_mode: None or ``"rgb_array"`` (a top-down picture).
+        **backend_options: passed to the backend (for ``procedural``: ``SimulatorConfig`` fields).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
+
+    def __init__(
+        self,
+        dataset: str = "ithor",
+        split: str = "train",
+        scenes: list[str] | tuple[str, ...] | None = None,
+        room_types: tuple[str, ...] | list[str] | None = None,
+        targets: tuple[str, ...] | list[str] | None = None,
+        reward: str = "iom",
+        max_steps: int | None = None,
+        iom_rows: int = IOM_ROWS,
+        iom_retention: str = "nearest",
+        memory_size: int = MEMORY_SIZE,
+        memory_eviction: str = "farthest",
+        confidence_threshold: float = CONFIDENCE_THRESHOLD,
+        backend: str = "procedural",
+        render_mode: str | None = None,
+        **backend_options: Any,
+    ) -> None:
+        if reward not in REWARDS:
+            raise ValueError(f"Unknown reward {reward!r}; choose from {tuple(REWARDS)}.")
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"Unknown render_mode {render_mode!r}; choose from {self.metadata['render_modes']} or None.")
+        if max_steps is not None and (not isinstance(max_steps, (int, np.integer)) or max_steps < 1):
+            raise ValueError(f"max_steps must be a positive integer or None, got {max_steps!r}.")
+        if scenes is not None:
+            if isinstance(scenes, str) or len(scenes) == 0:
+                raise ValueError(f"scenes must be a non-empty list of scene names, got {scenes!r}.")
+            self.scene_names = [parse_scene(name).name for name in scenes]
+        else:
+            self.scene_names = split_scenes(split, dataset, tuple(room_types) if room_types is not None else None)
+        unknown = [t for t in (targets or ()) if t not in CATEGORY_INDEX]
+        if unknown:
+            raise ValueError(f"Unknown target categories {unknown}; choose from {TARGET_CATEGORIES}.")
+        self.target_filter = None if targets is None else np.array(sorted(CATEGORY_INDEX[t] for t in targets))
+        self.reward_name = reward
+        self._reward_fn = REWARDS[reward]
+        self.max_steps = max_steps
+        self.render_mode = render_mode
+        self._load_scene = make_scene_loader(backend, **backend_options)
+        self._scenes: dict[str, Scene] = {}
+        self._targets_by_scene: dict[str, np.ndarray] = {}
+        self.iom = ImplicitObstacleMap(iom_rows, iom_retention)
+        self.target_memory = TargetMemory(memory_size, memory_eviction, confidence_threshold)
+
+        first = self._scene(self.scene_names[0])
+        self.action_space = spaces.Discrete(len(ACTIONS))
+        pose_low = [-POSITION_LIMIT, -POSITION_LIMIT, 0.0, -np.pi / 2]
+        pose_high = [POSITION_LIMIT, POSITION_LIMIT, 2 * np.pi, np.pi / 2]
+        iom_low = [-1.0] * (IOM_ROW_SIZE - 2) + [-POSITION_LIMIT] * 2
+        iom_high = [1.0] * (IOM_ROW_SIZE - 2) + [POSITION_LIMIT] * 2
+        self.observation_space = spaces.Dict({
+            "image": _box(0.0, 1.0, tuple(first.image_shape)),
+            "objects": _box(0.0, 1.0, (NUM_CATEGORIES, 6)),
+            "iom": _box(iom_low, iom_high, (iom_rows, IOM_ROW_SIZE)),
+            "target_memory": _box([0.0] * 5 + pose_low, [1.0] * 5 + pose_high, (memory_size, MEMORY_ROW_SIZE)),
+            "target_mask": _box(0.0, 1.0, (memory_size,)),
+            "pose": _box(pose_low, pose_high, (4,)),
+            "goal": _box(0.0, 1.0, (NUM_CATEGORIES,)),
+        })
+        self.scene: Scene = first
+        self.state = 0
+        self.target = 0
+        self._goal = np.zeros(NUM_CATEGORIES, dtype=np.float32)
+        self._origin = np.zeros(2, dtype=np.float32)
+        self._pose = np.zeros(4, dtype=np.float32)
+        self.trajectory: list[int] = []
+        self._reset_counters()
+
+    # ----------------------------------------------------------------------------- episodes
+    def _scene(self, name: str) -> Scene:
+        scene = self._scenes.get(name)
+        if scene is None:
+            scene = self._scenes[name] = self._load_scene(name)
+        return scene
+
+    def _eligible_targets(self, scene: Scene) -> np.ndarray:
+        """Categories of ``scene`` (within ``targets``) that some start state can reach."""
+        eligible = self._targets_by_scene.get(scene.name)
+        if eligible is None:
+            present = scene.categories_present()
+            if self.target_filter is not None:
+                present = np.intersect1d(present, self.target_filter)
+            eligible = np.array([c for c in present if len(scene.start_states(int(c)))], dtype=np.int64)
+            self._targets_by_scene[scene.name] = eligible
+        return eligible
+
+    def _reset_counters(self) -> None:
+        self.steps = 0
+        self.collisions = 0
+        self.move_aheads = 0
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Start an episode; ``options`` may fix ``scene``, ``target`` (a category name) and ``start_state``."""
+        super().reset(seed=seed)
+        options = options or {}
+        unknown = set(options) - {"scene", "target", "start_state"}
+        if unknown:
+            raise ValueError(f"Unknown reset option(s) {sorted(unknown)}; known: ['scene', 'start_state', 'target'].")
+        self.scene, self.target = self._draw_scene_and_target(options)
+        starts = self.scene.start_states(self.target)
+        if "start_state" in options:
+            start = int(options["start_state"])
+            if start not in set(starts.tolist()):
+                raise ValueError(f"start_state {start} is not a valid start for {TARGET_CATEGORIES[self.target]} in {self.scene.name}: "
+                                 "it must reach the target and not see it already (scene.start_states(category)).")
+            self.state = start
+        else:
+            self.state = int(starts[self.np_random.integers(len(starts))])
+        self._goal = np.zeros(NUM_CATEGORIES, dtype=np.float32)
+        self._goal[self.target] = 1.0
+        pose = self.scene.pose(self.state)
+        self._origin = np.array(pose[:2], dtype=np.float32)
+        self._update_pose()
+        self.iom.reset(0.0, 0.0)
+        self.target_memory.reset()
+        self._reset_counters()
+        self.optimal_length = self.scene.optimal_length_from(self.state, self.target)
+        self.trajectory = [self.state]
+        observation = self._observe()
+        return observation, {"is_success": False, "collided": False, "scene": self.scene.name,
+                             "target": TARGET_CATEGORIES[self.target]}
+
+    def _draw_scene_and_target(self, options: dict[str, Any]) -> tuple[Scene, int]:
+        if "scene" in options:
+            scene = self._scene(parse_scene(options["scene"]).name)
+            candidates = self._eligible_targets(scene)
+        else:
+            order = self.np_random.permutation(len(self.scene_names))
+            for index in order:
+                scene = self._scene(self.scene_names[index])
+                candidates = self._eligible_targets(scene)
+                if len(candidates):
+                    break
+        if "target" in options:
+            name = options["target"]
+            if name not in CATEGORY_INDEX:
+                raise ValueError(f"Unknown target {name!r}; choose from {TARGET_CATEGORIES}.")
+            if CATEGORY_INDEX[name] not in set(candidates.tolist()):
+                present = [TARGET_CATEGORIES[c] for c in candidates]
+                raise ValueError(f"Target {name!r} is not in scene {scene.name} (or cannot be reached); targets there: {present}.")
+            return scene, CATEGORY_INDEX[name]
+        if not len(candidates):
+            raise ValueError(f"No reachable target category in scene(s) {self.scene_names if 'scene' not in options else scene.name}.")
+        return scene, int(candidates[self.np_random.integers(len(candidates))])
+
+    # ----------------------------------------------------------------------------- stepping
+    def _update_pose(self) -> None:
+        pose = self.scene.pose(self.state)
+        self._pose[0] = pose[0] - self._origin[0]
+        self._pose[1] = pose[1] - self._origin[1]
+        self._pose[2] = np.radians(pose[2])
+        self._pose[3] = np.radians(pose[3])
+
+    @property
+    def max_episode_steps(self) -> int:
+        if self.max_steps is not None:
+            return int(self.max_steps)
+        return LONG_MAX_STEPS if self.scene.room_type in LONG_ROOM_TYPES else DEFAULT_MAX_STEPS
+
+    def step(self, action: Any) -> tuple[dict[str, np.ndarray], SupportsFloat, bool, bool, dict[str, Any]]:
+        if not self.trajectory:
+            raise RuntimeError("Call reset() before step().")
+        action = self._checked_action(action)
+        self.steps += 1
+        target_found = self.target_memory.count > 0
+        distance = self.scene.distance_to(self.state, self.target)
+        moved = collided = escaped = success = False
+        if action == DONE:
+            success = self.scene.is_visible(self.state, self.target)
+        else:
+            previous = self.state
+            self.state = self.scene.transition(previous, action)
+            if action == MOVE_AHEAD:
+                self.move_aheads += 1
+                x, z = float(self._pose[0]), float(self._pose[1])
+                heading = int(round(float(self.scene.pose(previous)[2]) / ROTATION_STEP)) % 8
+                moved = self.state != previous
+                collided = not moved
+                escaped = moved and self.iom.has_impassable(x, z)
+                self._update_pose()
+                self.iom.record_move(x, z, heading, float(self._pose[0]), float(self._pose[1]), moved)
+                self.collisions += collided
+            else:
+                self._update_pose()
+            self.trajectory.append(self.state)
+        approached = self.scene.distance_to(self.state, self.target) < distance
+        observation = self._observe()
+        reward = self._reward_fn(StepOutcome(moved, collided, success, target_found, approached, escaped))
+        terminated = action == DONE
+        truncated = not terminated and self.steps >= self.max_episode_steps
+        info: dict[str, Any] = {"is_success": success, "collided": collided}
+        if terminated or truncated:
+            info["episode_metrics"] = self.episode_metrics(success)
+        return observation, reward, terminated, truncated, info
+
+    @staticmethod
+    def _checked_action(action: Any) -> int:
+        if isinstance(action, np.ndarray) and action.shape in ((), (1,)):
+            action = action.reshape(())[()]
+        if isinstance(action, (int, np.integer)) and not isinstance(action, bool) and 0 <= action < len(ACTIONS):
+            return int(action)
+        raise ValueError(f"Invalid action {action!r}: expected an integer in 0..{len(ACTIONS) - 1} ({', '.join(ACTIONS)}).")
+
+    def episode_metrics(self, success: bool) -> dict[str, Any]:
+        """Per-episode figures from which SR, SPL and SAE follow (see ``metrics.summarize``)."""
+        return {
+            "success": bool(success),
+            "spl": spl(success, self.optimal_length, self.steps),
+            "sae": sae(success, self.move_aheads, self.steps),
+            "path_length": self.steps,
+            "optimal_length": self.optimal_length,
+            "collisions": self.collisions,
+            "move_aheads": self.move_aheads,
+            "room_type": self.scene.room_type,
+            "scene": self.scene.name,
+            "target": TARGET_CATEGORIES[self.target],
+        }
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        detection = self.scene.detection(self.state)
+        objects = np.empty((NUM_CATEGORIES, 6), dtype=np.float32)
+        objects[:, :5] = detection
+        objects[:, 5] = self._goal
+        target = detection[self.target]
+        if target[4] > self.target_memory.threshold:
+            self.target_memory.add(np.concatenate([target, self._pose]))
+        return {
+            "image": np.array(self.scene.image_features(self.state), dtype=np.float32),
+            "objects": objects,
+            "iom": self.iom.table.copy(),
+            "target_memory": self.target_memory.table.copy(),
+            "target_mask": self.target_memory.mask.copy(),
+            "pose": self._pose.copy(),
+            "goal": self._goal.copy(),
+        }
+
+    # ----------------------------------------------------------------------------- oracle, rendering
+    def optimal_action(self) -> int:
+        """The first action of a shortest path from the current state (Done where the target is visible)."""
+        return self.scene.optimal_action_from(self.state, self.target)
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode != "rgb_array":
+            return None
+        from iomnav_sb3.envs.rendering import render_top_down
+
+        return render_top_down(self)

@@ -1,0 +1,122 @@
+"""The on-disk format of the offline AI2-THOR data (``AI2Thor_offline_data_2.0.2``), one folder per scene.
+
+Shared by the reader (:mod:`.loader`), the writers (:mod:`.export`, :mod:`iomnav_sb3.envs.thor.crawl`)
+and the tests: file names, state keys, object ids, detection row layouts and the networkx node-link
+round trip.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from typing import Any
+
+import networkx as nx
+import numpy as np
+
+from iomnav_sb3.constants import (
+    GRID_SIZE, HEADING_STEPS, HORIZON_STEP, LOOK_DOWN, LOOK_UP, MOVE_AHEAD, ROTATE_LEFT, ROTATE_RIGHT, ROTATION_STEP,
+)
+
+GRAPH_FILE = "graph.json"
+GRID_FILE = "grid.json"
+VISIBLE_MAP_FILE = "visible_object_map_1.5.json"
+OPTIMAL_ACTION_FILE = "optimal_action.json"
+RESNET_FILE = "resnet18_featuremap.hdf5"
+DETR_FILE = "detr_features_22cls.hdf5"
+OLD_DETECTION_FILE = "det_feature_categories.hdf5"  # older releases (ORG/HOZ)
+OLD_METADATA_FILE = "metadata.json"  # older releases: state key -> object metadata list
+
+RESNET_SHAPE = (512, 7, 7)
+DETR_ROWS = 100
+_KEY = re.compile(r"(-?\d+\.\d+)\|(-?\d+\.\d+)\|(-?\d+)\|(-?\d+)")
+
+
+@dataclass(frozen=True)
+class DetectionLayout:
+    """Columns of one detection row: query feature, score, label and bbox (pixels, 300 x 300 frame)."""
+
+    width: int
+    score: int
+    label: int
+    bbox: slice
+
+
+#: Row layouts by row width: DETR (``detr_features_22cls.hdf5``, 100 x 264: 256 feature, score, label,
+#: second score/label, bbox) and the older per-category files (``det_feature_categories.hdf5``,
+#: rows of 512 feature, score, label, bbox).
+DETECTION_LAYOUTS = {
+    264: DetectionLayout(264, score=256, label=257, bbox=slice(260, 264)),
+    518: DetectionLayout(518, score=512, label=513, bbox=slice(514, 518)),
+}
+DETR_LAYOUT = DETECTION_LAYOUTS[264]
+NO_OBJECT_LABEL = 22  # DETR's "no object" class; any label outside 0..21 is ignored
+
+
+def _coordinate(value: float) -> str:
+    return f"{round(float(value), 2) + 0.0:.2f}"  # + 0.0 turns -0.0 into 0.0
+
+
+def state_key(x: float, z: float, yaw: float, horizon: float) -> str:
+    """``"{x:.2f}|{z:.2f}|{rotation:d}|{horizon:d}"``, e.g. ``0.25|0.00|0|30``."""
+    return f"{_coordinate(x)}|{_coordinate(z)}|{int(round(yaw)) % 360:d}|{int(round(horizon)):d}"
+
+
+def next_pose(pose: np.ndarray | tuple[float, ...], action: int) -> tuple[float, float, int, int]:
+    """Pose (x, z, yaw, horizon) that motion ``action`` aims at from ``pose``, were nothing in the way.
+
+    NOTES.md conventions: yaw 0 faces +z, 90 faces +x; a diagonal MoveAhead changes x and z by one grid
+    step each; RotateRight adds 45 degrees; LookDown adds 30 (positive looks down). Whether the pose is
+    reachable (walls, horizon limits) is for the caller to decide.
+    """
+    x, z, yaw, horizon = float(pose[0]), float(pose[1]), int(round(pose[2])) % 360, int(round(pose[3]))
+    if action == MOVE_AHEAD:
+        dx, dz = HEADING_STEPS[yaw // ROTATION_STEP]
+        return x + dx * GRID_SIZE, z + dz * GRID_SIZE, yaw, horizon
+    if action in (ROTATE_LEFT, ROTATE_RIGHT):
+        return x, z, (yaw + (ROTATION_STEP if action == ROTATE_RIGHT else -ROTATION_STEP)) % 360, horizon
+    if action in (LOOK_DOWN, LOOK_UP):
+        return x, z, yaw, horizon + (HORIZON_STEP if action == LOOK_DOWN else -HORIZON_STEP)
+    raise ValueError(f"action {action!r} is not a motion action (0..4)")
+
+
+def parse_state_key(key: str) -> tuple[float, float, int, int]:
+    """x, z, yaw, horizon of a state key; ``ValueError`` when it is not in the offline key format."""
+    match = _KEY.fullmatch(key) if isinstance(key, str) else None
+    if match is None:
+        raise ValueError(f"state key {key!r} is not of the form 'x.xx|z.zz|yaw|horizon' (e.g. '0.25|0.00|0|30')")
+    x, z, yaw, horizon = match.groups()
+    return float(x), float(z), int(yaw), int(horizon)
+
+
+def object_id(object_type: str, x: float, y: float, z: float) -> str:
+    """AI2-THOR's object id ``Type|x|y|z`` (signed, two decimals), e.g. ``Sink|+01.25|+00.90|-00.50``."""
+    return "|".join([object_type] + [f"{float(v):+06.2f}" for v in (x, y, z)])
+
+
+def parse_object_id(identifier: str) -> tuple[str, np.ndarray]:
+    """Type and (x, y, z) of an object id ``Type|x|y|z`` (extra ``|`` parts, e.g. slices, are ignored)."""
+    parts = identifier.split("|") if isinstance(identifier, str) else []
+    try:
+        position = np.array([float(v) for v in parts[1:4]], dtype=np.float64)
+    except ValueError:
+        position = np.empty(0)
+    if len(position) != 3:
+        raise ValueError(f"object id {identifier!r} is not of the form 'Type|x|y|z'")
+    return parts[0], position
+
+
+def graph_from_json(data: dict[str, Any]) -> nx.DiGraph:
+    """Read a node-link graph whose edges are under ``"links"`` (networkx >= 3.6 needs ``edges=``)."""
+    try:
+        return nx.node_link_graph(data, edges="links")
+    except TypeError:  # networkx < 3.4 has no ``edges`` argument and reads "links" by default
+        return nx.node_link_graph(data)
+
+
+def graph_to_json(graph: nx.DiGraph) -> dict[str, Any]:
+    """Write a node-link graph with its edges under ``"links"``, as the offline data does."""
+    try:
+        return nx.node_link_data(graph, edges="links")
+    except TypeError:
+        return nx.node_link_data(graph)

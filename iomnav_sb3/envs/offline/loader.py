@@ -1,0 +1,228 @@
+"""Read one scene folder of the offline AI2-THOR data into a :class:`SceneGraph`.
+
+* Transitions: the graph's node order gives the state ids; an action succeeds when the pose it leads
+  to (:func:`.format.next_pose`) is a successor
+  of the state in ``graph.json``; otherwise the state maps to itself.
+* Image: the ResNet18 map of each state, average-pooled to 512 values (``image="pooled"``, default)
+  or flattened to 25088 (``image="map"``), read lazily from the HDF5 file.
+* Detections: per category, the highest-scoring detector row whose label is the category's index
+  in :data:`TARGET_CATEGORIES` (labels outside 0..21, e.g. DETR's "no object" 22, and rows with
+  score 0 are ignored); bbox divided by 300, then the score. DETR's second score/label is unused.
+* Visibility: ``visible_object_map_1.5.json`` (object id -> state keys), or the older ``metadata.json``
+  (state key -> object metadata with ``objectId`` and ``visible``).
+* Target distance: horizontal (x, z) distance to the nearest instance, positions parsed from the
+  object ids ``Type|x|y|z``.
+
+Every problem with a folder raises :class:`OfflineDataError` naming the scene, the file and what is wrong.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from iomnav_sb3.constants import CATEGORY_INDEX, IMAGE_SIZE, NUM_CATEGORIES, NUM_MOTION_ACTIONS
+from iomnav_sb3.envs.offline.features import ResNetFeatureTable, image_shape
+from iomnav_sb3.envs.offline.format import (
+    DETECTION_LAYOUTS,
+    DETR_FILE,
+    GRAPH_FILE,
+    OLD_DETECTION_FILE,
+    OLD_METADATA_FILE,
+    RESNET_FILE,
+    RESNET_SHAPE,
+    VISIBLE_MAP_FILE,
+    graph_from_json,
+    next_pose,
+    parse_object_id,
+    parse_state_key,
+)
+from iomnav_sb3.envs.scene_graph import SceneGraph
+from iomnav_sb3.envs.scenes import parse_scene
+
+
+class OfflineDataError(ValueError):
+    """A scene folder of the offline data is missing a file or holds something malformed."""
+
+    def __init__(self, scene: str, file: str | Path, problem: str):
+        super().__init__(f"Offline scene {scene}: {Path(file).name} ({file}): {problem}")
+
+
+def _require(scene: str, folder: Path, *names: str) -> Path:
+    for name in names:
+        if (folder / name).is_file():
+            return folder / name
+    raise OfflineDataError(scene, folder / names[0], "missing" + (f" (nor {', '.join(names[1:])})" if names[1:] else ""))
+
+
+def _read_json(scene: str, path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise OfflineDataError(scene, path, f"not readable JSON: {error}") from error
+
+
+def _open_hdf5(scene: str, path: Path) -> h5py.File:
+    try:
+        return h5py.File(path, "r")
+    except OSError as error:
+        raise OfflineDataError(scene, path, f"not a readable HDF5 file (truncated or corrupt?): {error}") from error
+
+
+def _parse_keys(scene: str, path: Path, keys: list[Any]) -> np.ndarray:
+    try:
+        return np.array([parse_state_key(key) for key in keys], dtype=np.float32).reshape(-1, 4)
+    except ValueError as error:
+        raise OfflineDataError(scene, path, str(error)) from error
+
+
+def _grid_index(pose: np.ndarray) -> tuple[int, int, int, int]:
+    return int(round(pose[0] * 100)), int(round(pose[1] * 100)), int(round(pose[2])) % 360, int(round(pose[3]))
+
+
+def _transitions(graph: Any, keys: list[str], poses: np.ndarray) -> np.ndarray:
+    index = {_grid_index(pose): state for state, pose in enumerate(poses)}
+    next_state = np.repeat(np.arange(len(keys), dtype=np.int32)[:, None], NUM_MOTION_ACTIONS, axis=1)
+    for state, key in enumerate(keys):
+        successors = set(graph.successors(key))
+        for action in range(NUM_MOTION_ACTIONS):
+            target = index.get(_grid_index(np.asarray(next_pose(poses[state], action))))
+            if target is not None and keys[target] in successors:
+                next_state[state, action] = target
+    return next_state
+
+
+def _check_states(scene: str, path: Path, file: h5py.File, keys: list[str], shape: tuple[int, ...] | None) -> None:
+    missing = [key for key in keys if key not in file]
+    if missing:
+        raise OfflineDataError(scene, path, f"{len(missing)} state(s) of {GRAPH_FILE} are missing, e.g. {missing[0]!r}")
+    for key in keys:
+        actual = file[key].shape
+        if shape is not None and actual != shape:
+            raise OfflineDataError(scene, path, f"state {key!r} has shape {actual}, expected {shape}")
+
+
+def _detections(scene: str, path: Path, keys: list[str]) -> np.ndarray:
+    detections = np.zeros((len(keys), NUM_CATEGORIES, 5), dtype=np.float32)
+    with _open_hdf5(scene, path) as file:
+        _check_states(scene, path, file, keys, None)
+        for state, key in enumerate(keys):
+            dataset = file[key]
+            layout = DETECTION_LAYOUTS.get(dataset.shape[-1]) if dataset.ndim == 2 else None
+            if layout is None:
+                raise OfflineDataError(
+                    scene, path, f"state {key!r} has shape {dataset.shape}, expected (rows, w) with w in {sorted(DETECTION_LAYOUTS)}"
+                )
+            try:
+                rows = np.asarray(dataset[:, layout.score : layout.bbox.stop], dtype=np.float32)
+            except OSError as error:
+                raise OfflineDataError(scene, path, f"cannot read state {key!r} (truncated?): {error}") from error
+            score, label = rows[:, 0], rows[:, layout.label - layout.score]
+            bbox = rows[:, layout.bbox.start - layout.score :] / IMAGE_SIZE
+            valid = (score > 0) & (label >= 0) & (label < NUM_CATEGORIES) & (label == np.round(label))
+            order = np.flatnonzero(valid)[np.argsort(score[valid], kind="stable")]
+            # ascending score: where a category repeats, the last (best) row wins
+            detections[state, label[order].astype(int), :4] = bbox[order]
+            detections[state, label[order].astype(int), 4] = score[order]
+    return detections
+
+
+def _visible_objects(scene: str, folder: Path, keys: list[str]) -> dict[str, list[str]]:
+    """Object id -> state keys it is visible from, from the visibility map or the older metadata."""
+    path = _require(scene, folder, VISIBLE_MAP_FILE, OLD_METADATA_FILE)
+    data = _read_json(scene, path)
+    if not isinstance(data, dict):
+        raise OfflineDataError(scene, path, f"expected a JSON object, got {type(data).__name__}")
+    if path.name == VISIBLE_MAP_FILE:
+        return data
+    objects: dict[str, list[str]] = {}
+    for key, metadata in data.items():
+        for entry in metadata if isinstance(metadata, list) else []:
+            if isinstance(entry, dict) and "objectId" in entry:
+                objects.setdefault(entry["objectId"], [])
+                if entry.get("visible", False):
+                    objects[entry["objectId"]].append(key)
+    return objects
+
+
+def _visibility(scene: str, folder: Path, keys: list[str], poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    objects = _visible_objects(scene, folder, keys)
+    path = folder / (VISIBLE_MAP_FILE if (folder / VISIBLE_MAP_FILE).is_file() else OLD_METADATA_FILE)
+    state_of = {key: state for state, key in enumerate(keys)}
+    visible = np.zeros((len(keys), NUM_CATEGORIES), dtype=bool)
+    distance = np.full((len(keys), NUM_CATEGORIES), np.inf, dtype=np.float32)
+    for identifier, visible_from in objects.items():
+        try:
+            object_type, position = parse_object_id(identifier)
+        except ValueError as error:
+            raise OfflineDataError(scene, path, str(error)) from error
+        category = CATEGORY_INDEX.get(object_type)
+        if category is None:
+            continue
+        if not isinstance(visible_from, list):
+            raise OfflineDataError(scene, path, f"{identifier!r} maps to {type(visible_from).__name__}, expected a list of state keys")
+        _parse_keys(scene, path, visible_from)  # format check; states outside the graph are ignored
+        states = [state_of[key] for key in visible_from if key in state_of]
+        visible[states, category] = True
+        gap = np.hypot(poses[:, 0] - position[0], poses[:, 1] - position[2])
+        distance[:, category] = np.minimum(distance[:, category], gap)
+    return visible, distance
+
+
+def load_offline_scene(folder: str | Path, image: str = "pooled") -> SceneGraph:
+    """Read the scene stored in ``folder`` (named after the scene, e.g. ``.../FloorPlan1``)."""
+    folder = Path(folder)
+    scene = folder.name
+    shape = image_shape(image)
+    try:
+        room_type = parse_scene(scene).room_type
+    except ValueError as error:
+        raise OfflineDataError(scene, folder, f"the folder name is not a scene name: {error}") from error
+    if not folder.is_dir():
+        raise OfflineDataError(scene, folder, "no such scene folder")
+    graph_path = _require(scene, folder, GRAPH_FILE)
+    try:
+        graph = graph_from_json(_read_json(scene, graph_path))
+    except (KeyError, TypeError, AttributeError) as error:
+        raise OfflineDataError(scene, graph_path, f"not a networkx node-link graph with 'nodes' and 'links': {error!r}") from error
+    keys = list(graph.nodes)
+    if not keys:
+        raise OfflineDataError(scene, graph_path, "the graph has no states")
+    poses = _parse_keys(scene, graph_path, keys)
+    visible, target_distance = _visibility(scene, folder, keys, poses)
+    detections = _detections(scene, _require(scene, folder, DETR_FILE, OLD_DETECTION_FILE), keys)
+    resnet_path = _require(scene, folder, RESNET_FILE)
+    with _open_hdf5(scene, resnet_path) as file:
+        _check_states(scene, resnet_path, file, keys, RESNET_SHAPE)
+    return SceneGraph(
+        name=scene,
+        room_type=room_type,
+        poses=poses,
+        next_state=_transitions(graph, keys, poses),
+        image=ResNetFeatureTable(scene, resnet_path, keys, image),
+        image_shape=shape,
+        detections=detections,
+        visible=visible,
+        target_distance=target_distance,
+    )
+
+
+@functools.lru_cache(maxsize=None)
+def _cached_scene(folder: Path, image: str) -> SceneGraph:
+    return load_offline_scene(folder, image)
+
+
+def make_offline_loader(data_dir: str | Path | None = None, image: str = "pooled"):
+    """Scene name -> scene read (once per process) from ``data_dir/<name>``."""
+    if data_dir is None:
+        raise ValueError("The offline backend needs data_dir=<path to AI2Thor_offline_data_2.0.2> (one folder per scene).")
+    root = Path(data_dir).expanduser().resolve()
+    if not root.is_dir():
+        raise FileNotFoundError(f"Offline data directory {root} does not exist.")
+    image_shape(image)  # reject an unknown mode before any scene is read
+    return lambda name: _cached_scene(root / name, image)

@@ -1,0 +1,58 @@
+"""The reward mechanism (RM) of the paper and the sparse baseline reward."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+STEP_PENALTY = -0.01
+EXPLORATION_BONUS = 0.01
+APPROACH_BONUS = 0.01
+COLLISION_PENALTY = -0.01
+AVOIDANCE_BONUS = 0.02
+SUCCESS_REWARD = 5.0
+
+
+@dataclass(frozen=True)
+class StepOutcome:
+    """What one step did, as the reward functions need it.
+
+    Attributes:
+        moved: a MoveAhead changed the agent's position.
+        collided: a MoveAhead was blocked.
+        success: Done was issued with the target visible.
+        target_found: the target had entered the target memory before this step.
+        approached: the distance to the nearest target instance decreased.
+        escaped_obstacle: a MoveAhead succeeded from a position whose IOM row holds an impassable heading.
+    """
+
+    moved: bool
+    collided: bool
+    success: bool
+    target_found: bool
+    approached: bool
+    escaped_obstacle: bool
+
+
+def iom_reward(outcome: StepOutcome) -> float:
+    """The paper's RM: the six terms below, summed."""
+    reward = STEP_PENALTY  # 1. every step costs
+    if outcome.moved and not outcome.target_found:
+        reward += EXPLORATION_BONUS  # 2. explore: move forward while the target is not found yet
+    if outcome.target_found and outcome.approached:
+        reward += APPROACH_BONUS  # 3. approach the found target
+    if outcome.collided:
+        reward += COLLISION_PENALTY  # 4. bump into an obstacle
+    if outcome.escaped_obstacle:
+        reward += AVOIDANCE_BONUS  # 5. get past a known obstacle
+    if outcome.success:
+        reward += SUCCESS_REWARD  # 6. succeed
+    return reward
+
+
+def sparse_reward(outcome: StepOutcome) -> float:
+    """The baseline: a step penalty and the success reward only."""
+    return STEP_PENALTY + (SUCCESS_REWARD if outcome.success else 0.0)
+
+
+REWARDS: dict[str, Callable[[StepOutcome], float]] = {"iom": iom_reward, "sparse": sparse_reward}

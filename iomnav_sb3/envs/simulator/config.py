@@ -1,0 +1,60 @@
+"""Settings of the embedded simulator: camera, visibility and the simulated detector."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import Any
+
+from iomnav_sb3.constants import DEFAULT_HORIZONS, HORIZON_STEP, VISIBILITY_DISTANCE
+
+
+@dataclass(frozen=True)
+class SimulatorConfig:
+    """Perception settings; a scene is a pure function of its name and this config.
+
+    Attributes:
+        visibility_distance: AI2-THOR visibility range (m): in view, unoccluded and this close.
+        horizons: camera horizons (degrees, positive looks down), consecutive ``HORIZON_STEP`` apart.
+        camera_height: metres above the floor.
+        field_of_view: horizontal and vertical field of view (degrees), AI2-THOR's default 90.
+        image_rays: rays across the field of view in the ``image`` features.
+        max_depth: metres; a ray that hits nothing closer reads 1.0.
+        detection_range: metres; the simulated detector sees no farther.
+        miss_rate: probability that the detector misses a detectable instance (fixed per state).
+        false_positive_rate: per state and absent category, probability of a spurious box.
+        confidence_noise: standard deviation of the (per state fixed) confidence noise.
+    """
+
+    visibility_distance: float = VISIBILITY_DISTANCE
+    horizons: tuple[int, ...] = DEFAULT_HORIZONS
+    camera_height: float = 1.5
+    field_of_view: float = 90.0
+    image_rays: int = 24
+    max_depth: float = 5.0
+    detection_range: float = 5.0
+    miss_rate: float = 0.1
+    false_positive_rate: float = 0.02
+    confidence_noise: float = 0.08
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "horizons", tuple(int(h) for h in self.horizons))
+        if not self.horizons or any(b - a != HORIZON_STEP for a, b in zip(self.horizons, self.horizons[1:])):
+            raise ValueError(f"horizons must be increasing in steps of {HORIZON_STEP} degrees, got {self.horizons}.")
+        positive = ("visibility_distance", "camera_height", "field_of_view", "max_depth", "detection_range")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}.")
+        if self.image_rays < 1:
+            raise ValueError(f"image_rays must be at least 1, got {self.image_rays!r}.")
+        for name in ("miss_rate", "false_positive_rate"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be a probability in [0, 1], got {getattr(self, name)!r}.")
+
+    @classmethod
+    def from_options(cls, options: dict[str, Any]) -> "SimulatorConfig":
+        """Build from keyword options, rejecting unknown names with the list of known ones."""
+        known = {f.name for f in fields(cls)}
+        unknown = set(options) - known
+        if unknown:
+            raise ValueError(f"Unknown simulator option(s) {sorted(unknown)}; known: {sorted(known)}.")
+        return cls(**options)
