@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import partial
 from typing import Any
 
 from iomnav_sb3.envs.scene_graph import Scene
@@ -24,8 +25,7 @@ def make_scene_loader(backend: str | SceneLoader, **options: Any) -> SceneLoader
     if backend == "procedural":
         from iomnav_sb3.envs.simulator import SimulatorConfig, load_scene
 
-        config = SimulatorConfig.from_options(options)
-        return lambda name: load_scene(name, config)
+        return partial(load_scene, config=SimulatorConfig.from_options(options))
     if backend == "offline":
         from iomnav_sb3.envs.offline import make_offline_loader
 

@@ -12,7 +12,7 @@ from iomnav_sb3.constants import (
     ACTIONS, CATEGORY_INDEX, CONFIDENCE_THRESHOLD, DONE, IOM_ROWS, MEMORY_SIZE, MOVE_AHEAD,
     NUM_CATEGORIES, ROTATION_STEP, TARGET_CATEGORIES,
 )
-from iomnav_sb3.envs.backends import make_scene_loader
+from iomnav_sb3.envs.backends import SceneLoader, make_scene_loader
 from iomnav_sb3.envs.memories import IOM_ROW_SIZE, MEMORY_ROW_SIZE, ImplicitObstacleMap, TargetMemory
 from iomnav_sb3.envs.metrics import sae, spl
 from iomnav_sb3.envs.rewards import REWARDS, StepOutcome
@@ -51,7 +51,8 @@ class ObjectNavEnv(gym.Env):
         memory_size: tau, rows of the target memory.
         memory_eviction: ``"farthest"`` (the paper) or ``"fifo"`` (the reference code).
         confidence_threshold: C, detections above it enter the target memory.
-        backend: ``"procedural"`` (embedded simulator) or another name in ``backends.BACKENDS``.
+        backend: ``"procedural"`` (embedded simulator), another name in ``backends.BACKENDS``, or a
+            function from scene name to ``Scene`` (then ``scenes`` names are passed to it as they are).
         render_mode: None or ``"rgb_array"`` (a top-down picture).
         **backend_options: passed to the backend (for ``procedural``: ``SimulatorConfig`` fields).
     """
@@ -72,7 +73,7 @@ class ObjectNavEnv(gym.Env):
         memory_size: int = MEMORY_SIZE,
         memory_eviction: str = "farthest",
         confidence_threshold: float = CONFIDENCE_THRESHOLD,
-        backend: str = "procedural",
+        backend: str | SceneLoader = "procedural",
         render_mode: str | None = None,
         **backend_options: Any,
     ) -> None:
@@ -82,10 +83,12 @@ class ObjectNavEnv(gym.Env):
             raise ValueError(f"Unknown render_mode {render_mode!r}; choose from {self.metadata['render_modes']} or None.")
         if max_steps is not None and (not isinstance(max_steps, (int, np.integer)) or max_steps < 1):
             raise ValueError(f"max_steps must be a positive integer or None, got {max_steps!r}.")
+        if callable(backend) and scenes is None:
+            raise ValueError("A callable backend needs an explicit scenes=[...] list.")
         if scenes is not None:
             if isinstance(scenes, str) or len(scenes) == 0:
                 raise ValueError(f"scenes must be a non-empty list of scene names, got {scenes!r}.")
-            self.scene_names = [parse_scene(name).name for name in scenes]
+            self.scene_names = list(scenes) if callable(backend) else [parse_scene(name).name for name in scenes]
         else:
             self.scene_names = split_scenes(split, dataset, tuple(room_types) if room_types is not None else None)
         unknown = [t for t in (targets or ()) if t not in CATEGORY_INDEX]
@@ -133,6 +136,22 @@ class ObjectNavEnv(gym.Env):
             scene = self._scenes[name] = self._load_scene(name)
         return scene
 
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickle without the compiled scenes (they may hold open files); they reload by name."""
+        state = self.__dict__.copy()
+        state["_scenes"] = {}
+        state["scene"] = self.scene.name
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self.scene = self._scene(state["scene"])
+
+    def load_scenes(self) -> None:
+        """Compile (or read) every scene this env draws from now, rather than at first use."""
+        for name in self.scene_names:
+            self._scene(name)
+
     def _eligible_targets(self, scene: Scene) -> np.ndarray:
         """Categories of ``scene`` (within ``targets``) that some start state can reach."""
         eligible = self._targets_by_scene.get(scene.name)
@@ -157,14 +176,14 @@ class ObjectNavEnv(gym.Env):
         if unknown:
             raise ValueError(f"Unknown reset option(s) {sorted(unknown)}; known: ['scene', 'start_state', 'target'].")
         self.scene, self.target = self._draw_scene_and_target(options)
-        starts = self.scene.start_states(self.target)
         if "start_state" in options:
             start = int(options["start_state"])
-            if start not in set(starts.tolist()):
-                raise ValueError(f"start_state {start} is not a valid start for {TARGET_CATEGORIES[self.target]} in {self.scene.name}: "
-                                 "it must reach the target and not see it already (scene.start_states(category)).")
+            if not 0 <= start < self.scene.num_states or self.scene.optimal_length_from(start, self.target) == 0:
+                raise ValueError(f"start_state {start} is not a state of {self.scene.name} from which "
+                                 f"{TARGET_CATEGORIES[self.target]} can be reached.")
             self.state = start
         else:
+            starts = self.scene.start_states(self.target)
             self.state = int(starts[self.np_random.integers(len(starts))])
         self._goal = np.zeros(NUM_CATEGORIES, dtype=np.float32)
         self._goal[self.target] = 1.0
@@ -182,7 +201,9 @@ class ObjectNavEnv(gym.Env):
 
     def _draw_scene_and_target(self, options: dict[str, Any]) -> tuple[Scene, int]:
         if "scene" in options:
-            scene = self._scene(parse_scene(options["scene"]).name)
+            if options["scene"] not in self.scene_names:
+                parse_scene(options["scene"])  # names the valid scenes if the name is not one
+            scene = self._scene(options["scene"])
             candidates = self._eligible_targets(scene)
         else:
             order = self.np_random.permutation(len(self.scene_names))

@@ -74,15 +74,15 @@ def render_top_down(env: "ObjectNavEnv") -> np.ndarray:
     path = [tuple(env.scene.pose(s)[:2]) for s in env.trajectory]
     for a, b in zip(path, path[1:]):
         canvas.line(a, b, COLOURS["path"], width=3)
+    x, z, yaw, _ = (float(v) for v in env.scene.pose(env.state))
+    canvas.dot(x, z, COLOURS["agent"], 5)
+    canvas.line((x, z), (x + 0.3 * np.sin(np.radians(yaw)), z + 0.3 * np.cos(np.radians(yaw))), COLOURS["agent"], width=3)
     origin = env._origin
     for row in env.iom.table[: len(env.iom)]:
         x, z = float(row[NUM_HEADINGS] + origin[0]), float(row[NUM_HEADINGS + 1] + origin[1])
         for heading, code in enumerate(row[:NUM_HEADINGS]):
             if code in (PASSABLE, IMPASSABLE):
                 dx, dz = HEADING_STEPS[heading]
-                tip = (x + 0.1 * dx, z + 0.1 * dz)
+                tip = (x + 0.15 * dx, z + 0.15 * dz)
                 canvas.line((x, z), tip, COLOURS["passable" if code == PASSABLE else "impassable"], width=3)
-    x, z, yaw, _ = (float(v) for v in env.scene.pose(env.state))
-    canvas.dot(x, z, COLOURS["agent"], 6)
-    canvas.line((x, z), (x + 0.3 * np.sin(np.radians(yaw)), z + 0.3 * np.cos(np.radians(yaw))), COLOURS["agent"], width=3)
     return canvas.image

@@ -10,7 +10,7 @@ from iomnav_sb3.constants import LOOK_DOWN, LOOK_UP, MOVE_AHEAD, NUM_HEADINGS, N
 from iomnav_sb3.envs.scene_graph import SceneGraph
 from iomnav_sb3.envs.simulator.config import SimulatorConfig
 from iomnav_sb3.envs.simulator.geometry import SceneGeometry, rasterize, reachable_grid
-from iomnav_sb3.envs.simulator.layout import generate_layout
+from iomnav_sb3.envs.simulator.layout import Layout, generate_layout
 from iomnav_sb3.envs.simulator.perception import perceive
 
 
@@ -36,7 +36,12 @@ def state_transitions(move: np.ndarray, num_horizons: int) -> np.ndarray:
 @lru_cache(maxsize=128)
 def load_scene(name: str, config: SimulatorConfig = SimulatorConfig()) -> SceneGraph:
     """The compiled scene ``name`` (cached per process; raises ``ValueError`` for unknown names)."""
-    layout = generate_layout(name)
+    return compile_layout(generate_layout(name), config)
+
+
+def compile_layout(layout: Layout, config: SimulatorConfig = SimulatorConfig()) -> SceneGraph:
+    """State graph and per-state perception of any layout (procedural or hand-made)."""
+    name = layout.name
     raster = rasterize(layout)
     grid = reachable_grid(layout, raster)
     perception = perceive(name, layout, grid.positions, raster, config)

@@ -1,0 +1,31 @@
+"""Hand-made scenes shared by the tests."""
+
+from __future__ import annotations
+
+from iomnav_sb3.envs import ObjectNavEnv
+from iomnav_sb3.envs.scene_graph import SceneGraph
+from iomnav_sb3.envs.simulator import SimulatorConfig, compile_layout
+from iomnav_sb3.envs.simulator.layout import Item, Layout
+
+NO_NOISE = SimulatorConfig(miss_rate=0.0, false_positive_rate=0.0, confidence_noise=0.0)
+
+
+def corridor_scene(length: float = 2.0) -> SceneGraph:
+    """A 0.5 m wide corridor along +z: grid positions x = 0.25, z = 0.25 .. length - 0.25, so only
+    headings 0 (+z) and 4 (-z) can move; a Sink hangs on the far wall."""
+    layout = Layout("Corridor", "kitchen", 0.5, length)
+    layout.items.append(Item("Sink", 0.25, 1.2, length - 0.05, 0.3, 0.2))
+    return compile_layout(layout, NO_NOISE)
+
+
+def corridor_env(**kwargs) -> ObjectNavEnv:
+    scene = corridor_scene()
+    return ObjectNavEnv(backend=lambda name: scene, scenes=["Corridor"], **kwargs)
+
+
+def state_at(scene: SceneGraph, x: float, z: float, yaw: int, horizon: int = 0) -> int:
+    """The state id of a pose."""
+    for state, pose in enumerate(scene.poses):
+        if tuple(float(v) for v in pose) == (x, z, float(yaw), float(horizon)):
+            return state
+    raise KeyError((x, z, yaw, horizon))
