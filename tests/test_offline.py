@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import pickle
 import shutil
 import warnings
 
@@ -116,9 +117,13 @@ def test_both_backends_play_the_same_episodes(data_dir):
         assert info["is_success"] and info["episode_metrics"]["path_length"] == length
 
 
-def test_scenes_are_loaded_once_per_process(data_dir):
+def test_scenes_are_loaded_once_per_process_and_the_env_pickles(data_dir):
     loader = make_offline_loader(data_dir)
     assert loader(SCENE) is loader(SCENE)
+    env = gym.make("ObjectNav-IOM-v0", scenes=[SCENE], backend="offline", data_dir=str(data_dir)).unwrapped
+    copy = pickle.loads(pickle.dumps(env))
+    observation, _ = copy.reset(seed=0)
+    np.testing.assert_array_equal(observation["image"], env.reset(seed=0)[0]["image"])
 
 
 def test_export_command_writes_the_format(tmp_path, capsys):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pickle
 import time
 import warnings
 
@@ -125,6 +126,12 @@ def test_thor_env_passes_sb3_and_gymnasium_checks(env):
 
 
 # ---------------------------------------------------------------------------------------- setup errors
+def test_a_pickled_loader_starts_its_own_player_when_used(scene, options):
+    loader = make_thor_loader(**options)
+    copy = pickle.loads(pickle.dumps(loader))
+    assert copy.config == loader.config and copy.session.controller is None
+
+
 def test_unknown_options_and_encoders_are_rejected(options):
     with pytest.raises(ValueError, match="Unknown thor backend option.*'gridsize'.*known"):
         make_thor_loader(gridsize=0.5)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import functools
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -213,16 +214,16 @@ def load_offline_scene(folder: str | Path, image: str = "pooled") -> SceneGraph:
 
 
 @functools.lru_cache(maxsize=None)
-def _cached_scene(folder: Path, image: str) -> SceneGraph:
-    return load_offline_scene(folder, image)
+def _cached_scene(root: Path, image: str, name: str) -> SceneGraph:
+    return load_offline_scene(root / name, image)
 
 
-def make_offline_loader(data_dir: str | Path | None = None, image: str = "pooled"):
-    """Scene name -> scene read (once per process) from ``data_dir/<name>``."""
+def make_offline_loader(data_dir: str | Path | None = None, image: str = "pooled") -> Callable[[str], SceneGraph]:
+    """Scene name -> scene read (once per process) from ``data_dir/<name>``; picklable."""
     if data_dir is None:
         raise ValueError("The offline backend needs data_dir=<path to AI2Thor_offline_data_2.0.2> (one folder per scene).")
     root = Path(data_dir).expanduser().resolve()
     if not root.is_dir():
         raise FileNotFoundError(f"Offline data directory {root} does not exist.")
     image_shape(image)  # reject an unknown mode before any scene is read
-    return lambda name: _cached_scene(root / name, image)
+    return functools.partial(_cached_scene, root, image)

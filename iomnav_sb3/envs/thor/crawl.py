@@ -73,12 +73,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--encoder", choices=("fallback", "resnet18"), default="fallback")
     parser.add_argument("--resnet-weights", help="local ResNet18 state-dict file for --encoder resnet18")
     parser.add_argument("--image", choices=("pooled", "map"), default="map", help="ResNet18 output to store (map keeps 512x7x7)")
+    parser.add_argument("--width", type=int, default=ThorConfig.width, help="frame width in pixels")
+    parser.add_argument("--height", type=int, default=ThorConfig.height, help="frame height in pixels")
     parser.add_argument("--start-timeout", type=float, default=ThorConfig.start_timeout)
     parser.add_argument("--action-timeout", type=float, default=ThorConfig.action_timeout)
     args = parser.parse_args(argv)
     config = ThorConfig(
         local_executable_path=args.local_executable_path, platform=args.platform, x_display=args.x_display,
-        require_display=not args.no_display_check, encoder=args.encoder, resnet_weights=args.resnet_weights,
+        require_display=not args.no_display_check, width=args.width, height=args.height, encoder=args.encoder, resnet_weights=args.resnet_weights,
         image=args.image, start_timeout=args.start_timeout, action_timeout=args.action_timeout,
     )
     for name in args.scene:

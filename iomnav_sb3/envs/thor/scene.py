@@ -325,6 +325,12 @@ class ThorSceneLoader:
     def close(self) -> None:
         self.session.close()
 
+    def __getstate__(self) -> dict[str, Any]:
+        return {"config": self.config}  # a copy starts its own player when first used
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(state["config"])
+
 
 def make_thor_loader(**options: Any) -> ThorSceneLoader:
     """The loader of ``backend="thor"``; ``options`` are :class:`ThorConfig` fields."""
