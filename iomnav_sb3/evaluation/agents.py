@@ -1,0 +1,64 @@
+"""Agents the evaluator runs: trained SB3 models and the reference policies ``random`` and ``oracle``.
+
+An agent acts on a batch of environments at once: ``act(observations, episode_starts, envs)``
+returns one action per environment; ``episode_starts[i]`` is True on the first step of an episode.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+from stable_baselines3.common.base_class import BaseAlgorithm
+
+from iomnav_sb3.envs import ObjectNavEnv
+
+REFERENCE_AGENTS = ("random", "oracle")
+
+
+class Agent(Protocol):
+    name: str
+
+    def act(self, observations: dict[str, np.ndarray], episode_starts: np.ndarray, envs: list[ObjectNavEnv]) -> np.ndarray: ...
+
+
+class RandomAgent:
+    """Uniformly random actions (Done included), seeded."""
+
+    name = "random"
+
+    def __init__(self, seed: int = 0) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def act(self, observations: dict[str, np.ndarray], episode_starts: np.ndarray, envs: list[ObjectNavEnv]) -> np.ndarray:
+        return self.rng.integers(envs[0].action_space.n, size=len(envs))
+
+
+class OracleAgent:
+    """The simulator's shortest-path action (Done where the target is visible)."""
+
+    name = "oracle"
+
+    def act(self, observations: dict[str, np.ndarray], episode_starts: np.ndarray, envs: list[ObjectNavEnv]) -> np.ndarray:
+        return np.array([env.optimal_action() for env in envs])
+
+
+class ModelAgent:
+    """A trained SB3 model (recurrent or not), deterministic by default."""
+
+    def __init__(self, model: BaseAlgorithm, name: str = "model", deterministic: bool = True) -> None:
+        self.model, self.name, self.deterministic = model, name, deterministic
+        self.state: tuple[np.ndarray, ...] | None = None
+
+    def act(self, observations: dict[str, np.ndarray], episode_starts: np.ndarray, envs: list[ObjectNavEnv]) -> np.ndarray:
+        actions, self.state = self.model.predict(observations, state=self.state, episode_start=episode_starts, deterministic=self.deterministic)
+        return np.asarray(actions).reshape(len(envs))
+
+
+def reference_agent(name: str, seed: int = 0) -> Agent:
+    """``random`` or ``oracle``."""
+    if name == "random":
+        return RandomAgent(seed)
+    if name == "oracle":
+        return OracleAgent()
+    raise ValueError(f"Unknown reference agent {name!r}; choose from {REFERENCE_AGENTS}.")

@@ -1,0 +1,145 @@
+"""``iomnav ablate``: train and evaluate the rows of the paper's Table 2 (baseline, +IOM, +NTMA,
++RM and their combinations) and the comparisons of Tables 3-4 (grid map, TAMSA), over seeds, and
+write one table beside the paper's numbers.
+
+A row is a file ``zoo_configs/ablations/<row>.yml`` (the same files rl_zoo3 trains from). Each
+(row, seed) is a job whose run folder holds its checkpoints and its evaluation: a rerun resumes
+unfinished jobs and skips finished ones.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from iomnav_sb3.evaluation import ModelAgent, evaluate, write_report
+from iomnav_sb3.evaluation.report import PERCENT_KEYS
+from iomnav_sb3.training.trainer import TrainSettings, env_kwargs_of, train
+from iomnav_sb3.training.zoo_config import PACKAGE_CONFIGS
+
+ABLATION_DIR = PACKAGE_CONFIGS / "ablations"
+# The paper's AI2-THOR figures (%): SR, SPL, SAE, then the same for L* >= 5. Tables 2, 3 and 4.
+PAPER_RESULTS: dict[str, tuple[float, ...]] = {
+    "baseline": (78.51, 46.50, 30.09, 71.45, 46.42, 34.07),
+    "iom": (81.04, 46.61, 31.58, 74.25, 46.88, 35.43),
+    "ntma": (80.24, 47.49, 30.48, 73.11, 47.78, 34.87),
+    "rm": (78.72, 46.14, 28.93, 72.05, 46.46, 33.96),
+    "iom_ntma": (82.23, 46.93, 31.22, 76.97, 47.35, 35.52),
+    "iom_rm": (81.87, 47.46, 32.54, 75.83, 48.28, 35.39),
+    "ntma_rm": (80.59, 47.48, 31.20, 73.17, 47.53, 34.88),
+    "full": (82.99, 47.40, 33.04, 77.95, 48.78, 37.69),
+    "grid_map": (76.07, 43.99, 28.34, 66.62, 42.61, 31.62),
+    "tamsa": (79.22, 46.48, 30.21, 72.65, 46.53, 34.62),
+}
+EVALUATION_FILE = "evaluation.json"
+
+
+def available_rows() -> list[str]:
+    """Row names: the ablation config files, in the paper's order."""
+    found = {path.stem for path in ABLATION_DIR.glob("*.yml")}
+    return [row for row in PAPER_RESULTS if row in found] + sorted(found - set(PAPER_RESULTS))
+
+
+@dataclass(frozen=True)
+class AblationJob:
+    """Train one row with one seed, then evaluate it with the protocol."""
+
+    row: str
+    seed: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.row}_seed{self.seed}"
+
+
+@dataclass(frozen=True)
+class AblationSettings:
+    """What every job shares."""
+
+    out_dir: str
+    env_id: str = "ObjectNav-IOM-v0"
+    timesteps: int | None = None
+    n_envs: int | None = None
+    imitation: dict[str, Any] | None = None
+    split: str = "test"
+    per_room_type: int = 250
+    repeats: int = 3
+    eval_freq: int = 50_000
+
+    def job_settings(self, job: AblationJob) -> TrainSettings:
+        config = ABLATION_DIR / f"{job.row}.yml"
+        if not config.is_file():
+            raise ValueError(f"Unknown ablation row {job.row!r}: no {config}; rows: {available_rows()}.")
+        return TrainSettings(
+            run_dir=str(Path(self.out_dir) / "runs" / job.name), env_id=self.env_id, conf_file=str(config),
+            timesteps=self.timesteps, n_envs=self.n_envs, seed=job.seed, imitation=self.imitation,
+            eval_freq=self.eval_freq, checkpoint_freq=self.eval_freq,
+        )
+
+
+def jobs_for(rows: list[str], seeds: list[int]) -> list[AblationJob]:
+    return [AblationJob(row, seed) for row in rows for seed in seeds]
+
+
+def job_result(settings: AblationSettings, job: AblationJob) -> dict[str, Any] | None:
+    """The job's evaluation report if it has finished, else None."""
+    path = Path(settings.job_settings(job).run_dir) / EVALUATION_FILE
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def run_job(settings: AblationSettings, job: AblationJob, progress_bar: bool = False) -> dict[str, Any]:
+    """Train (or resume) and evaluate one job; a finished job is read back, not rerun."""
+    finished = job_result(settings, job)
+    if finished is not None:
+        return finished
+    train_settings = settings.job_settings(job)
+    model = train(train_settings, progress_bar=progress_bar)
+    report = evaluate(lambda: ModelAgent(model, job.name), settings.split, settings.per_room_type, settings.repeats,
+                      env_kwargs=env_kwargs_of(train_settings))
+    run_dir = Path(train_settings.run_dir)
+    write_report(report, job.name, run_dir)
+    (run_dir / EVALUATION_FILE).write_text(json.dumps({k: v for k, v in report.items() if k != "runs"}, indent=1))
+    return report
+
+
+def run_ablation(settings: AblationSettings, rows: list[str], seeds: list[int], progress_bar: bool = False) -> str:
+    """Run every job in turn (skipping finished ones) and write the comparison table."""
+    for job in jobs_for(rows, seeds):
+        print(f"== {job.name}")
+        run_job(settings, job, progress_bar)
+    return write_comparison(settings, rows, seeds)
+
+
+def write_comparison(settings: AblationSettings, rows: list[str], seeds: list[int]) -> str:
+    """``comparison.md`` / ``.json``: per row, mean ± std over seeds of each seed's protocol mean,
+    beside the paper's figures."""
+    lines = [
+        f"{settings.split} split, {settings.per_room_type} episodes per room type x {settings.repeats} runs per seed; "
+        "mean ± std over seeds; paper figures (AI2-THOR) in brackets.\n",
+        "| row | seeds | SR | SPL | SAE | SR L>=5 | SPL L>=5 | SAE L>=5 | collisions/ep |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    table: dict[str, Any] = {}
+    for row in rows:
+        reports = [r for r in (job_result(settings, AblationJob(row, s)) for s in seeds) if r is not None]
+        if not reports:
+            continue
+        figures = {k: [r["mean"][k] for r in reports] for k in PERCENT_KEYS + ("collisions",)}
+        table[row] = {k: {"mean": float(np.mean(v)), "std": float(np.std(v))} for k, v in figures.items()}
+        paper = PAPER_RESULTS.get(row)
+        cells = []
+        for i, key in enumerate(PERCENT_KEYS):
+            cell = f"{100 * np.mean(figures[key]):.2f} ± {100 * np.std(figures[key]):.2f}"
+            cells.append(cell + (f" [{paper[i]:.2f}]" if paper else ""))
+        cells.append(f"{np.mean(figures['collisions']):.2f} ± {np.std(figures['collisions']):.2f}")
+        lines.append(f"| {row} | {len(reports)} | " + " | ".join(cells) + " |")
+    out = Path(settings.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    text = "\n".join(lines) + "\n"
+    (out / "comparison.md").write_text(text)
+    (out / "comparison.json").write_text(json.dumps(table, indent=1))
+    return text

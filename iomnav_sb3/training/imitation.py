@@ -1,0 +1,147 @@
+"""Imitation pre-training on the simulator's optimal actions (the paper pre-trains on action labels).
+
+Expert episodes follow the shortest-path action, except that with probability ``exploration`` a
+random motion action is taken instead, so the recurrent policy also sees states off the optimal
+path and learns to recover; every step is labelled with the optimal action from where the agent is.
+The policy (features extractor, LSTM, actor) is then trained with cross-entropy over whole
+sequences, and the weights stay in the model handed to RecurrentPPO.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch as th
+from sb3_contrib.common.recurrent.policies import RecurrentActorCriticPolicy
+from sb3_contrib.common.recurrent.type_aliases import RNNStates
+from stable_baselines3.common.policies import ActorCriticPolicy
+
+from iomnav_sb3.constants import DONE, NUM_MOTION_ACTIONS
+from iomnav_sb3.envs import ObjectNavEnv
+
+
+@dataclass(frozen=True)
+class ImitationConfig:
+    """Settings of imitation pre-training (defaults: those used for the committed results).
+
+    Attributes:
+        episodes: expert episodes to collect.
+        exploration: share of steps that take a random motion action instead of the expert's.
+        epochs: passes over the collected episodes.
+        batch_episodes: episodes per gradient step (padded to the longest).
+        learning_rate: Adam learning rate.
+        seed: seed of the episodes and the exploration.
+    """
+
+    episodes: int = 2000
+    exploration: float = 0.25
+    epochs: int = 4
+    batch_episodes: int = 32
+    learning_rate: float = 1e-3
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.exploration < 1.0:
+            raise ValueError(f"exploration must be in [0, 1), got {self.exploration}.")
+        for name in ("episodes", "epochs", "batch_episodes"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}.")
+
+
+Episode = tuple[dict[str, np.ndarray], np.ndarray]  # stacked observations (T, ...) and expert labels (T,)
+
+
+def collect_expert_episodes(env: ObjectNavEnv, config: ImitationConfig, progress: Callable[[int], None] | None = None) -> list[Episode]:
+    """Roll out the exploring expert for ``config.episodes`` episodes."""
+    rng = np.random.default_rng(config.seed)
+    episodes = []
+    for index in range(config.episodes):
+        observation, _ = env.reset(seed=config.seed * 1_000_003 + index)
+        observations, labels = [], []
+        while True:
+            label = env.optimal_action()
+            observations.append(observation)
+            labels.append(label)
+            action = int(rng.integers(NUM_MOTION_ACTIONS)) if rng.random() < config.exploration else label
+            observation, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                break
+        episodes.append(({key: np.stack([o[key] for o in observations]) for key in observations[0]}, np.array(labels)))
+        if progress is not None:
+            progress(1)
+    return episodes
+
+
+def _padded_batch(episodes: list[Episode], device: th.device) -> tuple[dict[str, th.Tensor], th.Tensor, th.Tensor, int]:
+    """Sequence-major flattening (episode 0 steps 0..T-1, episode 1 ...), zero padding, a mask."""
+    length = max(len(labels) for _, labels in episodes)
+    observations = {}
+    for key in episodes[0][0]:
+        shape = episodes[0][0][key].shape[1:]
+        stacked = np.zeros((len(episodes), length, *shape), dtype=np.float32)
+        for i, (obs, _) in enumerate(episodes):
+            stacked[i, : len(obs[key])] = obs[key]
+        observations[key] = th.as_tensor(stacked.reshape(len(episodes) * length, *shape), device=device)
+    labels = np.zeros((len(episodes), length), dtype=np.int64)
+    mask = np.zeros((len(episodes), length), dtype=np.float32)
+    for i, (_, episode_labels) in enumerate(episodes):
+        labels[i, : len(episode_labels)] = episode_labels
+        mask[i, : len(episode_labels)] = 1.0
+    return observations, th.as_tensor(labels.reshape(-1), device=device), th.as_tensor(mask.reshape(-1), device=device), length
+
+
+def _log_likelihood(policy: ActorCriticPolicy, observations: dict[str, th.Tensor], labels: th.Tensor, n_seq: int) -> th.Tensor:
+    if isinstance(policy, RecurrentActorCriticPolicy):
+        def zeros(lstm: th.nn.LSTM) -> tuple[th.Tensor, th.Tensor]:
+            hidden = th.zeros(lstm.num_layers, n_seq, lstm.hidden_size, device=policy.device)
+            return hidden, hidden.clone()
+
+        states = RNNStates(zeros(policy.lstm_actor), zeros(policy.lstm_critic if policy.lstm_critic is not None else policy.lstm_actor))
+        starts = th.zeros(labels.shape[0], device=policy.device).view(n_seq, -1)
+        starts[:, 0] = 1.0
+        _, log_prob, _ = policy.evaluate_actions(observations, labels, states, starts.view(-1))
+        return log_prob
+    _, log_prob, _ = policy.evaluate_actions(observations, labels)
+    return log_prob
+
+
+def pretrain(policy: ActorCriticPolicy, episodes: list[Episode], config: ImitationConfig,
+             progress: Callable[[dict[str, Any]], None] | None = None) -> list[float]:
+    """Cross-entropy training of ``policy`` on expert labels; returns the mean loss of each epoch."""
+    rng = np.random.default_rng(config.seed)
+    optimizer = th.optim.Adam(policy.parameters(), lr=config.learning_rate)
+    policy.set_training_mode(True)
+    losses = []
+    for epoch in range(config.epochs):
+        order = rng.permutation(len(episodes))
+        epoch_losses = []
+        for start in range(0, len(order), config.batch_episodes):
+            batch = [episodes[i] for i in order[start:start + config.batch_episodes]]
+            observations, labels, mask, _ = _padded_batch(batch, policy.device)
+            log_prob = _log_likelihood(policy, observations, labels, len(batch))
+            loss = -(log_prob * mask).sum() / mask.sum()
+            optimizer.zero_grad()
+            loss.backward()
+            th.nn.utils.clip_grad_norm_(policy.parameters(), 0.5)
+            optimizer.step()
+            epoch_losses.append(loss.item())
+        losses.append(float(np.mean(epoch_losses)))
+        if progress is not None:
+            progress({"epoch": epoch + 1, "loss": losses[-1]})
+    policy.set_training_mode(False)
+    return losses
+
+
+def expert_accuracy(policy: ActorCriticPolicy, episodes: list[Episode]) -> float:
+    """Share of steps where the policy's most likely action is the expert's (Done included)."""
+    observations, labels, mask, _ = _padded_batch(episodes, policy.device)
+    policy.set_training_mode(False)
+    with th.no_grad():
+        correct = []
+        for action in range(DONE + 1):
+            correct.append(_log_likelihood(policy, observations, th.full_like(labels, action), len(episodes)))
+        predicted = th.stack(correct).argmax(dim=0)
+    return float(((predicted == labels).float() * mask).sum() / mask.sum())

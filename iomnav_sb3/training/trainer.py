@@ -1,0 +1,172 @@
+"""``iomnav train``: optional imitation pre-training, then RecurrentPPO (or PPO) from a zoo config,
+with SubprocVecEnv across cores, val-split evaluation in TensorBoard, checkpoints and resume."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch as th
+from sb3_contrib import RecurrentPPO
+from stable_baselines3 import PPO
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import CallbackList
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+from tqdm import tqdm
+
+from iomnav_sb3 import ENV_IDS
+from iomnav_sb3.envs import ObjectNavEnv
+from iomnav_sb3.training.callbacks import CheckpointEveryCallback, ProtocolEvalCallback, latest_checkpoint, save_checkpoint
+from iomnav_sb3.training.imitation import ImitationConfig, collect_expert_episodes, expert_accuracy, pretrain
+from iomnav_sb3.training.zoo_config import load_zoo_config
+
+ALGOS: dict[str, type[BaseAlgorithm]] = {"ppo_lstm": RecurrentPPO, "ppo": PPO}
+RUN_FILE = "run.json"
+IMITATION_CHECKPOINT = "imitation.zip"
+FINAL_MODEL = "model.zip"
+
+
+@dataclass
+class TrainSettings:
+    """Everything a training run depends on; stored as ``run.json`` in the run folder."""
+
+    run_dir: str
+    algo: str = "ppo_lstm"
+    env_id: str = "ObjectNav-IOM-v0"
+    conf_file: str = "ppo_lstm.yml"
+    timesteps: int | None = None  # None: the config's n_timesteps
+    n_envs: int | None = None  # None: the config's n_envs
+    seed: int = 0
+    env_overrides: dict[str, Any] = field(default_factory=dict)
+    policy_overrides: dict[str, Any] = field(default_factory=dict)
+    imitation: dict[str, Any] | None = None  # ImitationConfig fields, or None to skip
+    eval_freq: int = 20_000
+    eval_episodes_per_room_type: int = 10
+    checkpoint_freq: int = 20_000
+    torch_threads: int = 1
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), indent=1)
+
+
+def env_kwargs_of(settings: TrainSettings) -> dict[str, Any]:
+    """The ``ObjectNavEnv`` kwargs a run trains with (the registered id's, the config entry's, then
+    overrides): evaluation must use the same."""
+    if settings.env_id not in ENV_IDS:
+        raise ValueError(f"Unknown env id {settings.env_id!r}; choose from {sorted(ENV_IDS)}.")
+    config = load_zoo_config(settings.conf_file, settings.env_id)
+    return {**ENV_IDS[settings.env_id], **config.env_kwargs, **settings.env_overrides}
+
+
+def _check_resumable(run_dir: Path, settings: TrainSettings) -> None:
+    stored = run_dir / RUN_FILE
+    if stored.exists():
+        previous = json.loads(stored.read_text())
+        previous.pop("timesteps", None)
+        current = asdict(settings)
+        current.pop("timesteps", None)
+        if previous != current:
+            raise ValueError(f"{run_dir} holds a run with other settings ({stored}); choose another --out or the same settings to resume.")
+
+
+def train(settings: TrainSettings, progress_bar: bool = True) -> BaseAlgorithm:
+    """Run (or resume) a training run; returns the trained model, saved as ``<run_dir>/model.zip``.
+
+    Resuming: a run folder with checkpoints continues from the latest one; the imitation phase is
+    skipped once ``imitation.zip`` exists. Ctrl-C saves a checkpoint before stopping.
+    """
+    if settings.algo not in ALGOS:
+        raise ValueError(f"Unknown algo {settings.algo!r}; choose from {sorted(ALGOS)}.")
+    th.set_num_threads(settings.torch_threads)
+    run_dir = Path(settings.run_dir)
+    _check_resumable(run_dir, settings)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / RUN_FILE).write_text(settings.to_json())
+    config = load_zoo_config(settings.conf_file, settings.env_id)
+    env_kwargs = env_kwargs_of(settings)
+    n_envs = settings.n_envs or config.n_envs
+    total = settings.timesteps if settings.timesteps is not None else config.n_timesteps
+    vec_env = make_vec_env(
+        ObjectNavEnv, n_envs=n_envs, seed=settings.seed, env_kwargs=env_kwargs,
+        monitor_kwargs=config.monitor_kwargs or {"info_keywords": ("is_success",)},
+        vec_env_cls=SubprocVecEnv if n_envs > 1 else DummyVecEnv,
+    )
+    algo = ALGOS[settings.algo]
+    checkpoints = run_dir / "checkpoints"
+    resume_from = latest_checkpoint(checkpoints)
+    try:
+        if resume_from is not None:
+            model = algo.load(resume_from, env=vec_env, device="cpu", tensorboard_log=str(run_dir / "tensorboard"))
+            print(f"Resuming from {resume_from} ({model.num_timesteps} steps done)")
+        else:
+            policy_kwargs = {**config.algo_kwargs.get("policy_kwargs", {}), **settings.policy_overrides}
+            algo_kwargs = {**config.algo_kwargs, "policy_kwargs": policy_kwargs}
+            model = algo(config.policy, vec_env, seed=settings.seed, device="cpu", verbose=0,
+                         tensorboard_log=str(run_dir / "tensorboard"), **algo_kwargs)
+            if (run_dir / IMITATION_CHECKPOINT).exists():
+                model.set_parameters(str(run_dir / IMITATION_CHECKPOINT), device="cpu")
+                print(f"Loaded imitation weights from {run_dir / IMITATION_CHECKPOINT}")
+            elif settings.imitation is not None:
+                _imitation_phase(model, settings, env_kwargs, run_dir)
+        callbacks = CallbackList([
+            CheckpointEveryCallback(settings.checkpoint_freq, checkpoints),
+            ProtocolEvalCallback(settings.eval_freq, env_kwargs, settings.eval_episodes_per_room_type,
+                                 log_path=run_dir / "evaluations.jsonl"),
+        ])
+        remaining = max(total - model.num_timesteps, 0)
+        try:
+            if remaining:
+                model.learn(remaining, callback=callbacks, reset_num_timesteps=False, progress_bar=progress_bar, tb_log_name="run")
+        except KeyboardInterrupt:
+            path = save_checkpoint(model, checkpoints)
+            print(f"\nInterrupted: saved {path}; run the same command again to resume.")
+            raise
+        model.save(run_dir / FINAL_MODEL)
+        save_checkpoint(model, checkpoints)
+        return model
+    finally:
+        vec_env.close()
+
+
+def _imitation_phase(model: BaseAlgorithm, settings: TrainSettings, env_kwargs: dict[str, Any], run_dir: Path) -> None:
+    config = ImitationConfig(**settings.imitation)
+    env = ObjectNavEnv(**env_kwargs)
+    with tqdm(total=config.episodes, desc="expert episodes") as bar:
+        episodes = collect_expert_episodes(env, config, progress=bar.update)
+    with tqdm(total=config.epochs, desc="imitation epochs") as bar:
+        def report(info: dict[str, Any]) -> None:
+            bar.set_postfix(loss=f"{info['loss']:.3f}")
+            bar.update(1)
+        losses = pretrain(model.policy, episodes, config, progress=report)
+    held_out = collect_expert_episodes(env, ImitationConfig(**{**settings.imitation, "episodes": 100, "seed": config.seed + 1}))
+    accuracy = expert_accuracy(model.policy, held_out)
+    print(f"Imitation: losses per epoch {[round(l, 3) for l in losses]}, accuracy on 100 held-out episodes {accuracy:.3f}")
+    (run_dir / "imitation.json").write_text(json.dumps({"losses": losses, "held_out_accuracy": accuracy, "config": asdict(config)}, indent=1))
+    model.save(run_dir / IMITATION_CHECKPOINT)
+
+
+def load_run_model(path: str | Path) -> tuple[BaseAlgorithm, dict[str, Any], str]:
+    """Load a model (a run folder or a .zip inside one); returns (model, env kwargs, env id)."""
+    path = Path(path)
+    run_dir = path if path.is_dir() else path.parent
+    if path.is_dir():
+        path = run_dir / FINAL_MODEL if (run_dir / FINAL_MODEL).exists() else latest_checkpoint(run_dir / "checkpoints")
+        if path is None:
+            raise ValueError(f"{run_dir} holds no {FINAL_MODEL} and no checkpoint.")
+    if not path.exists():
+        raise ValueError(f"No model at {path}.")
+    settings_file = run_dir / RUN_FILE
+    if settings_file.exists():
+        settings = TrainSettings(**json.loads(settings_file.read_text()))
+        algo, env_kwargs, env_id = settings.algo, env_kwargs_of(settings), settings.env_id
+    else:
+        algo, env_id = "ppo_lstm", "ObjectNav-IOM-v0"
+        env_kwargs = dict(ENV_IDS[env_id])
+    try:
+        model = ALGOS[algo].load(path, device="cpu")
+    except Exception as error:  # a PPO zip loaded as RecurrentPPO, or a corrupt file
+        raise ValueError(f"Could not load {path} as {ALGOS[algo].__name__}: {error}") from error
+    return model, env_kwargs, env_id
