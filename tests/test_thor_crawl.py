@@ -27,8 +27,8 @@ def test_crawled_scene_loads_with_the_offline_backend(tmp_path, monkeypatch, cap
     np.testing.assert_array_equal(crawled.optimal_length, procedural.optimal_length)
     finite = np.isfinite(procedural.target_distance)
     np.testing.assert_allclose(crawled.target_distance[finite], procedural.target_distance[finite], atol=0.01)
-    detected = crawled.detections[..., 4] > 0
-    assert detected.any() and np.all(crawled.detections[detected, 4] == 1.0)  # ground-truth boxes
+    detections = np.stack([crawled.detection(state) for state in range(crawled.num_states)])
+    assert (detections[..., 4] > 0).any() and set(np.unique(detections[..., 4])) == {0.0, 1.0}  # ground-truth boxes
     assert crawled.image_features(0).shape == (512,) and crawled.image_features(0)[:192].any()
 
 

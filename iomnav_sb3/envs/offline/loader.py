@@ -4,16 +4,19 @@
   to (:func:`.format.next_pose`) is a successor
   of the state in ``graph.json``; otherwise the state maps to itself.
 * Image: the ResNet18 map of each state, average-pooled to 512 values (``image="pooled"``, default)
-  or flattened to 25088 (``image="map"``), read lazily from the HDF5 file.
+  or flattened to 25088 (``image="map"``), read from the HDF5 file when the state is first observed.
 * Detections: per category, the highest-scoring detector row whose label is the category's index
   in :data:`TARGET_CATEGORIES` (labels outside 0..21, e.g. DETR's "no object" 22, and rows with
   score 0 are ignored); bbox divided by 300, then the score. DETR's second score/label is unused.
+  Also read when the state is first observed.
 * Visibility: ``visible_object_map_1.5.json`` (object id -> state keys), or the older ``metadata.json``
   (state key -> object metadata with ``objectId`` and ``visible``).
 * Target distance: horizontal (x, z) distance to the nearest instance, positions parsed from the
   object ids ``Type|x|y|z``.
 
-Every problem with a folder raises :class:`OfflineDataError` naming the scene, the file and what is wrong.
+Every problem with a folder raises :class:`OfflineDataError` naming the scene, the file and what is
+wrong; a dataset that is present but unreadable (e.g. truncated data) raises ``OSError`` naming them
+when its state is first observed.
 """
 
 from __future__ import annotations
@@ -27,8 +30,8 @@ from typing import Any
 import h5py
 import numpy as np
 
-from iomnav_sb3.constants import CATEGORY_INDEX, IMAGE_SIZE, NUM_CATEGORIES, NUM_MOTION_ACTIONS
-from iomnav_sb3.envs.offline.features import ResNetFeatureTable, image_shape
+from iomnav_sb3.constants import CATEGORY_INDEX, NUM_CATEGORIES, NUM_MOTION_ACTIONS
+from iomnav_sb3.envs.offline.tables import DetectionTable, ResNetFeatureTable, image_shape
 from iomnav_sb3.envs.offline.format import (
     DETECTION_LAYOUTS,
     DETR_FILE,
@@ -98,49 +101,28 @@ def _transitions(graph: Any, keys: list[str], poses: np.ndarray) -> np.ndarray:
     return next_state
 
 
-def _check_states(scene: str, path: Path, file: h5py.File, keys: list[str], shape: tuple[int, ...] | None) -> None:
-    missing = [key for key in keys if key not in file]
-    if missing:
-        raise OfflineDataError(scene, path, f"{len(missing)} state(s) of {GRAPH_FILE} are missing, e.g. {missing[0]!r}")
-    for key in keys:
-        actual = file[key].shape
-        if shape is not None and actual != shape:
-            raise OfflineDataError(scene, path, f"state {key!r} has shape {actual}, expected {shape}")
-
-
-def _detections(scene: str, path: Path, keys: list[str]) -> np.ndarray:
-    detections = np.zeros((len(keys), NUM_CATEGORIES, 5), dtype=np.float32)
+def _check_file(scene: str, path: Path, keys: list[str], shape: tuple[int, ...] | None) -> None:
+    """Every graph state has a dataset; the first has ``shape`` (others are checked when read)."""
     with _open_hdf5(scene, path) as file:
-        _check_states(scene, path, file, keys, None)
-        for state, key in enumerate(keys):
-            dataset = file[key]
-            layout = DETECTION_LAYOUTS.get(dataset.shape[-1]) if dataset.ndim == 2 else None
-            if layout is None:
-                raise OfflineDataError(
-                    scene, path, f"state {key!r} has shape {dataset.shape}, expected (rows, w) with w in {sorted(DETECTION_LAYOUTS)}"
-                )
-            try:
-                rows = np.asarray(dataset[:, layout.score : layout.bbox.stop], dtype=np.float32)
-            except OSError as error:
-                raise OfflineDataError(scene, path, f"cannot read state {key!r} (truncated?): {error}") from error
-            score, label = rows[:, 0], rows[:, layout.label - layout.score]
-            bbox = rows[:, layout.bbox.start - layout.score :] / IMAGE_SIZE
-            valid = (score > 0) & (label >= 0) & (label < NUM_CATEGORIES) & (label == np.round(label))
-            order = np.flatnonzero(valid)[np.argsort(score[valid], kind="stable")]
-            # ascending score: where a category repeats, the last (best) row wins
-            detections[state, label[order].astype(int), :4] = bbox[order]
-            detections[state, label[order].astype(int), 4] = score[order]
-    return detections
+        stored = set(file.keys())
+        missing = [key for key in keys if key not in stored]
+        if missing:
+            raise OfflineDataError(scene, path, f"{len(missing)} state(s) of {GRAPH_FILE} are missing, e.g. {missing[0]!r}")
+        actual = file[keys[0]].shape
+        if shape is not None and actual != shape:
+            raise OfflineDataError(scene, path, f"state {keys[0]!r} has shape {actual}, expected {shape}")
+        if shape is None and (len(actual) != 2 or actual[1] not in DETECTION_LAYOUTS):
+            raise OfflineDataError(scene, path, f"state {keys[0]!r} has shape {actual}, expected (rows, w) with w in {sorted(DETECTION_LAYOUTS)}")
 
 
-def _visible_objects(scene: str, folder: Path, keys: list[str]) -> dict[str, list[str]]:
-    """Object id -> state keys it is visible from, from the visibility map or the older metadata."""
+def _visible_objects(scene: str, folder: Path) -> tuple[Path, dict[str, list[str]]]:
+    """The file read and object id -> state keys it is visible from (visibility map, or older metadata)."""
     path = _require(scene, folder, VISIBLE_MAP_FILE, OLD_METADATA_FILE)
     data = _read_json(scene, path)
     if not isinstance(data, dict):
         raise OfflineDataError(scene, path, f"expected a JSON object, got {type(data).__name__}")
     if path.name == VISIBLE_MAP_FILE:
-        return data
+        return path, data
     objects: dict[str, list[str]] = {}
     for key, metadata in data.items():
         for entry in metadata if isinstance(metadata, list) else []:
@@ -148,12 +130,11 @@ def _visible_objects(scene: str, folder: Path, keys: list[str]) -> dict[str, lis
                 objects.setdefault(entry["objectId"], [])
                 if entry.get("visible", False):
                     objects[entry["objectId"]].append(key)
-    return objects
+    return path, objects
 
 
 def _visibility(scene: str, folder: Path, keys: list[str], poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    objects = _visible_objects(scene, folder, keys)
-    path = folder / (VISIBLE_MAP_FILE if (folder / VISIBLE_MAP_FILE).is_file() else OLD_METADATA_FILE)
+    path, objects = _visible_objects(scene, folder)
     state_of = {key: state for state, key in enumerate(keys)}
     visible = np.zeros((len(keys), NUM_CATEGORIES), dtype=bool)
     distance = np.full((len(keys), NUM_CATEGORIES), np.inf, dtype=np.float32)
@@ -196,10 +177,10 @@ def load_offline_scene(folder: str | Path, image: str = "pooled") -> SceneGraph:
         raise OfflineDataError(scene, graph_path, "the graph has no states")
     poses = _parse_keys(scene, graph_path, keys)
     visible, target_distance = _visibility(scene, folder, keys, poses)
-    detections = _detections(scene, _require(scene, folder, DETR_FILE, OLD_DETECTION_FILE), keys)
+    detection_path = _require(scene, folder, DETR_FILE, OLD_DETECTION_FILE)
+    _check_file(scene, detection_path, keys, None)
     resnet_path = _require(scene, folder, RESNET_FILE)
-    with _open_hdf5(scene, resnet_path) as file:
-        _check_states(scene, resnet_path, file, keys, RESNET_SHAPE)
+    _check_file(scene, resnet_path, keys, RESNET_SHAPE)
     return SceneGraph(
         name=scene,
         room_type=room_type,
@@ -207,7 +188,7 @@ def load_offline_scene(folder: str | Path, image: str = "pooled") -> SceneGraph:
         next_state=_transitions(graph, keys, poses),
         image=ResNetFeatureTable(scene, resnet_path, keys, image),
         image_shape=shape,
-        detections=detections,
+        detections=DetectionTable(scene, detection_path, keys),
         visible=visible,
         target_distance=target_distance,
     )

@@ -7,7 +7,7 @@ from typing import Protocol
 
 import numpy as np
 
-from iomnav_sb3.envs.offline.features import image_shape
+from iomnav_sb3.envs.offline.tables import image_shape
 from iomnav_sb3.envs.thor.runtime import ThorConfig, ThorSetupError
 
 ENCODERS = ("fallback", "resnet18")
