@@ -64,7 +64,7 @@ class IOMNavExtractor(BaseFeaturesExtractor):
         }[target_aggregation]()
         parts = (self.image, self.objects, self.obstacle_memory, self.target_memory)
         fused_dim = sum(part.out_dim for part in parts if part is not None)
-        self.fuse = nn.Sequential(nn.Linear(fused_dim, features_dim), nn.ReLU())
+        self.fuse = nn.Linear(fused_dim, features_dim)  # W_a
 
     @property
     def attention(self) -> th.Tensor | None:
@@ -79,4 +79,4 @@ class IOMNavExtractor(BaseFeaturesExtractor):
             parts.append(self.obstacle_memory(iom, pose, iom_row_mask(iom)))
         if self.target_memory is not None:
             parts.append(self.target_memory(observations["target_memory"], observations["target_mask"], pose, goal))
-        return self.fuse(th.cat(parts, dim=-1))
+        return th.relu(self.fuse(th.cat(parts, dim=-1)))

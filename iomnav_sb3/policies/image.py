@@ -1,4 +1,4 @@
-"""Image embedding: the backend's image feature (any shape, flattened) through a small MLP."""
+"""Image embedding: the backend's image feature (any shape, flattened), Linear + ReLU."""
 
 from __future__ import annotations
 
@@ -8,18 +8,12 @@ from torch import nn
 
 
 class ImageEncoder(nn.Module):
-    """Flatten ``image`` of shape ``image_shape`` and embed it: Linear + ReLU, twice."""
+    """Flatten ``image`` of shape ``image_shape`` and embed it to ``out_dim`` (Linear + ReLU)."""
 
-    def __init__(self, image_shape: tuple[int, ...], out_dim: int = 64, hidden_dim: int = 128) -> None:
+    def __init__(self, image_shape: tuple[int, ...], out_dim: int = 64) -> None:
         super().__init__()
         self.out_dim = out_dim
-        self.net = nn.Sequential(
-            nn.Flatten(),
-            nn.Linear(int(np.prod(image_shape)), hidden_dim),
-            nn.ReLU(),
-            nn.Linear(hidden_dim, out_dim),
-            nn.ReLU(),
-        )
+        self.linear = nn.Linear(int(np.prod(image_shape)), out_dim)
 
     def forward(self, image: th.Tensor) -> th.Tensor:
-        return self.net(image)
+        return th.relu(self.linear(image.flatten(1)))

@@ -18,9 +18,9 @@ class IOMEncoder(nn.Module):
     def __init__(self, rows: int, row_size: int = 10, out_dim: int = 32) -> None:
         super().__init__()
         self.out_dim = out_dim
-        self.row_layer = nn.Sequential(nn.Linear(row_size, out_dim), nn.ReLU())
+        self.row_layer = nn.Linear(row_size, out_dim)
         self.across_rows = nn.Linear(rows, 1, bias=False)
 
     def forward(self, iom: th.Tensor, pose: th.Tensor, mask: th.Tensor) -> th.Tensor:
-        y1 = self.row_layer(relative_iom(iom, pose, mask)) * mask.unsqueeze(-1)
+        y1 = th.relu(self.row_layer(relative_iom(iom, pose, mask))) * mask.unsqueeze(-1)
         return th.relu(self.across_rows(y1.transpose(1, 2)).squeeze(-1))

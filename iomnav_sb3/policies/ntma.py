@@ -30,32 +30,34 @@ class NTMA(nn.Module):
         self.out_dim, self.heads = dim, heads
         self.scale = 1.0 / math.sqrt(dim // heads)
         self.memory = TargetEmbedding(dim)
-        self.semantic = nn.Sequential(
-            nn.Linear(num_categories, semantic_dim), nn.ReLU(), nn.Linear(semantic_dim, semantic_dim), nn.ReLU()
-        )
-        self.query_net = nn.Sequential(
-            nn.Linear(semantic_dim + pose_size, semantic_dim), nn.ReLU(), nn.Linear(semantic_dim, dim), nn.ReLU()
-        )
+        self.semantic = _mlp(num_categories, semantic_dim, semantic_dim)  # g -> p
+        self.query_net = _mlp(semantic_dim + pose_size, semantic_dim, dim)  # P = [p, l_t] -> P-hat
         self.query = nn.Linear(dim, dim, bias=False)  # the W_i^Q side by side
-        self.key = nn.Linear(dim, dim, bias=False)  # the W_i^K side by side
-        self.value = nn.Linear(dim, dim, bias=False)
+        self.key_value = nn.Linear(dim, 2 * dim, bias=False)  # the W_i^K side by side, then W^V
         self.head_mix = nn.Parameter(th.full((heads,), 1.0 / heads))  # W^O
-        self.dropout = nn.Dropout(dropout)
+        self.dropout = dropout
         self.last_attention: th.Tensor | None = None
 
-    def head_weights(self, t_hat: th.Tensor, mask: th.Tensor, pose: th.Tensor, goal: th.Tensor) -> th.Tensor:
-        """The per-head maps h_i (B, heads, tau), zero on empty rows."""
-        batch, rows, dim = t_hat.shape
-        p_hat = self.query_net(th.cat((self.semantic(goal), pose), dim=-1))
-        query = self.query(p_hat).view(batch, self.heads, 1, dim // self.heads)
-        key = self.key(t_hat).view(batch, rows, self.heads, dim // self.heads).transpose(1, 2)
-        scores = (query @ key.transpose(-1, -2)).squeeze(2) * self.scale
-        filled = mask.unsqueeze(1) > 0
-        return th.softmax(scores.masked_fill(~filled, th.finfo(scores.dtype).min), dim=-1) * filled
-
     def forward(self, memory: th.Tensor, mask: th.Tensor, pose: th.Tensor, goal: th.Tensor) -> th.Tensor:
-        t_hat = self.memory(memory, pose)
-        heads = self.dropout(self.head_weights(t_hat, mask, pose, goal))
-        weights = th.einsum("h,bhn->bn", self.head_mix, heads)
+        batch, rows, _ = memory.shape
+        key, value = self.key_value(self.memory(memory, pose)).chunk(2, dim=-1)
+        p_hat = self.query_net(th.cat((self.semantic(goal), pose), dim=-1))
+        query = self.query(p_hat).view(batch, self.heads, 1, -1)
+        key = key.view(batch, rows, self.heads, -1).transpose(1, 2)
+        # Broadcast products, not batched matmuls: several times faster for these tiny matrices on CPU.
+        scores = (query * key).sum(dim=-1) * self.scale  # (B, heads, tau)
+        mask = mask.unsqueeze(1)
+        heads = th.softmax(scores.masked_fill(mask == 0, th.finfo(scores.dtype).min), dim=-1) * mask
+        weights = self.head_mix @ self._dropout(heads)  # (B, tau)
         self.last_attention = weights.detach()
-        return th.einsum("bn,bnd->bd", weights, self.value(t_hat))
+        return (weights.unsqueeze(-1) * value).sum(dim=1)
+
+    def _dropout(self, heads: th.Tensor) -> th.Tensor:
+        """Inverted dropout from a uniform draw: same as ``nn.Dropout``, about 5x faster than its CPU kernel."""
+        if not self.training or self.dropout == 0.0:
+            return heads
+        return heads * (th.rand_like(heads) >= self.dropout) / (1.0 - self.dropout)
+
+
+def _mlp(in_dim: int, hidden_dim: int, out_dim: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(in_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, out_dim), nn.ReLU())

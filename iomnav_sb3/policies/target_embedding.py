@@ -13,12 +13,8 @@ class TargetEmbedding(nn.Module):
 
     def __init__(self, out_dim: int = 32, hidden_dim: int = 16) -> None:
         super().__init__()
-        self.net = nn.Sequential(
-            nn.Linear(RELATIVE_MEMORY_SIZE, hidden_dim),
-            nn.ReLU(),
-            nn.Linear(hidden_dim, out_dim),
-            nn.ReLU(),
-        )
+        self.hidden = nn.Linear(RELATIVE_MEMORY_SIZE, hidden_dim)
+        self.out = nn.Linear(hidden_dim, out_dim)
 
     def forward(self, memory: th.Tensor, pose: th.Tensor) -> th.Tensor:
-        return self.net(relative_memory(memory, pose))
+        return th.relu(self.out(th.relu(self.hidden(relative_memory(memory, pose)))))

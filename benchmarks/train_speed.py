@@ -1,0 +1,85 @@
+"""Training speed on CPU: RecurrentPPO with IOMLstmPolicy against stock RecurrentPPO and feed-forward PPO.
+
+Every model trains on the same env with the same n_envs / n_steps / batch_size / n_epochs; each is timed
+over whole rollouts (collection + update) after one warm-up rollout, with the env's scenes compiled
+beforehand. Stock RecurrentPPO is slow, so it
+is timed over fewer rollouts. Also prints the per-step inference latency of IOMLstmPolicy (batch 1).
+
+    python benchmarks/train_speed.py                      # ObjectNav-IOM-v0, 1 and 2 torch threads
+    python benchmarks/train_speed.py --threads 1 --rollouts 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from sb3_contrib import RecurrentPPO
+from stable_baselines3 import PPO
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.env_util import make_vec_env
+
+import iomnav_sb3  # noqa: F401  (registers the envs)
+from iomnav_sb3.policies import IOMLstmPolicy
+
+
+def steps_per_second(model: BaseAlgorithm, rollouts: int) -> float:
+    """Training steps per second over ``rollouts`` rollouts, after one warm-up rollout."""
+    rollout = model.n_steps * model.n_envs
+    model.learn(rollout)
+    start = time.perf_counter()
+    model.learn(rollout * rollouts, reset_num_timesteps=False)
+    return rollout * rollouts / (time.perf_counter() - start)
+
+
+def inference_latency_ms(model: RecurrentPPO, env_id: str, calls: int = 500) -> float:
+    """Mean wall time of one ``predict`` call (batch 1, deterministic, recurrent state carried)."""
+    env = gym.make(env_id)
+    obs, _ = env.reset(seed=0)
+    state, start = None, np.ones(1, dtype=bool)
+    for _ in range(20):
+        _, state = model.predict(obs, state=state, episode_start=start, deterministic=True)
+    begin = time.perf_counter()
+    for _ in range(calls):
+        _, state = model.predict(obs, state=state, episode_start=start, deterministic=True)
+        start[:] = False
+    return (time.perf_counter() - begin) / calls * 1e3
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--env", default="ObjectNav-IOM-v0")
+    parser.add_argument("--n-envs", type=int, default=4)
+    parser.add_argument("--n-steps", type=int, default=128)
+    parser.add_argument("--batch-size", type=int, default=128)
+    parser.add_argument("--n-epochs", type=int, default=4)
+    parser.add_argument("--rollouts", type=int, default=3, help="timed rollouts for ours and PPO")
+    parser.add_argument("--stock-rollouts", type=int, default=1, help="timed rollouts for stock RecurrentPPO")
+    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    args = parser.parse_args()
+    hyper = dict(n_steps=args.n_steps, batch_size=args.batch_size, n_epochs=args.n_epochs, seed=0, device="cpu")
+    runs = {
+        "stock RecurrentPPO(MultiInputLstmPolicy)": (RecurrentPPO, "MultiInputLstmPolicy", args.stock_rollouts),
+        "RecurrentPPO(IOMLstmPolicy)": (RecurrentPPO, IOMLstmPolicy, args.rollouts),
+        "PPO(MultiInputPolicy)": (PPO, "MultiInputPolicy", args.rollouts),
+    }
+    gym.make(args.env).unwrapped.load_scenes()  # compile every scene once (cached per process)
+    print(f"{args.env}: n_envs={args.n_envs} n_steps={args.n_steps} batch_size={args.batch_size} n_epochs={args.n_epochs}")
+    for threads in args.threads:
+        th.set_num_threads(threads)
+        speed, models = {}, {}
+        for name, (algo, policy, rollouts) in runs.items():
+            models[name] = algo(policy, make_vec_env(args.env, n_envs=args.n_envs, seed=0), **hyper)
+            speed[name] = steps_per_second(models[name], rollouts)
+            print(f"[{threads} thread(s)] {name}: {speed[name]:.1f} steps/s")
+        stock, ours, ppo = speed.values()
+        print(f"[{threads} thread(s)] ours / stock = {ours / stock:.1f}x, ours / PPO = {ours / ppo:.2f}x")
+        latency = inference_latency_ms(models["RecurrentPPO(IOMLstmPolicy)"], args.env)
+        print(f"[{threads} thread(s)] IOMLstmPolicy inference (batch 1): {latency:.3f} ms/step")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,327 @@
+"""IOMNavExtractor, its modules, and the SB3 policies built on it."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from sb3_contrib import RecurrentPPO
+from sb3_contrib.common.recurrent.policies import RecurrentActorCriticPolicy
+from stable_baselines3 import A2C, PPO
+from torch import nn
+
+import iomnav_sb3  # noqa: F401  (registers the envs)
+from iomnav_sb3.policies import (
+    OBSTACLE_MEMORIES,
+    TARGET_AGGREGATIONS,
+    IOMLstmPolicy,
+    IOMMultiInputPolicy,
+    IOMNavExtractor,
+)
+from iomnav_sb3.policies.geometry import iom_row_mask
+from iomnav_sb3.policies.grid_map import GridMapEncoder
+from iomnav_sb3.policies.iom import IOMEncoder
+from iomnav_sb3.policies.mean_memory import MeanMemory
+from iomnav_sb3.policies.ntma import NTMA
+
+ENV_ID = "ObjectNav-IOM-v0"
+ENV_KWARGS = dict(scenes=["FloorPlan1", "FloorPlan201"])  # two scenes: compiled once, fast resets
+VARIANTS = [(o, t) for o in OBSTACLE_MEMORIES for t in TARGET_AGGREGATIONS]
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """Small networks on a shared CPU: one thread is faster, and immune to oversubscription."""
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)
+
+
+def make_env() -> gym.Env:
+    return gym.make(ENV_ID, **ENV_KWARGS)
+
+
+@pytest.fixture(scope="module")
+def env() -> gym.Env:
+    return make_env()
+
+
+@pytest.fixture(scope="module")
+def batch(env: gym.Env) -> dict[str, th.Tensor]:
+    """32 observations of one episode of random motion (no Done): memories from empty to well filled."""
+    obs, _ = env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    frames = [obs]
+    while len(frames) < 32:
+        obs, _, terminated, truncated, _ = env.step(int(rng.integers(5)))
+        frames.append(env.reset()[0] if terminated or truncated else obs)
+    return {key: th.as_tensor(np.stack([frame[key] for frame in frames])) for key in obs}
+
+
+def zeros_like(batch: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
+    return {key: th.zeros_like(value) for key, value in batch.items()}
+
+
+@pytest.mark.parametrize(("obstacle_memory", "target_aggregation"), VARIANTS)
+def test_every_variant_gives_finite_features(env, batch, obstacle_memory, target_aggregation):
+    th.manual_seed(0)
+    extractor = IOMNavExtractor(
+        env.observation_space, features_dim=48, obstacle_memory=obstacle_memory, target_aggregation=target_aggregation
+    )
+    for observations in (batch, zeros_like(batch)):
+        features = extractor(observations)
+        assert features.shape == (32, 48)
+        assert th.isfinite(features).all()
+        features.sum().backward()
+        assert all(th.isfinite(p.grad).all() for p in extractor.parameters() if p.grad is not None)
+
+
+def test_variants_differ_in_modules(env):
+    sizes = {variant: sum(p.numel() for p in IOMNavExtractor(env.observation_space, 64, *variant).parameters())
+             for variant in VARIANTS}
+    assert len(set(sizes.values())) == len(VARIANTS)
+
+
+@pytest.mark.parametrize("kwargs", [dict(obstacle_memory="map"), dict(target_aggregation="attention")])
+def test_unknown_variant_raises(env, kwargs):
+    with pytest.raises(ValueError, match="Unknown"):
+        IOMNavExtractor(env.observation_space, **kwargs)
+
+
+def test_image_of_any_shape_is_flattened(env):
+    space = gym.spaces.Dict({**env.observation_space.spaces, "image": gym.spaces.Box(0, 1, (8, 3, 3), np.float32)})
+    observations = {key: th.as_tensor(np.stack([value.sample()] * 2)) for key, value in space.items()}
+    assert IOMNavExtractor(space, 16)(observations).shape == (2, 16)
+
+
+def test_iom_row_mask_keeps_row_zero_and_interior_zero_rows():
+    iom = th.zeros(3, 5, 10)
+    iom[1, 2, 9] = 0.25  # rows 0..2 filled, row 1 all zeros (the origin, revisited)
+    iom[2, 0, 0] = 1.0
+    assert iom_row_mask(iom).tolist() == [
+        [True, False, False, False, False],
+        [True, True, True, False, False],
+        [True, False, False, False, False],
+    ]
+
+
+def test_iom_empty_rows_contribute_nothing(batch):
+    th.manual_seed(0)
+    iom, pose = batch["iom"], batch["pose"]
+    encoder, wider = IOMEncoder(iom.shape[1]), IOMEncoder(iom.shape[1] + 3)
+    wider.load_state_dict(encoder.state_dict() | {"across_rows.weight": th.cat(
+        (encoder.across_rows.weight, th.randn(1, 3)), dim=1)})
+    padded = th.cat((iom, th.zeros(iom.shape[0], 3, iom.shape[2])), dim=1)
+    expected = encoder(iom, pose, iom_row_mask(iom))
+    th.testing.assert_close(wider(padded, pose, iom_row_mask(padded)), expected)
+    assert expected.abs().sum() > 0
+    assert (encoder(iom, pose, th.zeros_like(iom_row_mask(iom))) == 0).all()
+
+
+@pytest.mark.parametrize("encoder_class", [IOMEncoder, GridMapEncoder])
+def test_obstacle_memory_is_translation_invariant(batch, encoder_class):
+    th.manual_seed(0)
+    iom, pose = batch["iom"], batch["pose"]
+    mask = iom_row_mask(iom)
+    encoder = encoder_class(iom.shape[1]) if encoder_class is IOMEncoder else encoder_class()
+    offset = th.tensor([1.25, -0.75])
+    moved_iom = iom.clone()
+    moved_iom[..., 8:] += offset * mask.unsqueeze(-1)
+    moved_pose = pose.clone()
+    moved_pose[:, :2] += offset
+    assert th.equal(iom_row_mask(moved_iom), mask)
+    th.testing.assert_close(encoder(moved_iom, moved_pose, mask), encoder(iom, pose, mask))
+
+
+def test_grid_map_marks_blocked_neighbour_cells():
+    iom = th.zeros(1, 2, 10)
+    iom[0, 0, 0] = -1.0  # heading 0 (+z) blocked at the start
+    iom[0, 1, 2], iom[0, 1, 8] = 1.0, 0.25  # heading 2 (+x) passable at (0.25, 0)
+    grid = GridMapEncoder(size=8).rasterise(iom, th.tensor([[0.25, 0.0, 0.0, 0.0]]), iom_row_mask(iom))
+    free, blocked = th.nonzero(grid[0, 0]).tolist(), th.nonzero(grid[0, 1]).tolist()
+    assert sorted(free) == [[4, 3], [4, 4], [4, 5]]  # (row z, column x): start, agent, east of the agent
+    assert blocked == [[5, 3]]
+
+
+@pytest.mark.parametrize("aggregator_class", [NTMA, MeanMemory])
+def test_target_memory_ignores_empty_rows(batch, aggregator_class):
+    th.manual_seed(0)
+    aggregator = (NTMA(22) if aggregator_class is NTMA else aggregator_class()).eval()
+    memory, mask, pose, goal = batch["target_memory"], batch["target_mask"], batch["pose"], batch["goal"]
+    expected = aggregator(memory, mask, pose, goal)
+    noise = th.randn(memory.shape[0], 5, memory.shape[2])  # empty rows hold garbage: the mask decides
+    longer = aggregator(th.cat((memory, noise), dim=1), th.cat((mask, th.zeros(mask.shape[0], 5)), dim=1), pose, goal)
+    th.testing.assert_close(longer, expected)
+    empty = mask.sum(dim=1) == 0
+    assert empty.any() and (~empty).any()
+    assert (expected[empty] == 0).all() and (expected[~empty].abs().sum(dim=1) > 0).all()
+
+
+def test_ntma_attention_is_a_distribution_over_filled_rows(env, batch):
+    th.manual_seed(0)
+    extractor = IOMNavExtractor(env.observation_space).eval()
+    extractor(batch)
+    attention, mask = extractor.attention, batch["target_mask"]
+    assert attention.shape == mask.shape
+    assert (attention[mask == 0] == 0).all()
+    filled = mask.sum(dim=1) > 0
+    th.testing.assert_close(attention[filled].sum(dim=1), th.ones(int(filled.sum())))
+
+
+def test_ntma_empty_memory_has_finite_gradients():
+    ntma = NTMA(22).train()
+    goal = th.eye(22)[:4]
+    out = ntma(th.randn(4, 27, 9), th.zeros(4, 27), th.randn(4, 4, requires_grad=True), goal)
+    out.sum().backward()
+    assert (out == 0).all()
+    assert all(th.isfinite(p.grad).all() for p in ntma.parameters() if p.grad is not None)
+
+
+# --------------------------------------------------------------------------- single-call LSTM pass
+def stock_and_ours(lstm: nn.LSTM, features: th.Tensor, states: tuple, starts: th.Tensor) -> list[list[th.Tensor]]:
+    """Outputs, final states and gradients (features, initial states, weights) of both passes."""
+    results = []
+    for process in (RecurrentActorCriticPolicy._process_sequence, IOMLstmPolicy._process_sequence):
+        inputs = [features.clone().requires_grad_(), *(s.clone().requires_grad_() for s in states)]
+        lstm.zero_grad()
+        output, (hidden, cell) = process(inputs[0], (inputs[1], inputs[2]), starts, lstm)
+        (output.sin().sum() + hidden.cos().sum() + (cell * cell).sum()).backward()
+        results.append([output, hidden, cell, *(x.grad for x in inputs), *(p.grad.clone() for p in lstm.parameters())])
+    return results
+
+
+@pytest.mark.parametrize("num_layers", [1, 2])
+@pytest.mark.parametrize(
+    ("length", "starts"),
+    [
+        (6, {(0, 0), (2, 0), (3, 0)}),  # starts at the first step only: one LSTM call
+        (6, set()),
+        (6, {(0, 0), (1, 3), (3, 5)}),  # a start mid-sequence: stock per-step fallback
+        (1, {(1, 0), (2, 0)}),  # rollout collection: lstm_cell
+    ],
+)
+def test_fast_sequence_pass_matches_stock(num_layers, length, starts):
+    th.manual_seed(0)
+    n_seq, lstm = 4, nn.LSTM(5, 7, num_layers=num_layers)
+    episode_starts = th.zeros(n_seq, length)
+    for seq, step in starts:
+        episode_starts[seq, step] = 1.0
+    states = (th.randn(num_layers, n_seq, 7), th.randn(num_layers, n_seq, 7))
+    stock, ours = stock_and_ours(lstm, th.randn(n_seq * length, 5), states, episode_starts.flatten())
+    for expected, actual in zip(stock, ours, strict=True):
+        th.testing.assert_close(actual, expected, rtol=1e-6, atol=1e-6)
+
+
+def test_first_step_starts_run_one_lstm_call():
+    lstm, calls = nn.LSTM(5, 7), []
+    lstm.register_forward_hook(lambda *_: calls.append(1))
+    starts = th.zeros(3, 8)
+    starts[:, 0] = 1.0
+    IOMLstmPolicy._process_sequence(th.randn(24, 5), (th.zeros(1, 3, 7), th.zeros(1, 3, 7)), starts.flatten(), lstm)
+    assert len(calls) == 1
+
+
+# --------------------------------------------------------------------------- SB3 integration
+def test_training_batches_match_the_stock_policy():
+    """evaluate_actions on RecurrentPPO's padded batches: same values, log-probs and gradients as the
+    stock per-step LSTM pass with the extractor run on every (also padding) row."""
+    model = RecurrentPPO(IOMLstmPolicy, make_env(), n_steps=96, batch_size=48, seed=0, device="cpu")
+    model.learn(96)
+    policy = model.policy
+    policy.features_extractor.target_memory.dropout = 0.0
+    policy.set_training_mode(True)
+    padded = 0
+    for data in model.rollout_buffer.get(48):
+        mask = data.mask > 0
+        padded += int((~mask).sum())
+        results = []
+        for process, extract in (
+            (RecurrentActorCriticPolicy._process_sequence, RecurrentActorCriticPolicy.extract_features),
+            (IOMLstmPolicy._process_sequence, IOMLstmPolicy.extract_features),
+        ):
+            policy._process_sequence = process
+            policy.extract_features = extract.__get__(policy)
+            policy.zero_grad()
+            values, log_prob, entropy = policy.evaluate_actions(
+                data.observations, data.actions.long().flatten(), data.lstm_states, data.episode_starts
+            )
+            (values.flatten()[mask].sum() + log_prob[mask].sum() + entropy[mask].sum()).backward()
+            results.append([values.flatten()[mask], log_prob[mask], *(p.grad.clone() for p in policy.parameters())])
+        for expected, actual in zip(*results, strict=True):
+            th.testing.assert_close(actual, expected, rtol=1e-5, atol=1e-6)
+    assert padded > 0
+
+
+@pytest.mark.parametrize(
+    ("algo", "policy", "policy_kwargs"),
+    [
+        (RecurrentPPO, IOMLstmPolicy, {}),
+        (RecurrentPPO, IOMLstmPolicy, dict(enable_critic_lstm=True, features_extractor_kwargs=dict(
+            obstacle_memory="grid_map", target_aggregation="tamsa"))),
+        (PPO, IOMMultiInputPolicy, {}),
+        (PPO, "MultiInputPolicy", dict(features_extractor_class=IOMNavExtractor)),
+        (A2C, IOMMultiInputPolicy, dict(features_extractor_kwargs=dict(target_aggregation="mean"))),
+    ],
+)
+def test_learns_with_sb3_algorithms(algo, policy, policy_kwargs):
+    n_steps = dict(n_steps=64, batch_size=32) if algo is not A2C else dict(n_steps=16)
+    model = algo(policy, make_env(), policy_kwargs=policy_kwargs, seed=0, device="cpu", **n_steps)
+    before = [p.detach().clone() for p in model.policy.parameters()]
+    model.learn(192)
+    after = list(model.policy.parameters())
+    assert isinstance(model.policy.features_extractor, IOMNavExtractor)
+    assert all(th.isfinite(p).all() for p in after)
+    assert any(not th.equal(a, b) for a, b in zip(after, before, strict=True))
+
+
+def rollout_actions(model, env: gym.Env, steps: int = 40) -> list[int]:
+    obs, _ = env.reset(seed=3)
+    state, start, actions = None, np.ones(1, dtype=bool), []
+    for _ in range(steps):
+        action, state = model.predict(obs, state=state, episode_start=start, deterministic=True)
+        obs, _, terminated, truncated, _ = env.step(int(action))
+        start = np.array([terminated or truncated])
+        if start[0]:
+            obs, _ = env.reset()
+        actions.append(int(action))
+    return actions
+
+
+def test_save_load_round_trip(tmp_path, env):
+    model = RecurrentPPO(IOMLstmPolicy, make_env(), n_steps=32, batch_size=32, seed=0, device="cpu")
+    model.learn(32)
+    model.save(tmp_path / "model.zip")
+    loaded = RecurrentPPO.load(tmp_path / "model.zip", device="cpu")
+    assert type(loaded.policy) is IOMLstmPolicy
+    for expected, actual in zip(model.policy.state_dict().values(), loaded.policy.state_dict().values(), strict=True):
+        assert th.equal(expected, actual)
+    assert rollout_actions(loaded, env) == rollout_actions(model, env)
+
+
+def test_inference_matches_training_pass(env):
+    """predict() step by step (lstm_cell) equals one evaluate pass over the whole episode."""
+    model = RecurrentPPO(IOMLstmPolicy, make_env(), n_steps=32, batch_size=32, seed=0, device="cpu")
+    policy = model.policy.eval()
+    obs, _ = env.reset(seed=1)
+    frames, state, logits = [], None, []
+    for step in range(12):
+        frames.append(obs)
+        tensor, _ = policy.obs_to_tensor(obs)
+        with th.no_grad():
+            distribution, state = policy.get_distribution(
+                tensor, state or policy_zero_state(policy), th.tensor([float(step == 0)])
+            )
+        logits.append(distribution.distribution.logits)
+        obs, *_ = env.step(step % 5)
+    stacked = {key: th.as_tensor(np.stack([f[key] for f in frames])) for key in obs}
+    starts = th.zeros(12)
+    starts[0] = 1.0
+    with th.no_grad():
+        distribution, _ = policy.get_distribution(stacked, policy_zero_state(policy), starts)
+    th.testing.assert_close(distribution.distribution.logits, th.cat(logits), rtol=1e-5, atol=1e-6)
+
+
+def policy_zero_state(policy: IOMLstmPolicy) -> tuple[th.Tensor, th.Tensor]:
+    return th.zeros(policy.lstm_hidden_state_shape), th.zeros(policy.lstm_hidden_state_shape)
