@@ -25,7 +25,7 @@ from ai2thor.fifo_server import FieldType
 
 from iomnav_sb3.constants import CATEGORY_INDEX, DONE, MOVE_AHEAD, NUM_HEADINGS, ROTATION_STEP
 from iomnav_sb3.envs.offline.export import procedural_objects
-from iomnav_sb3.envs.offline.format import object_id
+from iomnav_sb3.envs.offline.format import grid_key, object_id
 from iomnav_sb3.envs.scenes import DATASETS, SPLITS, split_scenes
 from iomnav_sb3.envs.simulator import SimulatorConfig, load_scene
 from iomnav_sb3.envs.simulator.perception import _project, _unoccluded
@@ -49,7 +49,7 @@ class World:
         self.horizons = config.horizons
         per_position = NUM_HEADINGS * len(self.horizons)
         self.positions = self.scene.poses[::per_position, :2].astype(np.float64)
-        self.index = {self._key(p): s for s, p in enumerate(self.scene.poses)}
+        self.index = {grid_key(p): s for s, p in enumerate(self.scene.poses)}
         visible = procedural_objects(self.scene, config)
         layout = self.scene.layout
         self.objects = []
@@ -64,12 +64,8 @@ class World:
         self.state = 0
         self.drift = np.zeros(2)
 
-    @staticmethod
-    def _key(pose) -> tuple[int, int, int, int]:
-        return int(round(pose[0] * 100)), int(round(pose[1] * 100)), int(round(pose[2])) % 360, int(round(pose[3]))
-
     def find(self, x: float, z: float, yaw: float, horizon: float) -> int | None:
-        return self.index.get(self._key((x, z, yaw, horizon)))
+        return self.index.get(grid_key((x, z, yaw, horizon)))
 
     def shortest_path(self, object_type: str, x: float, z: float, yaw: float) -> list[dict] | None:
         category = CATEGORY_INDEX.get(object_type)

@@ -80,6 +80,11 @@ def next_pose(pose: np.ndarray | tuple[float, ...], action: int) -> tuple[float,
     raise ValueError(f"action {action!r} is not a motion action (0..4)")
 
 
+def grid_key(pose: np.ndarray | tuple[float, ...]) -> tuple[int, int, int, int]:
+    """A hashable pose: x, z in centimetres, yaw modulo 360 and horizon in whole degrees."""
+    return int(round(float(pose[0]) * 100)), int(round(float(pose[1]) * 100)), int(round(float(pose[2]))) % 360, int(round(float(pose[3])))
+
+
 def parse_state_key(key: str) -> tuple[float, float, int, int]:
     """x, z, yaw, horizon of a state key; ``ValueError`` when it is not in the offline key format."""
     match = _KEY.fullmatch(key) if isinstance(key, str) else None

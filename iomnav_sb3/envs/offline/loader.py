@@ -42,6 +42,7 @@ from iomnav_sb3.envs.offline.format import (
     RESNET_SHAPE,
     VISIBLE_MAP_FILE,
     graph_from_json,
+    grid_key,
     next_pose,
     parse_object_id,
     parse_state_key,
@@ -85,17 +86,13 @@ def _parse_keys(scene: str, path: Path, keys: list[Any]) -> np.ndarray:
         raise OfflineDataError(scene, path, str(error)) from error
 
 
-def _grid_index(pose: np.ndarray) -> tuple[int, int, int, int]:
-    return int(round(pose[0] * 100)), int(round(pose[1] * 100)), int(round(pose[2])) % 360, int(round(pose[3]))
-
-
 def _transitions(graph: Any, keys: list[str], poses: np.ndarray) -> np.ndarray:
-    index = {_grid_index(pose): state for state, pose in enumerate(poses)}
+    index = {grid_key(pose): state for state, pose in enumerate(poses)}
     next_state = np.repeat(np.arange(len(keys), dtype=np.int32)[:, None], NUM_MOTION_ACTIONS, axis=1)
     for state, key in enumerate(keys):
         successors = set(graph.successors(key))
         for action in range(NUM_MOTION_ACTIONS):
-            target = index.get(_grid_index(np.asarray(next_pose(poses[state], action))))
+            target = index.get(grid_key(next_pose(poses[state], action)))
             if target is not None and keys[target] in successors:
                 next_state[state, action] = target
     return next_state

@@ -26,17 +26,17 @@ from typing import Any
 import numpy as np
 
 from iomnav_sb3.constants import (
-    ACTIONS, CATEGORY_INDEX, DONE, GRID_SIZE, LOOK_DOWN, LOOK_UP, MOVE_AHEAD, NUM_CATEGORIES, NUM_HEADINGS,
+    ACTIONS, CATEGORY_INDEX, DONE, GRID_SIZE, HORIZON_STEP, LOOK_DOWN, LOOK_UP, MOVE_AHEAD, NUM_CATEGORIES, NUM_HEADINGS,
     ROTATE_LEFT, ROTATE_RIGHT, ROTATION_STEP, TARGET_CATEGORIES,
 )
-from iomnav_sb3.envs.offline.format import next_pose
+from iomnav_sb3.envs.offline.format import grid_key, next_pose
 from iomnav_sb3.envs.scene_graph import UNREACHABLE
 from iomnav_sb3.envs.scenes import parse_scene
 from iomnav_sb3.envs.thor.encoders import FrameEncoder, make_encoder
-from iomnav_sb3.envs.thor.runtime import ThorConfig, ThorSetupError, start_controller
+from iomnav_sb3.envs.thor.runtime import ThorConfig, start_controller
 
 SNAP_TOLERANCE = 0.05  # metres (and degrees / 10): how far off the grid point a move may land
-_DEGREES = {ROTATE_LEFT: ROTATION_STEP, ROTATE_RIGHT: ROTATION_STEP, LOOK_DOWN: 30, LOOK_UP: 30}
+_DEGREES = {ROTATE_LEFT: ROTATION_STEP, ROTATE_RIGHT: ROTATION_STEP, LOOK_DOWN: HORIZON_STEP, LOOK_UP: HORIZON_STEP}
 
 
 class ThorError(RuntimeError):
@@ -51,10 +51,6 @@ class Perception:
     detection: np.ndarray  # (C, 5) float32
     image: np.ndarray
     visible_objects: frozenset[str]
-
-
-def _grid_key(x: float, z: float, yaw: float, horizon: float) -> tuple[int, int, int, int]:
-    return int(round(x * 100)), int(round(z * 100)), int(round(yaw)) % 360, int(round(horizon))
 
 
 def _turns(heading: int, wanted: int) -> tuple[int, int]:
@@ -157,7 +153,7 @@ class ThorScene:
         self._heights = np.repeat([p["y"] for p in points], NUM_HEADINGS * len(config.horizons))
         poses = [(p["x"], p["z"], h * ROTATION_STEP, v) for p in points for h in range(NUM_HEADINGS) for v in config.horizons]
         self.poses = np.array(poses, dtype=np.float32)
-        self._index = {_grid_key(*pose): state for state, pose in enumerate(poses)}
+        self._index = {grid_key(pose): state for state, pose in enumerate(poses)}
         self._perception: dict[int, Perception] = {}
         self._paths: dict[tuple[int, int], tuple[int, int]] = {}
         self._current: int | None = None
@@ -189,7 +185,7 @@ class ThorScene:
 
     def target_state(self, state: int, action: int) -> int | None:
         """The state motion ``action`` aims at from ``state``, or None off the grid / beyond the horizons."""
-        return self._index.get(_grid_key(*next_pose(self.poses[state], action)))
+        return self._index.get(grid_key(next_pose(self.poses[state], action)))
 
     def transition(self, state: int, action: int) -> int:
         self._go_to(state)
