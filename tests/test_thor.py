@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ctypes.util
+import importlib.util
 import pickle
 import time
 import warnings
@@ -142,10 +144,21 @@ def test_unknown_options_and_encoders_are_rejected(options):
 
 
 def test_resnet_encoder_needs_torchvision_and_a_local_file(tmp_path):
-    torchvision = pytest.importorskip("torchvision", reason="only the missing-file message is checked with torchvision")
-    del torchvision
-    with pytest.raises(ThorSetupError, match="do not exist"):
-        make_encoder(ThorConfig(encoder="resnet18", resnet_weights=str(tmp_path / "resnet18.pth")))
+    config = ThorConfig(encoder="resnet18", resnet_weights=str(tmp_path / "resnet18.pth"))
+    expected = "do not exist" if importlib.util.find_spec("torchvision") else "needs torchvision"
+    with pytest.raises(ThorSetupError, match=expected):
+        make_encoder(config)
+
+
+def test_resnet_encoder_gives_pooled_or_full_maps(tmp_path):
+    torch = pytest.importorskip("torch")
+    torchvision = pytest.importorskip("torchvision")
+    weights = tmp_path / "resnet18.pth"
+    torch.save(torchvision.models.resnet18(weights=None).state_dict(), weights)
+    frame = np.random.default_rng(0).integers(0, 256, (300, 300, 3), dtype=np.uint8)
+    for image, shape in (("pooled", (512,)), ("map", (25088,))):
+        encoder = make_encoder(ThorConfig(encoder="resnet18", resnet_weights=str(weights), image=image))
+        assert encoder.shape == shape and encoder(frame).shape == shape
 
 
 def test_fallback_encoder_is_an_8x8_colour_grid():
@@ -166,9 +179,41 @@ def test_missing_or_unusable_player_is_reported(home, tmp_path):
         controller_arguments(ThorConfig(), SCENE)
 
 
-def test_missing_display_is_reported(options):
+def test_missing_display_is_reported(options, monkeypatch):
+    player = options["local_executable_path"]
     with pytest.raises(ThorSetupError, match="needs an X display.*Xvfb"):
-        controller_arguments(ThorConfig(local_executable_path=options["local_executable_path"]), SCENE)
+        controller_arguments(ThorConfig(local_executable_path=player), SCENE)
+    monkeypatch.setenv("DISPLAY", ":97")  # no X server there
+    with pytest.raises(ThorSetupError, match="X display :97 cannot run AI2-THOR"):
+        controller_arguments(ThorConfig(local_executable_path=player, check_timeout=5.0), SCENE)
+
+
+def _cache_build(home, platform: str) -> None:
+    """A fake build in ai2thor's cache, as ai2thor's own download would leave it."""
+    import ai2thor.build
+
+    name = f"thor-{platform}-{ai2thor.build.COMMIT_ID}"
+    folder = home / ".ai2thor" / "releases" / name
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / name).write_text("#!/bin/sh\n")
+    (folder / name).chmod(0o755)
+    (folder / "metadata.json").write_text('{"server_types": ["FIFO"]}')
+
+
+def test_a_cached_build_is_used_without_any_download(tmp_path, monkeypatch):
+    import ai2thor.platform
+
+    monkeypatch.setenv("HOME", str(tmp_path))
+    _cache_build(tmp_path, "Linux64")
+    arguments = controller_arguments(ThorConfig(platform="Linux64", require_display=False), SCENE)
+    assert arguments["platform"] is ai2thor.platform.Linux64 and "local_executable_path" not in arguments
+    _cache_build(tmp_path, "CloudRendering")
+    config = ThorConfig(platform="CloudRendering")
+    if ctypes.util.find_library("vulkan") is None:
+        with pytest.raises(ThorSetupError, match="CloudRendering needs the Vulkan loader"):
+            controller_arguments(config, SCENE)
+    else:
+        assert controller_arguments(config, SCENE)["platform"] is ai2thor.platform.CloudRendering
 
 
 @pytest.mark.parametrize("fault", ["exit", "hang"])

@@ -90,7 +90,7 @@ def _transitions(graph: Any, keys: list[str], poses: np.ndarray) -> np.ndarray:
     index = {grid_key(pose): state for state, pose in enumerate(poses)}
     next_state = np.repeat(np.arange(len(keys), dtype=np.int32)[:, None], NUM_MOTION_ACTIONS, axis=1)
     for state, key in enumerate(keys):
-        successors = set(graph.successors(key))
+        successors = set(graph[key])  # successors (neighbours if the graph is undirected)
         for action in range(NUM_MOTION_ACTIONS):
             target = index.get(grid_key(next_pose(poses[state], action)))
             if target is not None and keys[target] in successors:
