@@ -1,0 +1,114 @@
+"""The researcher's workflow: evaluation protocol, imitation, training with resume, CLI, plots."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from stable_baselines3.common.callbacks import BaseCallback
+
+from iomnav_sb3.cli import main
+from iomnav_sb3.constants import DONE
+from iomnav_sb3.envs import ObjectNavEnv
+from iomnav_sb3.evaluation import evaluate, evaluation_episodes, reference_agent, run_episodes
+from iomnav_sb3.training import trainer
+from iomnav_sb3.training.callbacks import latest_checkpoint
+from iomnav_sb3.training.imitation import ImitationConfig, collect_expert_episodes, expert_accuracy, pretrain
+from iomnav_sb3.training.trainer import TrainSettings, train
+
+TINY = str(Path(__file__).parent / "configs" / "tiny.yml")
+
+
+class AlwaysDone:
+    name = "done"
+
+    def act(self, observations, episode_starts, envs):
+        return np.full(len(envs), DONE)
+
+
+def test_episode_lists_are_fixed_and_shared_by_methods():
+    first = evaluation_episodes("test", per_room_type=6, seed=4)
+    assert first == evaluation_episodes("test", per_room_type=6, seed=4)
+    assert first != evaluation_episodes("test", per_room_type=6, seed=5)
+    assert [e.room_type for e in first].count("kitchen") == 6 and len(first) == 24
+    played = {}
+    for name in ("random", "oracle"):
+        results = run_episodes(reference_agent(name), first, batch_size=5)
+        played[name] = [(r["scene"], r["target"], r["optimal_length"]) for r in results]
+    env = ObjectNavEnv(split="test")
+    expected = []
+    for spec in first:
+        env.reset(options=spec.reset_options())
+        expected.append((spec.scene, spec.target, env.optimal_length))
+    assert played["random"] == played["oracle"] == expected
+
+
+def test_protocol_figures_for_reference_and_scripted_agents():
+    oracle = evaluate(lambda: reference_agent("oracle"), "test", per_room_type=5, repeats=2)
+    assert oracle["mean"]["sr"] == 1.0 and oracle["mean"]["spl"] == 1.0 and oracle["std"]["sr"] == 0.0
+    assert set(oracle["room_types"]) == {"kitchen", "living_room", "bedroom", "bathroom"}
+    assert len(oracle["runs"]) == 2 and oracle["runs"][0]["seed"] == 0 and oracle["runs"][1]["seed"] == 1
+    done = evaluate(lambda: AlwaysDone(), "val", per_room_type=3, repeats=1)
+    episodes = done["runs"][0]["episodes"]
+    assert done["mean"]["sr"] == 0.0 and all(e["path_length"] == 1 and e["collisions"] == 0 for e in episodes)
+
+
+def test_imitation_learns_expert_actions():
+    from sb3_contrib import RecurrentPPO
+    from iomnav_sb3.policies import IOMLstmPolicy
+
+    env = ObjectNavEnv(scenes=["FloorPlan401"])
+    config = ImitationConfig(episodes=40, epochs=15, exploration=0.2, learning_rate=3e-3)
+    episodes = collect_expert_episodes(env, config)
+    assert all(len(obs["goal"]) == len(labels) for obs, labels in episodes)
+    model = RecurrentPPO(IOMLstmPolicy, env, seed=0, device="cpu")
+    before = expert_accuracy(model.policy, episodes)
+    losses = pretrain(model.policy, episodes, config)
+    assert losses[-1] < 0.7 * losses[0]
+    assert expert_accuracy(model.policy, episodes) > max(before, 0.5)
+
+
+def test_training_resumes_from_checkpoint_after_interrupt(tmp_path, monkeypatch):
+    settings = TrainSettings(run_dir=str(tmp_path / "run"), conf_file=TINY, timesteps=256, checkpoint_freq=64,
+                             eval_freq=10_000, eval_episodes_per_room_type=1)
+
+    class StopAt(BaseCallback):
+        def _on_step(self):
+            if self.num_timesteps >= 150:
+                raise KeyboardInterrupt
+            return True
+
+    original = trainer.CallbackList
+    monkeypatch.setattr(trainer, "CallbackList", lambda callbacks: original([*callbacks, StopAt()]))
+    with pytest.raises(KeyboardInterrupt):
+        train(settings, progress_bar=False)
+    saved = latest_checkpoint(tmp_path / "run" / "checkpoints")
+    assert saved is not None and int(saved.stem.split("_")[1]) >= 150
+    monkeypatch.setattr(trainer, "CallbackList", original)
+    model = train(settings, progress_bar=False)
+    done = int(saved.stem.split("_")[1])
+    assert model.num_timesteps == done + 2 * 64  # continued from the checkpoint in whole rollouts of 64
+    assert (tmp_path / "run" / "model.zip").exists()
+    with pytest.raises(ValueError, match="other settings"):
+        train(TrainSettings(run_dir=str(tmp_path / "run"), conf_file=TINY, seed=1), progress_bar=False)
+
+
+def test_cli_train_evaluate_plot(tmp_path, capsys):
+    run = tmp_path / "run"
+    code = main(["train", "--conf-file", TINY, "--out", str(run), "--timesteps", "128", "--imitation-episodes", "4",
+                 "--imitation-epochs", "1", "--eval-freq", "64", "--eval-episodes", "1", "--evaluate", "1", "--no-progress"])
+    assert code == 0
+    output = capsys.readouterr().out
+    assert "| run | all |" in output and (run / "evaluation.json").exists() and (run / "imitation.zip").exists()
+    assert main(["evaluate", str(run), "--episodes", "2", "--repeats", "1", "--split", "val", "--out", str(tmp_path / "ev")]) == 0
+    report = json.loads((tmp_path / "ev" / "run.json").read_text())
+    assert report["split"] == "val" and len(report["runs"][0]["episodes"]) == 8
+    assert main(["evaluate", "oracle", "--episodes", "2", "--repeats", "1", "--out", str(tmp_path / "ev")]) == 0
+    plots = tmp_path / "plots"
+    assert main(["plot", "trajectory", "oracle", "--count", "1", "--room-type", "bathroom", "--out", str(plots)]) == 0
+    assert main(["plot", "curves", str(run), "--out", str(plots)]) == 0
+    assert main(["plot", "collisions", str(tmp_path / "ev" / "run.json"), str(tmp_path / "ev" / "oracle.json"), "--out", str(plots)]) == 0
+    assert main(["plot", "attention", str(run), "--count", "3", "--out", str(plots)]) == 0
+    assert {p.name for p in plots.glob("*.png")} >= {"learning_curves.png", "collisions_by_room_type.png", "attention_by_age.png"}
+    assert any(p.name.startswith("trajectory_FloorPlan4") for p in plots.glob("*.png"))
+    assert main(["evaluate", str(tmp_path / "missing")]) == 2
