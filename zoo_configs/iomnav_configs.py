@@ -1,0 +1,60 @@
+"""rl_zoo3 hyperparameters for the IOM navigation envs, as Python objects.
+
+Use as an rl_zoo3 config (it reads ``hyperparams``), or import ``recurrent`` / ``ABLATIONS`` to build
+your own. The YAML files beside this one hold the same values (``tests/test_policies_zoo.py`` checks)::
+
+    python -m rl_zoo3.train --algo ppo_lstm --env ObjectNav-IOM-v0 --gym-packages iomnav_sb3 \\
+        --conf-file zoo_configs/iomnav_configs.py --num-threads 1
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+ENV_IDS = ("ObjectNav-IOM-v0", "ObjectNav-IOM-RoboTHOR-v0")
+
+# PPO settings for CPU: 8 envs x 128 steps per rollout, 4 epochs of 256-step minibatches.
+PPO_SETTINGS: dict[str, Any] = dict(
+    monitor_kwargs=dict(info_keywords=("is_success",)),
+    n_timesteps=5_000_000,
+    n_envs=8,
+    n_steps=128,
+    batch_size=256,
+    n_epochs=4,
+    learning_rate=3e-4,
+    gamma=0.99,
+    gae_lambda=0.95,
+    clip_range=0.2,
+    ent_coef=0.01,
+    vf_coef=0.5,
+    max_grad_norm=0.5,
+)
+
+# Table 2 rows and the module comparisons: extractor variant and reward for each.
+ABLATIONS: dict[str, dict[str, str]] = {
+    "baseline": dict(obstacle_memory="none", target_aggregation="mean", reward="sparse"),
+    "iom": dict(obstacle_memory="iom", target_aggregation="mean", reward="sparse"),
+    "ntma": dict(obstacle_memory="none", target_aggregation="ntma", reward="sparse"),
+    "rm": dict(obstacle_memory="none", target_aggregation="mean", reward="iom"),
+    "iom_ntma": dict(obstacle_memory="iom", target_aggregation="ntma", reward="sparse"),
+    "iom_rm": dict(obstacle_memory="iom", target_aggregation="mean", reward="iom"),
+    "ntma_rm": dict(obstacle_memory="none", target_aggregation="ntma", reward="iom"),
+    "full": dict(obstacle_memory="iom", target_aggregation="ntma", reward="iom"),
+    "grid_map": dict(obstacle_memory="grid_map", target_aggregation="ntma", reward="iom"),
+    "tamsa": dict(obstacle_memory="iom", target_aggregation="tamsa", reward="iom"),
+}
+
+
+def recurrent(obstacle_memory: str = "iom", target_aggregation: str = "ntma", reward: str = "iom") -> dict[str, Any]:
+    """RecurrentPPO (``--algo ppo_lstm``) hyperparameters for one extractor variant and reward."""
+    return dict(
+        PPO_SETTINGS,
+        policy="iomnav_sb3.policies.IOMLstmPolicy",
+        policy_kwargs=dict(
+            features_extractor_kwargs=dict(obstacle_memory=obstacle_memory, target_aggregation=target_aggregation)
+        ),
+        env_kwargs=dict(reward=reward),
+    )
+
+
+hyperparams: dict[str, dict[str, Any]] = {env_id: recurrent() for env_id in ENV_IDS}

@@ -1,0 +1,22 @@
+# RecurrentPPO + IOMLstmPolicy (IOM + NTMA extractor, IOM reward), tuned for CPU.
+#   python -m rl_zoo3.train --algo ppo_lstm --env ObjectNav-IOM-v0 --gym-packages iomnav_sb3 \
+#     --conf-file zoo_configs/ppo_lstm.yml --num-threads 1
+# The policy's defaults hold the architecture, so `-optimize` (which replaces policy_kwargs) keeps it.
+# Ablation rows: zoo_configs/ablations/<row>.yml; the same values as objects: zoo_configs/iomnav_configs.py.
+ObjectNav-IOM-v0: &recurrent
+  policy: iomnav_sb3.policies.IOMLstmPolicy
+  monitor_kwargs: dict(info_keywords=('is_success',))
+  n_timesteps: !!float 5e6
+  n_envs: 8
+  n_steps: 128
+  batch_size: 256
+  n_epochs: 4
+  learning_rate: !!float 3e-4
+  gamma: 0.99
+  gae_lambda: 0.95
+  clip_range: 0.2
+  ent_coef: 0.01
+  vf_coef: 0.5
+  max_grad_norm: 0.5
+
+ObjectNav-IOM-RoboTHOR-v0: *recurrent
