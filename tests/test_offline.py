@@ -196,6 +196,21 @@ def test_older_metadata_file_gives_the_same_visibility(scene_copy):
     np.testing.assert_array_equal(load_offline_scene(scene_copy).visible, load_scene(SCENE).visible)
 
 
+def test_older_per_category_detection_file_gives_the_same_detections(scene_copy):
+    procedural = load_scene(SCENE)
+    keys = [node["id"] for node in json.loads((scene_copy / GRAPH_FILE).read_text())["nodes"]]
+    with h5py.File(scene_copy / "det_feature_categories.hdf5", "w") as file:
+        for state, key in enumerate(keys):  # 22 rows of 512 feature, score, label, bbox (pixels)
+            rows = np.zeros((22, 518), dtype=np.float32)
+            rows[:, 512], rows[:, 513] = procedural.detections[state, :, 4], np.arange(22)
+            rows[:, 514:518] = procedural.detections[state, :, :4] * 300
+            file.create_dataset(key, data=rows)
+    (scene_copy / DETR_FILE).unlink()
+    scene = load_offline_scene(scene_copy)
+    for state in (0, 100, 639):
+        np.testing.assert_allclose(scene.detection(state), procedural.detections[state], atol=1e-6)
+
+
 # ---------------------------------------------------------------------------------------- contracts
 def _check_with_only_the_unconventional_warning(env):
     from gymnasium.utils.env_checker import check_env as gym_check_env

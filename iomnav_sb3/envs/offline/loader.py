@@ -1,8 +1,8 @@
 """Read one scene folder of the offline AI2-THOR data into a :class:`SceneGraph`.
 
-* Transitions: the graph's node order gives the state ids; an action succeeds when the pose it leads
-  to (:func:`.format.next_pose`) is a successor
-  of the state in ``graph.json``; otherwise the state maps to itself.
+* Transitions: the graph's node order gives the state ids; an action succeeds when the pose it aims
+  at (:func:`.format.next_pose`) is a successor of the state in ``graph.json``; otherwise the state
+  maps to itself.
 * Image: the ResNet18 map of each state, average-pooled to 512 values (``image="pooled"``, default)
   or flattened to 25088 (``image="map"``), read from the HDF5 file when the state is first observed.
 * Detections: per category, the highest-scoring detector row whose label is the category's index
@@ -31,7 +31,6 @@ import h5py
 import numpy as np
 
 from iomnav_sb3.constants import CATEGORY_INDEX, NUM_CATEGORIES, NUM_MOTION_ACTIONS
-from iomnav_sb3.envs.offline.tables import DetectionTable, ResNetFeatureTable, image_shape
 from iomnav_sb3.envs.offline.format import (
     DETECTION_LAYOUTS,
     DETR_FILE,
@@ -47,6 +46,7 @@ from iomnav_sb3.envs.offline.format import (
     parse_object_id,
     parse_state_key,
 )
+from iomnav_sb3.envs.offline.tables import DetectionTable, ResNetFeatureTable, image_shape
 from iomnav_sb3.envs.scene_graph import SceneGraph
 from iomnav_sb3.envs.scenes import parse_scene
 
