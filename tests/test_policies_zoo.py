@@ -99,5 +99,5 @@ def test_rl_zoo3_train_and_enjoy_from_the_shipped_yaml(tmp_path):
         "-params", "n_envs:2", "n_steps:64", "batch_size:64", *scenes)
     (model_path,) = tmp_path.glob("ppo_lstm/ObjectNav-IOM-v0_1/ObjectNav-IOM-v0.zip")
     assert type(RecurrentPPO.load(model_path, device="cpu").policy) is IOMLstmPolicy
-    out = run("rl_zoo3.enjoy", "--algo", "ppo_lstm", *common, "-n", "50", "--no-render", *scenes)
+    out = run("rl_zoo3.enjoy", "--algo", "ppo_lstm", *common, "-n", "300", "--no-render", *scenes)
     assert "Mean reward" in out
