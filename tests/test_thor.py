@@ -65,6 +65,23 @@ def test_states_transitions_and_visibility_match_the_scene_behind_the_player(sce
     assert set(scene.categories_present()) == set(procedural.categories_present())
 
 
+def test_robothor_scenes_use_the_locobot_without_motion_noise(options):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # ai2thor warns about RoboTHOR scenes without the LoCoBot
+        loader = make_thor_loader(**options)
+        scene = loader("FloorPlan_Train1_1")
+    try:
+        parameters = scene.session.controller.initialization_parameters
+        assert parameters["agentMode"] == "locobot" and parameters["snapToGrid"] is False
+        assert parameters["movementGaussianSigma"] == parameters["rotateGaussianSigma"] == 0.0
+        procedural = load_scene("FloorPlan_Train1_1")
+        assert scene.room_type == "apartment" and scene.num_states == procedural.num_states
+        for state in np.random.default_rng(1).choice(scene.num_states, size=10, replace=False):
+            assert scene.transition(int(state), MOVE_AHEAD) == procedural.next_state[state, MOVE_AHEAD]
+    finally:
+        loader.close()
+
+
 def test_detections_come_from_instance_segmentation(scene):
     procedural = load_scene(SCENE)
     sink = CATEGORY_INDEX["Sink"]

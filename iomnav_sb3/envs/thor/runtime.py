@@ -167,7 +167,9 @@ def controller_arguments(config: ThorConfig, scene: str) -> dict[str, Any]:
     else:
         display = _check_display(config)
     robothor = parse_scene(scene).dataset == "robothor"
+    noise = {"movementGaussianSigma": 0.0, "rotateGaussianSigma": 0.0} if robothor else {}  # LoCoBot's default is noisy
     return {
+        **noise,
         **build,
         "scene": scene,
         "width": config.width,

@@ -35,7 +35,8 @@ from iomnav_sb3.envs.scenes import parse_scene
 from iomnav_sb3.envs.thor.encoders import FrameEncoder, make_encoder
 from iomnav_sb3.envs.thor.runtime import ThorConfig, start_controller
 
-SNAP_TOLERANCE = 0.05  # metres (and degrees / 10): how far off the grid point a move may land
+POSITION_TOLERANCE = 0.05  # metres: how far off the grid point an action may land (then snapped)
+ANGLE_TOLERANCE = 5.0  # degrees, for yaw and horizon
 _DEGREES = {ROTATE_LEFT: ROTATION_STEP, ROTATE_RIGHT: ROTATION_STEP, LOOK_DOWN: HORIZON_STEP, LOOK_UP: HORIZON_STEP}
 
 
@@ -204,7 +205,7 @@ class ThorScene:
         landed = np.array([agent["position"]["x"], agent["position"]["z"], agent["rotation"]["y"] % 360, agent["cameraHorizon"]])
         error = np.abs(landed - self.poses[target])
         error[2] = min(error[2], 360 - error[2])
-        if error[:2].max() > SNAP_TOLERANCE or error[2:].max() > 10 * SNAP_TOLERANCE:
+        if error[:2].max() > POSITION_TOLERANCE or error[2:].max() > ANGLE_TOLERANCE:
             self._teleport(state)  # Unity moved somewhere off the grid: undo
             return state
         if error.max() > 1e-3:
