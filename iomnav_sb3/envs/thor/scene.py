@@ -3,8 +3,9 @@
 * States: every pose (reachable grid position from ``GetReachablePositions``, 8 headings, the
   configured horizons), numbered (position, heading, horizon) as in the embedded simulator. The grid
   is kept in Python: MoveAhead is sent with ``moveMagnitude`` 0.25 (0.25 * sqrt 2 diagonally) and
-  ``snapToGrid=False``, and succeeds when Unity moves the agent onto the grid point ahead, which is
-  then snapped exactly; an action whose target pose is off the grid or beyond the horizons fails in
+  ``snapToGrid=False``, and succeeds when Unity lands within ``POSITION_TOLERANCE`` and
+  ``ANGLE_TOLERANCE`` of the pose ahead, which is then snapped exactly (landing farther off is
+  undone, a failure); an action whose target pose is off the grid or beyond the horizons fails in
   Python, without a Unity call. Done is never sent to Unity.
 * Perception of a state (read once, then cached: navigation does not change the scene): visibility
   from the objects' ``visible`` metadata; detections from ``instance_detections2D`` (every target
