@@ -127,6 +127,13 @@ def test_scenes_are_loaded_once_per_process_and_the_env_pickles(data_dir):
     np.testing.assert_array_equal(observation["image"], env.reset(seed=0)[0]["image"])
 
 
+def test_only_procedural_scenes_export_by_name_or_graph(data_dir, tmp_path):
+    with pytest.raises(ValueError, match="no procedural layout.*write_offline_scene"):
+        export_scene(load_offline_scene(data_dir / SCENE), tmp_path)
+    with pytest.raises(ValueError, match="Unknown scene"):
+        export_scene("Kitchen7", tmp_path)
+
+
 def test_export_command_writes_the_format(tmp_path, capsys):
     assert export_main(["--scenes", "FloorPlan403", "--out", str(tmp_path)]) == 0
     assert "FloorPlan403" in capsys.readouterr().out

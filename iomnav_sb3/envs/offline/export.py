@@ -39,6 +39,7 @@ from iomnav_sb3.envs.offline.format import (
 )
 from iomnav_sb3.envs.scene_graph import SceneGraph
 from iomnav_sb3.envs.simulator import SimulatorConfig, load_scene
+from iomnav_sb3.envs.simulator.geometry import SceneGeometry
 from iomnav_sb3.envs.simulator.perception import _project, _unoccluded
 
 AGENT_Y = 0.9  # height of reachable points in grid.json (AI2-THOR's agent position y)
@@ -120,6 +121,8 @@ def export_scene(scene: SceneGraph | str, out_dir: str | Path, config: Simulator
     """Write a procedural scene (a name, or a scene built by ``load_scene(name, config)``) in the offline format."""
     config = config or SimulatorConfig()
     graph = load_scene(scene, config) if isinstance(scene, str) else scene
+    if not isinstance(graph.layout, SceneGeometry):
+        raise ValueError(f"Scene {graph.name} has no procedural layout; write other scenes with write_offline_scene(scene, out_dir, objects).")
     objects = procedural_objects(graph, config)
     by_category = np.zeros_like(graph.visible)
     for identifier, seen in objects.items():
