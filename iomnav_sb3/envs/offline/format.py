@@ -1,8 +1,8 @@
 """The on-disk format of the offline AI2-THOR data (``AI2Thor_offline_data_2.0.2``), one folder per scene.
 
 Shared by the reader (:mod:`.loader`), the writers (:mod:`.export`, :mod:`iomnav_sb3.envs.thor.crawl`)
-and the tests: file names, state keys, object ids, detection row layouts and the networkx node-link
-round trip.
+and the tests: file names, state keys and the pose arithmetic between them, object ids, detection
+row layouts and the networkx node-link round trip.
 """
 
 from __future__ import annotations
@@ -65,7 +65,7 @@ def state_key(x: float, z: float, yaw: float, horizon: float) -> str:
 def next_pose(pose: np.ndarray | tuple[float, ...], action: int) -> tuple[float, float, int, int]:
     """Pose (x, z, yaw, horizon) that motion ``action`` aims at from ``pose``, were nothing in the way.
 
-    NOTES.md conventions: yaw 0 faces +z, 90 faces +x; a diagonal MoveAhead changes x and z by one grid
+    AI2-THOR's conventions, kept by the offline data: yaw 0 faces +z, 90 faces +x; a diagonal MoveAhead changes x and z by one grid
     step each; RotateRight adds 45 degrees; LookDown adds 30 (positive looks down). Whether the pose is
     reachable (walls, horizon limits) is for the caller to decide.
     """
