@@ -2,8 +2,9 @@
 
 Every model trains on the same env with the same n_envs / n_steps / batch_size / n_epochs; each is timed
 over whole rollouts (collection + update) after one warm-up rollout, with the env's scenes compiled
-beforehand. Stock RecurrentPPO is slow, so it
-is timed over fewer rollouts. Also prints the per-step inference latency of IOMLstmPolicy (batch 1).
+beforehand. Ours uses the FastSequenceBuffer callback, as zoo_configs/ppo_lstm.yml does. Stock
+RecurrentPPO is slow, so it is timed over fewer rollouts. Also prints the per-step inference latency of
+IOMLstmPolicy (batch 1).
 
     python benchmarks/train_speed.py                      # ObjectNav-IOM-v0, 1 and 2 torch threads
     python benchmarks/train_speed.py --threads 1 --rollouts 2
@@ -20,18 +21,19 @@ import torch as th
 from sb3_contrib import RecurrentPPO
 from stable_baselines3 import PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 
 import iomnav_sb3  # noqa: F401  (registers the envs)
-from iomnav_sb3.policies import IOMLstmPolicy
+from iomnav_sb3.policies import FastSequenceBuffer, IOMLstmPolicy
 
 
-def steps_per_second(model: BaseAlgorithm, rollouts: int) -> float:
+def steps_per_second(model: BaseAlgorithm, rollouts: int, callback: BaseCallback | None) -> float:
     """Training steps per second over ``rollouts`` rollouts, after one warm-up rollout."""
     rollout = model.n_steps * model.n_envs
-    model.learn(rollout)
+    model.learn(rollout, callback=callback)
     start = time.perf_counter()
-    model.learn(rollout * rollouts, reset_num_timesteps=False)
+    model.learn(rollout * rollouts, reset_num_timesteps=False, callback=callback)
     return rollout * rollouts / (time.perf_counter() - start)
 
 
@@ -52,9 +54,9 @@ def inference_latency_ms(model: RecurrentPPO, env_id: str, calls: int = 500) -> 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="ObjectNav-IOM-v0")
-    parser.add_argument("--n-envs", type=int, default=4)
+    parser.add_argument("--n-envs", type=int, default=8)
     parser.add_argument("--n-steps", type=int, default=128)
-    parser.add_argument("--batch-size", type=int, default=128)
+    parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--n-epochs", type=int, default=4)
     parser.add_argument("--rollouts", type=int, default=3, help="timed rollouts for ours and PPO")
     parser.add_argument("--stock-rollouts", type=int, default=1, help="timed rollouts for stock RecurrentPPO")
@@ -62,18 +64,18 @@ def main() -> None:
     args = parser.parse_args()
     hyper = dict(n_steps=args.n_steps, batch_size=args.batch_size, n_epochs=args.n_epochs, seed=0, device="cpu")
     runs = {
-        "stock RecurrentPPO(MultiInputLstmPolicy)": (RecurrentPPO, "MultiInputLstmPolicy", args.stock_rollouts),
-        "RecurrentPPO(IOMLstmPolicy)": (RecurrentPPO, IOMLstmPolicy, args.rollouts),
-        "PPO(MultiInputPolicy)": (PPO, "MultiInputPolicy", args.rollouts),
+        "stock RecurrentPPO(MultiInputLstmPolicy)": (RecurrentPPO, "MultiInputLstmPolicy", args.stock_rollouts, None),
+        "RecurrentPPO(IOMLstmPolicy)": (RecurrentPPO, IOMLstmPolicy, args.rollouts, FastSequenceBuffer()),
+        "PPO(MultiInputPolicy)": (PPO, "MultiInputPolicy", args.rollouts, None),
     }
     gym.make(args.env).unwrapped.load_scenes()  # compile every scene once (cached per process)
     print(f"{args.env}: n_envs={args.n_envs} n_steps={args.n_steps} batch_size={args.batch_size} n_epochs={args.n_epochs}")
     for threads in args.threads:
         th.set_num_threads(threads)
         speed, models = {}, {}
-        for name, (algo, policy, rollouts) in runs.items():
+        for name, (algo, policy, rollouts, callback) in runs.items():
             models[name] = algo(policy, make_vec_env(args.env, n_envs=args.n_envs, seed=0), **hyper)
-            speed[name] = steps_per_second(models[name], rollouts)
+            speed[name] = steps_per_second(models[name], rollouts, callback)
             print(f"[{threads} thread(s)] {name}: {speed[name]:.1f} steps/s")
         stock, ours, ppo = speed.values()
         print(f"[{threads} thread(s)] ours / stock = {ours / stock:.1f}x, ours / PPO = {ours / ppo:.2f}x")

@@ -7,17 +7,21 @@ import numpy as np
 import pytest
 import torch as th
 from sb3_contrib import RecurrentPPO
+from sb3_contrib.common.recurrent.buffers import RecurrentDictRolloutBuffer
 from sb3_contrib.common.recurrent.policies import RecurrentActorCriticPolicy
 from stable_baselines3 import A2C, PPO
+from stable_baselines3.common.env_util import make_vec_env
 from torch import nn
 
 import iomnav_sb3  # noqa: F401  (registers the envs)
 from iomnav_sb3.policies import (
     OBSTACLE_MEMORIES,
     TARGET_AGGREGATIONS,
+    FastSequenceBuffer,
     IOMLstmPolicy,
     IOMMultiInputPolicy,
     IOMNavExtractor,
+    PaddedDictRolloutBuffer,
 )
 from iomnav_sb3.policies.geometry import iom_row_mask
 from iomnav_sb3.policies.grid_map import GridMapEncoder
@@ -325,3 +329,25 @@ def test_inference_matches_training_pass(env):
 
 def policy_zero_state(policy: IOMLstmPolicy) -> tuple[th.Tensor, th.Tensor]:
     return th.zeros(policy.lstm_hidden_state_shape), th.zeros(policy.lstm_hidden_state_shape)
+
+
+def test_padded_buffer_gives_the_stock_minibatches():
+    model = RecurrentPPO(IOMLstmPolicy, make_vec_env(make_env, n_envs=3, seed=0), n_steps=40, batch_size=32,
+                         seed=0, device="cpu")
+    model.learn(120, callback=FastSequenceBuffer())
+    buffer = model.rollout_buffer
+    assert type(buffer) is PaddedDictRolloutBuffer
+    batches = []
+    for buffer_class in (RecurrentDictRolloutBuffer, PaddedDictRolloutBuffer):
+        buffer.__class__ = buffer_class
+        np.random.seed(0)
+        batches.append(list(buffer.get(32)))
+    assert len(batches[0]) == 4
+    for stock, ours in zip(*batches, strict=True):
+        assert stock.observations.keys() == ours.observations.keys()
+        for key in stock.observations:
+            assert th.equal(stock.observations[key], ours.observations[key])
+        for field in ("actions", "old_values", "old_log_prob", "advantages", "returns", "episode_starts", "mask"):
+            assert th.equal(getattr(stock, field), getattr(ours, field)), field
+        for stock_states, our_states in zip(stock.lstm_states, ours.lstm_states, strict=True):
+            assert all(th.equal(a, b) for a, b in zip(stock_states, our_states, strict=True))

@@ -61,7 +61,7 @@ def test_main_configs_cover_both_envs_with_the_shared_settings(name):
 def test_python_config_matches_ppo_lstm_yml():
     expected = load(CONFIGS / "ppo_lstm.yml")
     for env_id, entry in iomnav_configs.hyperparams.items():
-        assert entry["policy"] == expected[env_id]["policy"]
+        assert (entry["policy"], entry["callback"]) == (expected[env_id]["policy"], expected[env_id]["callback"])
         assert {key: entry[key] for key in iomnav_configs.PPO_SETTINGS} == settings(expected[env_id])
 
 
@@ -70,6 +70,7 @@ def test_ablation_file_matches_its_row_and_builds(row):
     (entry,) = load(CONFIGS / "ablations" / f"{row}.yml").values()
     expected = iomnav_configs.recurrent(**iomnav_configs.ABLATIONS[row])
     assert settings(entry) == iomnav_configs.PPO_SETTINGS
+    assert entry["callback"] == expected["callback"]
     assert eval(entry["policy_kwargs"]) == expected["policy_kwargs"]
     assert entry["env_kwargs"] == expected["env_kwargs"]
     env = gym.make("ObjectNav-IOM-v0", scenes=["FloorPlan1"], **entry["env_kwargs"])

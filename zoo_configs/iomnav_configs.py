@@ -50,6 +50,7 @@ def recurrent(obstacle_memory: str = "iom", target_aggregation: str = "ntma", re
     return dict(
         PPO_SETTINGS,
         policy="iomnav_sb3.policies.IOMLstmPolicy",
+        callback="iomnav_sb3.policies.FastSequenceBuffer",
         policy_kwargs=dict(
             features_extractor_kwargs=dict(obstacle_memory=obstacle_memory, target_aggregation=target_aggregation)
         ),

@@ -5,6 +5,7 @@
 # Ablation rows: zoo_configs/ablations/<row>.yml; the same values as objects: zoo_configs/iomnav_configs.py.
 ObjectNav-IOM-v0: &recurrent
   policy: iomnav_sb3.policies.IOMLstmPolicy
+  callback: iomnav_sb3.policies.FastSequenceBuffer  # vectorised minibatch padding
   monitor_kwargs: dict(info_keywords=('is_success',))
   n_timesteps: !!float 5e6
   n_envs: 8

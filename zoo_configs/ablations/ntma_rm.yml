@@ -3,6 +3,7 @@
 #     --conf-file zoo_configs/ablations/ntma_rm.yml --num-threads 1
 ObjectNav-IOM-v0:
   policy: iomnav_sb3.policies.IOMLstmPolicy
+  callback: iomnav_sb3.policies.FastSequenceBuffer
   policy_kwargs: "dict(features_extractor_kwargs=dict(obstacle_memory='none', target_aggregation='ntma'))"
   env_kwargs:
     reward: iom

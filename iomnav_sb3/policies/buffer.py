@@ -1,0 +1,64 @@
+"""Faster minibatches for RecurrentPPO: sequences padded by one gather per array, not one tensor per sequence.
+
+RecurrentPPO builds its rollout buffer itself, so :class:`FastSequenceBuffer` (a callback, usable as
+``callback: iomnav_sb3.policies.FastSequenceBuffer`` in an rl_zoo3 config) switches the model's
+:class:`RecurrentDictRolloutBuffer` to :class:`PaddedDictRolloutBuffer` when training starts.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch as th
+from sb3_contrib.common.recurrent.buffers import RecurrentDictRolloutBuffer
+from sb3_contrib.common.recurrent.type_aliases import RecurrentDictRolloutBufferSamples, RNNStates
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import VecNormalize
+
+
+class PaddedDictRolloutBuffer(RecurrentDictRolloutBuffer):
+    """The same minibatches as the parent (sequences cut at episode starts and env changes, zero padded
+    to the longest), built with one fancy-index gather per array."""
+
+    def _get_samples(  # type: ignore[override]
+        self, batch_inds: np.ndarray, env_change: np.ndarray, env: VecNormalize | None = None
+    ) -> RecurrentDictRolloutBufferSamples:
+        starts = np.logical_or(self.episode_starts[batch_inds], env_change[batch_inds]).flatten()
+        starts[0] = True
+        self.seq_start_indices = np.flatnonzero(starts)
+        lengths = np.diff(np.append(self.seq_start_indices, len(batch_inds)))
+        steps = np.arange(lengths.max())
+        valid = steps < lengths[:, None]  # (n_seq, max_length)
+        rows = batch_inds[np.where(valid, self.seq_start_indices[:, None] + steps, 0)]
+
+        def pad(array: np.ndarray) -> th.Tensor:
+            padded = array[rows] * valid.reshape(*valid.shape, *(1,) * (array.ndim - 1))
+            return self.to_torch(padded.reshape(-1, *array.shape[1:]).astype(np.float32, copy=False))
+
+        def states(array: np.ndarray) -> th.Tensor:  # (n_layers, n_seq, dim)
+            return self.to_torch(array[batch_inds[self.seq_start_indices]].swapaxes(0, 1)).contiguous()
+
+        return RecurrentDictRolloutBufferSamples(
+            observations={key: pad(obs) for key, obs in self.observations.items()},
+            actions=pad(self.actions),
+            old_values=pad(self.values).flatten(),
+            old_log_prob=pad(self.log_probs).flatten(),
+            advantages=pad(self.advantages).flatten(),
+            returns=pad(self.returns).flatten(),
+            lstm_states=RNNStates(
+                (states(self.hidden_states_pi), states(self.cell_states_pi)),
+                (states(self.hidden_states_vf), states(self.cell_states_vf)),
+            ),
+            episode_starts=pad(self.episode_starts).flatten(),
+            mask=self.to_torch(valid.flatten().astype(np.float32)),
+        )
+
+
+class FastSequenceBuffer(BaseCallback):
+    """Switch a RecurrentPPO model's Dict rollout buffer to :class:`PaddedDictRolloutBuffer`."""
+
+    def _on_training_start(self) -> None:
+        if type(self.model.rollout_buffer) is RecurrentDictRolloutBuffer:
+            self.model.rollout_buffer.__class__ = PaddedDictRolloutBuffer
+
+    def _on_step(self) -> bool:
+        return True
