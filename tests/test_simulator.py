@@ -162,3 +162,28 @@ def test_every_category_appears_in_some_training_scene():
     for name in split_scenes("train"):
         seen |= {item.category for item in generate_layout(name).items}
     assert seen == set(CATEGORY_INDEX)
+
+
+def test_compiled_scenes_are_cached_on_disk(tmp_path, monkeypatch):
+    from iomnav_sb3.envs.simulator import build, cache
+
+    monkeypatch.setenv(cache.CACHE_ENV_VAR, str(tmp_path))
+    load_scene.cache_clear()
+    compiled = load_scene("FloorPlan405")
+    files = list(tmp_path.glob("*/FloorPlan405.npz"))
+    assert len(files) == 1
+    load_scene.cache_clear()
+
+    def no_compile(*args):
+        raise AssertionError("compiled again instead of reading the cache")
+
+    monkeypatch.setattr(build, "compile_tables", no_compile)
+    cached = load_scene("FloorPlan405")
+    assert np.array_equal(cached.detections, compiled.detections) and np.array_equal(cached.optimal_length, compiled.optimal_length)
+    files[0].write_bytes(b"damaged")
+    monkeypatch.undo()
+    monkeypatch.setenv(cache.CACHE_ENV_VAR, str(tmp_path))
+    load_scene.cache_clear()
+    assert np.array_equal(load_scene("FloorPlan405").visible, compiled.visible)  # recompiled and rewritten
+    assert files[0].stat().st_size > 1000
+    load_scene.cache_clear()

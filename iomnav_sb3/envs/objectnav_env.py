@@ -112,7 +112,7 @@ class ObjectNavEnv(gym.Env):
         iom_low = [-1.0] * (IOM_ROW_SIZE - 2) + [-POSITION_LIMIT] * 2
         iom_high = [1.0] * (IOM_ROW_SIZE - 2) + [POSITION_LIMIT] * 2
         self.observation_space = spaces.Dict({
-            "image": _box(0.0, 1.0, tuple(first.image_shape)),
+            "image": _box(0.0, first.image_high, tuple(first.image_shape)),
             "objects": _box(0.0, 1.0, (NUM_CATEGORIES, 6)),
             "iom": _box(iom_low, iom_high, (iom_rows, IOM_ROW_SIZE)),
             "target_memory": _box([0.0] * 5 + pose_low, [1.0] * 5 + pose_high, (memory_size, MEMORY_ROW_SIZE)),
@@ -314,6 +314,12 @@ class ObjectNavEnv(gym.Env):
             "pose": self._pose.copy(),
             "goal": self._goal.copy(),
         }
+
+    def close(self) -> None:
+        """Release what the backend holds (a live simulator process), if it holds anything."""
+        close = getattr(self._load_scene, "close", None)
+        if close is not None:
+            close()
 
     # ----------------------------------------------------------------------------- oracle, rendering
     def optimal_action(self) -> int:

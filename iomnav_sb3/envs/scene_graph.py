@@ -24,34 +24,11 @@ class Scene(Protocol):
     name: str
     room_type: str
     image_shape: tuple[int, ...]
+    image_high: float
     layout: Any
 
-    def transition(self, state: int, action: int) -> int:
-        """Successor of ``state`` under motion ``action`` (itself when the action fails)."""
-        return int(self.next_state[state, action])
-
-    def pose(self, state: int) -> np.ndarray:
-        """x, z (metres), yaw and horizon (degrees) of ``state``."""
-        return self.poses[state]
-
-    def image_features(self, state: int) -> np.ndarray:
-        return np.asarray(self.image[state], dtype=np.float32).reshape(self.image_shape)
-
-    def detection(self, state: int) -> np.ndarray:
-        return self.detections[state]
-
-    def is_visible(self, state: int, category: int) -> bool:
-        return bool(self.visible[state, category])
-
-    def optimal_length_from(self, state: int, category: int) -> int:
-        return int(self.optimal_length[state, category])
-
-    def optimal_action_from(self, state: int, category: int) -> int:
-        return int(self.optimal_action[state, category])
-
-    def distance_to(self, state: int, category: int) -> float:
-        return float(self.target_distance[state, category])
-
+    @property
+    def num_states(self) -> int: ...
     def categories_present(self) -> np.ndarray: ...
     def start_states(self, category: int) -> np.ndarray: ...
     def transition(self, state: int, action: int) -> int: ...
@@ -87,6 +64,7 @@ class SceneGraph:
         target_distance: (N, C) float32 Euclidean distance (m) from the state's position to the
             nearest instance of the category; ``inf`` where the scene has none.
         layout: backend-specific geometry used only for rendering (None where unknown).
+        image_high: upper bound of the image features (their lower bound is 0).
         optimal_length: (N, C) int32 states on the shortest path to a state where the category is
             visible, the Done step included (edges + 1); ``UNREACHABLE`` (0) where there is none.
         optimal_action: (N, C) int8 first action of a shortest path (Done where visible); -1 where
@@ -103,6 +81,7 @@ class SceneGraph:
     visible: np.ndarray
     target_distance: np.ndarray
     layout: Any = None
+    image_high: float = 1.0
     optimal_length: np.ndarray = field(init=False, repr=False)
     optimal_action: np.ndarray = field(init=False, repr=False)
     _starts: dict[int, np.ndarray] = field(init=False, repr=False, default_factory=dict)

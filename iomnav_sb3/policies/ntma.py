@@ -33,24 +33,27 @@ class NTMA(nn.Module):
         self.semantic = _mlp(num_categories, semantic_dim, semantic_dim)  # g -> p
         self.query_net = _mlp(semantic_dim + pose_size, semantic_dim, dim)  # P = [p, l_t] -> P-hat
         self.query = nn.Linear(dim, dim, bias=False)  # the W_i^Q side by side
-        self.key_value = nn.Linear(dim, 2 * dim, bias=False)  # the W_i^K side by side, then W^V
+        self.key = nn.Linear(dim, dim, bias=False)  # the W_i^K side by side
+        self.value = nn.Linear(dim, dim, bias=False)  # W^V
         self.head_mix = nn.Parameter(th.full((heads,), 1.0 / heads))  # W^O
         self.dropout = dropout
         self.last_attention: th.Tensor | None = None
 
     def forward(self, memory: th.Tensor, mask: th.Tensor, pose: th.Tensor, goal: th.Tensor) -> th.Tensor:
-        batch, rows, _ = memory.shape
-        key, value = self.key_value(self.memory(memory, pose)).chunk(2, dim=-1)
+        # Same values as formula (9), in a cheaper order (the projections are linear and bias-free):
+        # Q_i K_i^T = T-hat (W_i^K Q_i^T), and w (T-hat W^V) = (w T-hat) W^V, so no row is projected.
+        batch, _, dim = memory.shape[0], memory.shape[1], self.out_dim
+        t_hat = self.memory(memory, pose)  # (B, tau, dim)
         p_hat = self.query_net(th.cat((self.semantic(goal), pose), dim=-1))
-        query = self.query(p_hat).view(batch, self.heads, 1, -1)
-        key = key.view(batch, rows, self.heads, -1).transpose(1, 2)
-        # Broadcast products, not batched matmuls: several times faster for these tiny matrices on CPU.
-        scores = (query * key).sum(dim=-1) * self.scale  # (B, heads, tau)
+        query = self.query(p_hat).view(batch, self.heads, 1, -1).transpose(0, 1)  # (heads, B, 1, d_k)
+        key_weight = self.key.weight.view(self.heads, 1, -1, dim)  # (heads, 1, d_k, dim)
+        folded = (query @ key_weight).squeeze(2).permute(1, 2, 0)  # (B, dim, heads)
+        scores = (t_hat @ folded).transpose(1, 2) * self.scale  # (B, heads, tau)
         mask = mask.unsqueeze(1)
         heads = th.softmax(scores.masked_fill(mask == 0, th.finfo(scores.dtype).min), dim=-1) * mask
         weights = self.head_mix @ self._dropout(heads)  # (B, tau)
         self.last_attention = weights.detach()
-        return (weights.unsqueeze(-1) * value).sum(dim=1)
+        return self.value((weights.unsqueeze(1) @ t_hat).squeeze(1))
 
     def _dropout(self, heads: th.Tensor) -> th.Tensor:
         """Inverted dropout from a uniform draw: same as ``nn.Dropout``, about 5x faster than its CPU kernel."""

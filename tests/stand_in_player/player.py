@@ -28,7 +28,7 @@ from iomnav_sb3.envs.offline.export import procedural_objects
 from iomnav_sb3.envs.offline.format import grid_key, object_id
 from iomnav_sb3.envs.scenes import DATASETS, SPLITS, split_scenes
 from iomnav_sb3.envs.simulator import SimulatorConfig, load_scene
-from iomnav_sb3.envs.simulator.perception import _project, _unoccluded
+from iomnav_sb3.envs.simulator.perception import project_item, line_of_sight
 
 HEADER = "!BI"
 AGENT_Y = 0.9
@@ -54,8 +54,8 @@ class World:
         layout = self.scene.layout
         self.objects = []
         for number, (item, (identifier, seen)) in enumerate(zip(_unique_items(layout.layout.items), visible.items())):
-            view = _project(item, self.positions, config)
-            in_frame = view["in_view"] & _unoccluded(self.positions, item, layout.raster, config)[:, None, None]
+            view = project_item(item, self.positions, config)
+            in_frame = view["in_view"] & line_of_sight(self.positions, item, layout.raster, config)[:, None, None]
             self.objects.append({
                 "id": identifier, "type": item.category, "position": (item.x, item.y, item.z), "visible": seen,
                 "in_frame": in_frame.reshape(-1), "box": view["box"].reshape(-1, 4),

@@ -40,7 +40,7 @@ from iomnav_sb3.envs.offline.format import (
 from iomnav_sb3.envs.scene_graph import SceneGraph
 from iomnav_sb3.envs.simulator import SimulatorConfig, load_scene
 from iomnav_sb3.envs.simulator.geometry import SceneGeometry
-from iomnav_sb3.envs.simulator.perception import _project, _unoccluded
+from iomnav_sb3.envs.simulator.perception import project_item, line_of_sight
 
 AGENT_Y = 0.9  # height of reachable points in grid.json (AI2-THOR's agent position y)
 _COMPRESSION = {"compression": "gzip", "compression_opts": 1}
@@ -109,8 +109,8 @@ def procedural_objects(scene: SceneGraph, config: SimulatorConfig) -> dict[str, 
     positions = scene.poses[:: 8 * len(config.horizons), :2].astype(np.float64)
     objects: dict[str, np.ndarray] = {}
     for item in layout.items:
-        view = _project(item, positions, config)
-        clear = _unoccluded(positions, item, raster, config)[:, None, None]
+        view = project_item(item, positions, config)
+        clear = line_of_sight(positions, item, raster, config)[:, None, None]
         seen = (view["in_view"] & clear & (view["distance"] <= config.visibility_distance)).reshape(-1)
         identifier = object_id(item.category, item.x, item.y, item.z)
         objects[identifier] = objects.get(identifier, np.zeros_like(seen)) | seen

@@ -46,7 +46,7 @@ from iomnav_sb3.envs.offline.format import (
     parse_object_id,
     parse_state_key,
 )
-from iomnav_sb3.envs.offline.tables import DetectionTable, ResNetFeatureTable, image_shape
+from iomnav_sb3.envs.offline.tables import RESNET_FEATURE_HIGH, DetectionTable, ResNetFeatureTable, image_shape
 from iomnav_sb3.envs.scene_graph import SceneGraph
 from iomnav_sb3.envs.scenes import parse_scene
 
@@ -185,6 +185,7 @@ def load_offline_scene(folder: str | Path, image: str = "pooled") -> SceneGraph:
         next_state=_transitions(graph, keys, poses),
         image=ResNetFeatureTable(scene, resnet_path, keys, image),
         image_shape=shape,
+        image_high=RESNET_FEATURE_HIGH,
         detections=DetectionTable(scene, detection_path, keys),
         visible=visible,
         target_distance=target_distance,

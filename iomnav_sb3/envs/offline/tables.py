@@ -17,6 +17,9 @@ from iomnav_sb3.constants import IMAGE_SIZE, NUM_CATEGORIES
 from iomnav_sb3.envs.offline.format import DETECTION_LAYOUTS, RESNET_SHAPE
 
 IMAGE_MODES = ("pooled", "map")
+# Upper bound declared for ResNet18 features: its activations are non-negative and, for ImageNet
+# weights, stay far below this (an infinite bound would trip gymnasium's checker).
+RESNET_FEATURE_HIGH = 1000.0
 
 
 def image_shape(mode: str) -> tuple[int, ...]:

@@ -69,7 +69,7 @@ def image_features(positions: np.ndarray, raster: FloorRaster, config: Simulator
     return out.reshape(len(positions), NUM_HEADINGS, len(config.horizons), IMAGE_CHANNELS * rays)
 
 
-def _unoccluded(positions: np.ndarray, item: Item, raster: FloorRaster, config: SimulatorConfig) -> np.ndarray:
+def line_of_sight(positions: np.ndarray, item: Item, raster: FloorRaster, config: SimulatorConfig) -> np.ndarray:
     """(G,) whether the line from the camera at each position to the item's centre is clear."""
     offset = np.array([item.x, item.z]) - positions
     length = np.linalg.norm(offset, axis=1)
@@ -85,7 +85,7 @@ def _unoccluded(positions: np.ndarray, item: Item, raster: FloorRaster, config: 
     return ~(blocks & ~near_item).any(axis=1)
 
 
-def _project(item: Item, positions: np.ndarray, config: SimulatorConfig) -> dict[str, np.ndarray]:
+def project_item(item: Item, positions: np.ndarray, config: SimulatorConfig) -> dict[str, np.ndarray]:
     """Viewing geometry of an item from every (position, heading, horizon): (G, 8, H) arrays."""
     vx, vz = item.x - positions[:, 0], item.z - positions[:, 1]
     horizontal = np.hypot(vx, vz)[:, None, None]
@@ -127,8 +127,8 @@ def perceive(name: str, layout: Layout, positions: np.ndarray, raster: FloorRast
     rng = np.random.default_rng(scene_seed(name, "detector"))
     for item in layout.items:
         category = CATEGORY_INDEX[item.category]
-        view = _project(item, positions, config)
-        clear = _unoccluded(positions, item, raster, config)[:, None, None]
+        view = project_item(item, positions, config)
+        clear = line_of_sight(positions, item, raster, config)[:, None, None]
         seen = view["in_view"] & clear
         visible[:, category] |= (seen & (view["distance"] <= config.visibility_distance)).reshape(-1)
         noise = rng.normal(0.0, config.confidence_noise, shape)

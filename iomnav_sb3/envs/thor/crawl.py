@@ -44,6 +44,7 @@ def crawl_scene(scene: ThorScene) -> tuple[SceneGraph, dict[str, np.ndarray]]:
         next_state=next_state,
         image=np.stack([p.image for p in perception]),
         image_shape=scene.image_shape,
+        image_high=scene.image_high,
         detections=np.stack([p.detection for p in perception]),
         visible=np.stack([p.visible for p in perception]),
         target_distance=np.array([[scene.distance_to(s, c) for c in range(NUM_CATEGORIES)] for s in range(count)], dtype=np.float32),

@@ -7,7 +7,7 @@ from typing import Protocol
 
 import numpy as np
 
-from iomnav_sb3.envs.offline.tables import image_shape
+from iomnav_sb3.envs.offline.tables import RESNET_FEATURE_HIGH, image_shape
 from iomnav_sb3.envs.thor.runtime import ThorConfig, ThorSetupError
 
 ENCODERS = ("fallback", "resnet18")
@@ -18,6 +18,7 @@ _IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 
 class FrameEncoder(Protocol):
     shape: tuple[int, ...]
+    high: float  # upper bound of the features (the lower one is 0)
 
     def __call__(self, frame: np.ndarray) -> np.ndarray: ...
 
@@ -26,6 +27,7 @@ class MeanColourEncoder:
     """The fallback: mean R, G, B (scaled to [0, 1]) of an 8 x 8 grid of frame cells, 192 values."""
 
     shape = (FALLBACK_GRID * FALLBACK_GRID * 3,)
+    high = 1.0
 
     def __call__(self, frame: np.ndarray) -> np.ndarray:
         frame = np.asarray(frame, dtype=np.float32)
@@ -54,6 +56,7 @@ class ResNet18Encoder:
         self._body = torch.nn.Sequential(*list(model.children())[:-2]).eval()
         self.image = image
         self.shape = image_shape(image)
+        self.high = RESNET_FEATURE_HIGH
 
     def __call__(self, frame: np.ndarray) -> np.ndarray:
         torch = self._torch

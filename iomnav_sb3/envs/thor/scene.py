@@ -140,6 +140,7 @@ class ThorScene:
         self.session, self.name, self.encoder = session, name, encoder
         self.room_type = parse_scene(name).room_type
         self.image_shape = tuple(encoder.shape)
+        self.image_high = encoder.high
         self.layout = None
         config = session.config
         session.show(name)
