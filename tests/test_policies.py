@@ -174,6 +174,28 @@ def test_ntma_attention_is_a_distribution_over_filled_rows(env, batch):
     th.testing.assert_close(attention[filled].sum(dim=1), th.ones(int(filled.sum())))
 
 
+def test_ntma_matches_formula_9_computed_head_by_head(batch):
+    th.manual_seed(0)
+    ntma = NTMA(22).eval()
+    with th.no_grad():
+        ntma.head_mix.copy_(th.tensor([0.7, -0.2, 0.4, 0.1]))
+    memory, mask, pose, goal = batch["target_memory"], batch["target_mask"], batch["pose"], batch["goal"]
+    t_hat = ntma.memory(memory, pose)
+    p_hat = ntma.query_net(th.cat((ntma.semantic(goal), pose), dim=-1))
+    d_k = 32 // 4
+    w_q, w_k = ntma.query.weight.T, ntma.key.weight.T  # x @ W, as in the paper
+    heads = []
+    for i in range(4):
+        q_i = p_hat @ w_q[:, i * d_k:(i + 1) * d_k]  # (B, d_k)
+        k_i = t_hat @ w_k[:, i * d_k:(i + 1) * d_k]  # (B, tau, d_k)
+        scores = th.einsum("bd,bnd->bn", q_i, k_i) / d_k**0.5
+        heads.append(th.softmax(scores.masked_fill(mask == 0, -1e30), dim=-1) * mask)
+    weights = th.einsum("h,hbn->bn", ntma.head_mix, th.stack(heads))  # cat(h_i) W^O
+    expected = th.einsum("bn,bnd->bd", weights, t_hat @ ntma.value.weight.T)  # ... V
+    th.testing.assert_close(ntma(memory, mask, pose, goal), expected)
+    th.testing.assert_close(ntma.last_attention, weights)
+
+
 def test_ntma_empty_memory_has_finite_gradients():
     ntma = NTMA(22).train()
     goal = th.eye(22)[:4]
