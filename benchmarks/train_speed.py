@@ -6,8 +6,12 @@ beforehand. Ours uses the FastSequenceBuffer callback, as zoo_configs/ppo_lstm.y
 RecurrentPPO is slow, so it is timed over fewer rollouts. Also prints the per-step inference latency of
 IOMLstmPolicy (batch 1).
 
+With a random policy most episodes end at an early Done, so sequences are short, which flatters stock
+RecurrentPPO (its LSTM loops over the longest sequence of each minibatch). ``--long-episodes`` turns
+Done into RotateRight so episodes run to the step limit, as a trained agent's mostly do.
+
     python benchmarks/train_speed.py                      # ObjectNav-IOM-v0, 1 and 2 torch threads
-    python benchmarks/train_speed.py --threads 1 --rollouts 2
+    python benchmarks/train_speed.py --threads 1 --long-episodes
 """
 
 from __future__ import annotations
@@ -25,7 +29,15 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 
 import iomnav_sb3  # noqa: F401  (registers the envs)
+from iomnav_sb3.constants import DONE, ROTATE_RIGHT
 from iomnav_sb3.policies import FastSequenceBuffer, IOMLstmPolicy
+
+
+class NoDone(gym.ActionWrapper):
+    """Done becomes RotateRight: episodes last until the step limit."""
+
+    def action(self, action: int) -> int:
+        return ROTATE_RIGHT if action == DONE else action
 
 
 def steps_per_second(model: BaseAlgorithm, rollouts: int, callback: BaseCallback | None) -> float:
@@ -61,7 +73,9 @@ def main() -> None:
     parser.add_argument("--rollouts", type=int, default=3, help="timed rollouts for ours and PPO")
     parser.add_argument("--stock-rollouts", type=int, default=1, help="timed rollouts for stock RecurrentPPO")
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--long-episodes", action="store_true", help="disable Done (see above)")
     args = parser.parse_args()
+    wrapper = NoDone if args.long_episodes else None
     hyper = dict(n_steps=args.n_steps, batch_size=args.batch_size, n_epochs=args.n_epochs, seed=0, device="cpu")
     runs = {
         "stock RecurrentPPO(MultiInputLstmPolicy)": (RecurrentPPO, "MultiInputLstmPolicy", args.stock_rollouts, None),
@@ -69,12 +83,14 @@ def main() -> None:
         "PPO(MultiInputPolicy)": (PPO, "MultiInputPolicy", args.rollouts, None),
     }
     gym.make(args.env).unwrapped.load_scenes()  # compile every scene once (cached per process)
-    print(f"{args.env}: n_envs={args.n_envs} n_steps={args.n_steps} batch_size={args.batch_size} n_epochs={args.n_epochs}")
+    setting = f"n_envs={args.n_envs} n_steps={args.n_steps} batch_size={args.batch_size} n_epochs={args.n_epochs}"
+    print(f"{args.env}{' without Done' if wrapper else ''}: {setting}")
     for threads in args.threads:
         th.set_num_threads(threads)
         speed, models = {}, {}
         for name, (algo, policy, rollouts, callback) in runs.items():
-            models[name] = algo(policy, make_vec_env(args.env, n_envs=args.n_envs, seed=0), **hyper)
+            env = make_vec_env(args.env, n_envs=args.n_envs, seed=0, wrapper_class=wrapper)
+            models[name] = algo(policy, env, **hyper)
             speed[name] = steps_per_second(models[name], rollouts, callback)
             print(f"[{threads} thread(s)] {name}: {speed[name]:.1f} steps/s")
         stock, ours, ppo = speed.values()

@@ -7,10 +7,10 @@ from iomnav_sb3.policies.recurrent import IOMLstmPolicy
 
 __all__ = [
     "OBSTACLE_MEMORIES",
-    "FastSequenceBuffer",
-    "PaddedDictRolloutBuffer",
     "TARGET_AGGREGATIONS",
+    "FastSequenceBuffer",
     "IOMLstmPolicy",
     "IOMMultiInputPolicy",
     "IOMNavExtractor",
+    "PaddedDictRolloutBuffer",
 ]

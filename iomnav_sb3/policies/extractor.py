@@ -28,6 +28,10 @@ def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
 class IOMNavExtractor(BaseFeaturesExtractor):
     """Features for the IOM observation Dict (keys image, objects, iom, target_memory, target_mask, pose, goal).
 
+    s_t = ReLU(cat(image embedding, weighted object embedding, M_t, F_t) W_a); a part set to ``"none"`` is
+    left out of the concatenation. Filled IOM rows are found by :func:`~iomnav_sb3.policies.geometry.iom_row_mask`
+    (row 0 and every row up to the last non-zero one); filled target-memory rows by ``target_mask``.
+
     :param observation_space: the env's Dict observation space; sizes are read from it.
     :param features_dim: size of s_t.
     :param obstacle_memory: ``"iom"`` (paper), ``"grid_map"`` (40x40 grid + CNN) or ``"none"``.

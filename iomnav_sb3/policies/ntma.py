@@ -42,7 +42,7 @@ class NTMA(nn.Module):
     def forward(self, memory: th.Tensor, mask: th.Tensor, pose: th.Tensor, goal: th.Tensor) -> th.Tensor:
         # Same values as formula (9), in a cheaper order (the projections are linear and bias-free):
         # Q_i K_i^T = T-hat (W_i^K Q_i^T), and w (T-hat W^V) = (w T-hat) W^V, so no row is projected.
-        batch, _, dim = memory.shape[0], memory.shape[1], self.out_dim
+        batch, dim = memory.shape[0], self.out_dim
         t_hat = self.memory(memory, pose)  # (B, tau, dim)
         p_hat = self.query_net(th.cat((self.semantic(goal), pose), dim=-1))
         query = self.query(p_hat).view(batch, self.heads, 1, -1).transpose(0, 1)  # (heads, B, 1, d_k)

@@ -17,7 +17,7 @@ from iomnav_sb3.policies.extractor import IOMNavExtractor
 class IOMLstmPolicy(RecurrentMultiInputActorCriticPolicy):
     """RecurrentPPO policy with CPU-friendly defaults, so it needs no ``policy_kwargs``.
 
-    Defaults: :class:`IOMNavExtractor` (128 features) shared by actor and critic; one LSTM (128 units)
+    Defaults: :class:`IOMNavExtractor` (128 features) shared by actor and critic; one LSTM (64 units)
     for the actor, as in the paper's LSTM policy; a feed-forward critic on s_t (which already carries
     the IOM and target memories), so the value loss also trains the extractor; a linear action head
     and a 64-unit value layer; fused Adam. Pass ``enable_critic_lstm=True`` for a second LSTM in the critic.
