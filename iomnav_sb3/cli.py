@@ -34,6 +34,7 @@ def _add_training_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--env", default="ObjectNav-IOM-v0", help="registered env id")
     parser.add_argument("--timesteps", type=int, default=None, help="RL steps (default: the config's n_timesteps)")
     parser.add_argument("--n-envs", type=int, default=None, help="parallel envs (default: the config's n_envs)")
+    parser.add_argument("--vec-env", default="dummy", choices=("dummy", "subproc"), help="subproc: one process per env (for slow backends)")
     parser.add_argument("--imitation-episodes", type=int, default=2000, help="expert episodes for pre-training (0: none)")
     parser.add_argument("--imitation-epochs", type=int, default=4)
     parser.add_argument("--exploration", type=float, default=0.25, help="share of random actions in expert episodes")
@@ -43,6 +44,21 @@ def _add_protocol_arguments(parser: argparse.ArgumentParser, default_episodes: i
     parser.add_argument("--split", default="test", choices=("train", "val", "test"))
     parser.add_argument("--episodes", type=int, default=default_episodes, help="episodes per room type")
     parser.add_argument("--repeats", type=int, default=3, help="runs on different fixed episode lists, averaged")
+
+
+def _add_storage_arguments(parser: argparse.ArgumentParser, study_name: str, storage_default: str | None) -> None:
+    parser.add_argument("--storage", default=storage_default,
+                        help="Optuna storage shared by the workers: postgresql://user:password@host/db, or a journal file path (one machine)")
+    parser.add_argument("--study-name", default=study_name)
+    parser.add_argument("--heartbeat-interval", type=int, default=60, help="seconds between a running trial's heartbeats (database storage)")
+    parser.add_argument("--grace-period", type=int, default=180, help="seconds without heartbeat before a trial is failed and retried")
+    parser.add_argument("--max-retry", type=int, default=3, help="retries of a trial whose worker died")
+
+
+def _storage(args: argparse.Namespace):
+    from iomnav_sb3.experiments.tuning import StorageSettings
+
+    return StorageSettings(args.storage, args.study_name, args.heartbeat_interval, args.grace_period, args.max_retry)
 
 
 def _progress(total: int, description: str):
@@ -60,6 +76,7 @@ def cmd_train(args: argparse.Namespace) -> None:
         timesteps=args.timesteps, n_envs=args.n_envs, seed=args.seed, env_overrides=_key_values(args.env_kwarg),
         policy_overrides=_key_values(args.policy_kwarg), imitation=_imitation(args), eval_freq=args.eval_freq,
         eval_episodes_per_room_type=args.eval_episodes, checkpoint_freq=args.checkpoint_freq, torch_threads=args.torch_threads,
+        vec_env=args.vec_env,
     )
     try:
         model = train(settings, progress_bar=not args.no_progress)
@@ -103,10 +120,29 @@ def cmd_ablate(args: argparse.Namespace) -> None:
 
     rows = args.rows or available_rows()
     settings = AblationSettings(
-        out_dir=args.out, env_id=args.env, timesteps=args.timesteps, n_envs=args.n_envs, imitation=_imitation(args),
-        split=args.split, per_room_type=args.episodes, repeats=args.repeats,
+        out_dir=args.out, env_id=args.env, timesteps=args.timesteps, n_envs=args.n_envs, vec_env=args.vec_env, imitation=_imitation(args),
+        split=args.split, per_room_type=args.episodes, repeats=args.repeats, eval_freq=args.eval_freq,
     )
-    print(run_ablation(settings, rows, args.seeds))
+    if args.storage:
+        from iomnav_sb3.experiments.tuning import run_ablation_worker
+
+        print(run_ablation_worker(settings, rows, args.seeds, _storage(args)))
+    else:
+        print(run_ablation(settings, rows, args.seeds))
+
+
+def cmd_tune(args: argparse.Namespace) -> None:
+    from iomnav_sb3.experiments.tuning import TuneSettings, tune
+
+    settings = TuneSettings(
+        out_dir=args.out, algo=args.algo, env_id=args.env, conf_file=args.conf_file, timesteps=args.timesteps,
+        n_envs=args.n_envs, seed=args.seed, imitation=_imitation(args), metric=args.metric, per_room_type=args.episodes,
+        repeats=args.repeats, n_evaluations=args.n_evaluations, fixed=_key_values(args.fixed),
+    )
+    study = tune(settings, _storage(args), args.n_trials, args.sampler, args.pruner)
+    best = study.best_trial
+    print(f"Best trial {best.number}: {args.metric} {best.value:.4f}, params {best.params}")
+    print(f"Train it: iomnav train --algo {args.algo} --conf-file {best.user_attrs['run_dir']}/config.yml")
 
 
 def cmd_plot(args: argparse.Namespace) -> None:
@@ -170,7 +206,26 @@ def build_parser() -> argparse.ArgumentParser:
     ablate.add_argument("--out", default="results/ablation")
     _add_training_arguments(ablate)
     _add_protocol_arguments(ablate, EPISODES_PER_ROOM_TYPE)
+    ablate.add_argument("--eval-freq", type=int, default=50_000, help="steps between val evaluations and checkpoints")
+    _add_storage_arguments(ablate, "iomnav-ablation", None)
     ablate.set_defaults(func=cmd_ablate)
+
+    tune = commands.add_parser("tune", help="Optuna study of PPO/RecurrentPPO hyperparameters, val-split SR or SPL")
+    tune.add_argument("--algo", default="ppo_lstm", choices=("ppo_lstm", "ppo"))
+    tune.add_argument("--conf-file", default=None, help="base zoo config (default: zoo_configs/<algo>.yml)")
+    tune.add_argument("--out", default="runs/tune", help="trial run folders: <out>/<study name>/trial_<n>")
+    tune.add_argument("--seed", type=int, default=0)
+    _add_training_arguments(tune)
+    tune.add_argument("--metric", default="sr", choices=("sr", "spl"))
+    tune.add_argument("--episodes", type=int, default=10, help="val episodes per room type")
+    tune.add_argument("--repeats", type=int, default=1)
+    tune.add_argument("--n-trials", type=int, default=20, help="trials this worker runs")
+    tune.add_argument("--n-evaluations", type=int, default=1, help="val evaluations per trial (reported; pruning)")
+    tune.add_argument("--sampler", default="tpe", choices=("tpe", "random"))
+    tune.add_argument("--pruner", default="median", choices=("median", "none"))
+    tune.add_argument("--fixed", action="append", metavar="PARAM=VALUE", help="a hyperparameter not to sample")
+    _add_storage_arguments(tune, "iomnav-tune", "runs/tune/optuna.log")
+    tune.set_defaults(func=cmd_tune)
 
     plot = commands.add_parser("plot", help="PNG figures: trajectory, attention, collisions, curves")
     from iomnav_sb3.experiments.plots import add_plot_arguments

@@ -64,6 +64,7 @@ class AblationSettings:
     env_id: str = "ObjectNav-IOM-v0"
     timesteps: int | None = None
     n_envs: int | None = None
+    vec_env: str = "dummy"
     imitation: dict[str, Any] | None = None
     split: str = "test"
     per_room_type: int = 250
@@ -76,7 +77,7 @@ class AblationSettings:
             raise ValueError(f"Unknown ablation row {job.row!r}: no {config}; rows: {available_rows()}.")
         return TrainSettings(
             run_dir=str(Path(self.out_dir) / "runs" / job.name), env_id=self.env_id, conf_file=str(config),
-            timesteps=self.timesteps, n_envs=self.n_envs, seed=job.seed, imitation=self.imitation,
+            timesteps=self.timesteps, n_envs=self.n_envs, vec_env=self.vec_env, seed=job.seed, imitation=self.imitation,
             eval_freq=self.eval_freq, checkpoint_freq=self.eval_freq,
         )
 

@@ -24,6 +24,7 @@ from iomnav_sb3.training.imitation import ImitationConfig, collect_expert_episod
 from iomnav_sb3.training.zoo_config import load_zoo_config
 
 ALGOS: dict[str, type[BaseAlgorithm]] = {"ppo_lstm": RecurrentPPO, "ppo": PPO}
+VEC_ENVS = {"dummy": DummyVecEnv, "subproc": SubprocVecEnv}
 RUN_FILE = "run.json"
 IMITATION_CHECKPOINT = "imitation.zip"
 FINAL_MODEL = "model.zip"
@@ -47,6 +48,10 @@ class TrainSettings:
     eval_episodes_per_room_type: int = 10
     checkpoint_freq: int = 20_000
     torch_threads: int = 1
+    # "dummy" steps the envs in the training process. The embedded env steps at ~40k steps/s, so
+    # inter-process messaging costs more than it saves ("subproc" measured 3.4x slower on 2 cores);
+    # "subproc" (SubprocVecEnv, one process per env) pays off for slow backends such as live THOR.
+    vec_env: str = "dummy"
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=1)
@@ -80,6 +85,8 @@ def train(settings: TrainSettings, progress_bar: bool = True) -> BaseAlgorithm:
     """
     if settings.algo not in ALGOS:
         raise ValueError(f"Unknown algo {settings.algo!r}; choose from {sorted(ALGOS)}.")
+    if settings.vec_env not in VEC_ENVS:
+        raise ValueError(f"Unknown vec_env {settings.vec_env!r}; choose from {sorted(VEC_ENVS)}.")
     th.set_num_threads(settings.torch_threads)
     run_dir = Path(settings.run_dir)
     _check_resumable(run_dir, settings)
@@ -92,7 +99,7 @@ def train(settings: TrainSettings, progress_bar: bool = True) -> BaseAlgorithm:
     vec_env = make_vec_env(
         ObjectNavEnv, n_envs=n_envs, seed=settings.seed, env_kwargs=env_kwargs,
         monitor_kwargs=config.monitor_kwargs or {"info_keywords": ("is_success",)},
-        vec_env_cls=SubprocVecEnv if n_envs > 1 else DummyVecEnv,
+        vec_env_cls=VEC_ENVS[settings.vec_env],
     )
     algo = ALGOS[settings.algo]
     checkpoints = run_dir / "checkpoints"
@@ -112,6 +119,7 @@ def train(settings: TrainSettings, progress_bar: bool = True) -> BaseAlgorithm:
             elif settings.imitation is not None:
                 _imitation_phase(model, settings, env_kwargs, run_dir)
         callbacks = CallbackList([
+            *config.callbacks,
             CheckpointEveryCallback(settings.checkpoint_freq, checkpoints),
             ProtocolEvalCallback(settings.eval_freq, env_kwargs, settings.eval_episodes_per_room_type,
                                  log_path=run_dir / "evaluations.jsonl"),

@@ -27,11 +27,24 @@ class ZooConfig:
     algo_kwargs: dict[str, Any]
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     monitor_kwargs: dict[str, Any] = field(default_factory=dict)
+    callbacks: list[Any] = field(default_factory=list)
     raw: dict[str, Any] = field(default_factory=dict)
 
 
 def _evaluate(value: Any) -> Any:
     return eval(value, {"nn": nn, "dict": dict}) if isinstance(value, str) else value  # noqa: S307 (rl_zoo3 does the same)
+
+
+def _callbacks(spec: Any) -> list[Any]:
+    """Callback instances from a zoo ``callback`` entry: a class path, a list of them, or
+    ``{class path: kwargs}`` mappings (rl_zoo3's forms)."""
+    if spec is None:
+        return []
+    callbacks = []
+    for entry in spec if isinstance(spec, list) else [spec]:
+        name, kwargs = next(iter(entry.items())) if isinstance(entry, dict) else (entry, {})
+        callbacks.append(get_class_by_name(name)(**(kwargs or {})))
+    return callbacks
 
 
 def resolve_config_path(conf_file: str | Path) -> Path:
@@ -57,7 +70,7 @@ def load_zoo_config(conf_file: str | Path, env_id: str) -> ZooConfig:
     policy = hyperparams.pop("policy")
     if isinstance(policy, str) and "." in policy:
         policy = get_class_by_name(policy)
-    for key in ("normalize", "frame_stack", "env_wrapper", "callback", "vec_env_wrapper"):
+    for key in ("normalize", "frame_stack", "env_wrapper", "vec_env_wrapper"):
         if hyperparams.pop(key, None):
             raise ValueError(f"{path} [{env_id}]: {key!r} is not supported by iomnav train.")
     if "policy_kwargs" in hyperparams:
@@ -69,6 +82,7 @@ def load_zoo_config(conf_file: str | Path, env_id: str) -> ZooConfig:
         n_timesteps=int(float(hyperparams.pop("n_timesteps"))),
         env_kwargs=_evaluate(hyperparams.pop("env_kwargs", {})) or {},
         monitor_kwargs=_evaluate(hyperparams.pop("monitor_kwargs", {})) or {},
+        callbacks=_callbacks(hyperparams.pop("callback", None)),
         algo_kwargs=hyperparams,
         raw=raw,
     )

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
-from iomnav_sb3.constants import DEFAULT_HORIZONS, HORIZON_STEP, VISIBILITY_DISTANCE
+from iomnav_sb3.constants import DEFAULT_HORIZONS, VISIBILITY_DISTANCE
+from iomnav_sb3.envs.options import checked_horizons, from_options
 
 
 @dataclass(frozen=True)
@@ -37,9 +38,7 @@ class SimulatorConfig:
     confidence_noise: float = 0.08
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "horizons", tuple(int(h) for h in self.horizons))
-        if not self.horizons or any(b - a != HORIZON_STEP for a, b in zip(self.horizons, self.horizons[1:])):
-            raise ValueError(f"horizons must be increasing in steps of {HORIZON_STEP} degrees, got {self.horizons}.")
+        object.__setattr__(self, "horizons", checked_horizons(self.horizons))
         positive = ("visibility_distance", "camera_height", "field_of_view", "max_depth", "detection_range")
         for name in positive:
             if not getattr(self, name) > 0:
@@ -53,8 +52,4 @@ class SimulatorConfig:
     @classmethod
     def from_options(cls, options: dict[str, Any]) -> "SimulatorConfig":
         """Build from keyword options, rejecting unknown names with the list of known ones."""
-        known = {f.name for f in fields(cls)}
-        unknown = set(options) - known
-        if unknown:
-            raise ValueError(f"Unknown simulator option(s) {sorted(unknown)}; known: {sorted(known)}.")
-        return cls(**options)
+        return from_options(cls, options, "simulator")

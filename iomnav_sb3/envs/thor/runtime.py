@@ -12,11 +12,12 @@ import threading
 import time
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
-from iomnav_sb3.constants import DEFAULT_HORIZONS, GRID_SIZE, HORIZON_STEP, ROTATION_STEP, VISIBILITY_DISTANCE
+from iomnav_sb3.constants import DEFAULT_HORIZONS, GRID_SIZE, ROTATION_STEP, VISIBILITY_DISTANCE
+from iomnav_sb3.envs.options import checked_horizons, from_options
 from iomnav_sb3.envs.scenes import parse_scene
 
 PLATFORMS = ("Linux64", "CloudRendering")
@@ -65,9 +66,7 @@ class ThorConfig:
     check_timeout: float = 10.0
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "horizons", tuple(int(h) for h in self.horizons))
-        if not self.horizons or any(b - a != HORIZON_STEP for a, b in zip(self.horizons, self.horizons[1:])):
-            raise ValueError(f"horizons must be increasing in steps of {HORIZON_STEP} degrees, got {self.horizons}.")
+        object.__setattr__(self, "horizons", checked_horizons(self.horizons))
         if self.platform not in (None, *PLATFORMS):
             raise ValueError(f"Unknown platform {self.platform!r}; choose from {PLATFORMS} or None.")
         for name in ("width", "height", "visibility_distance", "start_timeout", "action_timeout", "check_timeout"):
@@ -77,11 +76,7 @@ class ThorConfig:
     @classmethod
     def from_options(cls, options: dict[str, Any]) -> "ThorConfig":
         """Build from keyword options, rejecting unknown names with the list of known ones."""
-        known = {f.name for f in fields(cls)}
-        unknown = set(options) - known
-        if unknown:
-            raise ValueError(f"Unknown thor backend option(s) {sorted(unknown)}; known: {sorted(known)}.")
-        return cls(**options)
+        return from_options(cls, options, "thor backend")
 
 
 def _bounded(check: Callable[[], T], timeout: float, what: str) -> T:
