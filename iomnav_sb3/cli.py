@@ -11,6 +11,7 @@ from typing import Any
 import yaml
 
 from iomnav_sb3.evaluation.episodes import EPISODES_PER_ROOM_TYPE
+from iomnav_sb3.training.imitation import ImitationConfig
 
 
 def _key_values(pairs: list[str] | None) -> dict[str, Any]:
@@ -35,9 +36,9 @@ def _add_training_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timesteps", type=int, default=None, help="RL steps (default: the config's n_timesteps)")
     parser.add_argument("--n-envs", type=int, default=None, help="parallel envs (default: the config's n_envs)")
     parser.add_argument("--vec-env", default="dummy", choices=("dummy", "subproc"), help="subproc: one process per env (for slow backends)")
-    parser.add_argument("--imitation-episodes", type=int, default=2000, help="expert episodes for pre-training (0: none)")
-    parser.add_argument("--imitation-epochs", type=int, default=4)
-    parser.add_argument("--exploration", type=float, default=0.25, help="share of random actions in expert episodes")
+    parser.add_argument("--imitation-episodes", type=int, default=ImitationConfig.episodes, help="expert episodes for pre-training (0: none)")
+    parser.add_argument("--imitation-epochs", type=int, default=ImitationConfig.epochs)
+    parser.add_argument("--exploration", type=float, default=ImitationConfig.exploration, help="share of random actions in expert episodes")
 
 
 def _add_protocol_arguments(parser: argparse.ArgumentParser, default_episodes: int) -> None:

@@ -21,7 +21,7 @@ PPO_SETTINGS: dict[str, Any] = dict(
     n_steps=128,
     batch_size=256,
     n_epochs=4,
-    learning_rate=3e-4,
+    learning_rate=1e-4,  # the paper's; gentle enough to fine-tune an imitation-trained policy
     gamma=0.99,
     gae_lambda=0.95,
     clip_range=0.2,
@@ -40,8 +40,9 @@ ABLATIONS: dict[str, dict[str, str]] = {
     "iom_rm": dict(obstacle_memory="iom", target_aggregation="mean", reward="iom"),
     "ntma_rm": dict(obstacle_memory="none", target_aggregation="ntma", reward="iom"),
     "full": dict(obstacle_memory="iom", target_aggregation="ntma", reward="iom"),
-    "grid_map": dict(obstacle_memory="grid_map", target_aggregation="ntma", reward="iom"),
-    "tamsa": dict(obstacle_memory="iom", target_aggregation="tamsa", reward="iom"),
+    # Tables 3 and 4 swap one module of the baseline: the grid map for the IOM, TAMSA for NTMA.
+    "grid_map": dict(obstacle_memory="grid_map", target_aggregation="mean", reward="sparse"),
+    "tamsa": dict(obstacle_memory="none", target_aggregation="tamsa", reward="sparse"),
 }
 
 

@@ -36,9 +36,9 @@ class ImitationConfig:
         seed: seed of the episodes and the exploration.
     """
 
-    episodes: int = 2000
+    episodes: int = 3000
     exploration: float = 0.25
-    epochs: int = 4
+    epochs: int = 25
     batch_episodes: int = 32
     learning_rate: float = 1e-3
     seed: int = 0

@@ -13,7 +13,7 @@ ObjectNav-IOM-v0:
   n_steps: 128
   batch_size: 256
   n_epochs: 4
-  learning_rate: !!float 3e-4
+  learning_rate: !!float 1e-4
   gamma: 0.99
   gae_lambda: 0.95
   clip_range: 0.2

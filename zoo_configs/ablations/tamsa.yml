@@ -1,19 +1,19 @@
-# Ablation row "tamsa": obstacle_memory=iom, target_aggregation=tamsa, reward=iom.
+# Ablation row "tamsa": obstacle_memory=none, target_aggregation=tamsa, reward=sparse.
 #   python -m rl_zoo3.train --algo ppo_lstm --env ObjectNav-IOM-v0 --gym-packages iomnav_sb3 \
 #     --conf-file zoo_configs/ablations/tamsa.yml --num-threads 1
 ObjectNav-IOM-v0:
   policy: iomnav_sb3.policies.IOMLstmPolicy
   callback: iomnav_sb3.policies.FastSequenceBuffer
-  policy_kwargs: "dict(features_extractor_kwargs=dict(obstacle_memory='iom', target_aggregation='tamsa'))"
+  policy_kwargs: "dict(features_extractor_kwargs=dict(obstacle_memory='none', target_aggregation='tamsa'))"
   env_kwargs:
-    reward: iom
+    reward: sparse
   monitor_kwargs: dict(info_keywords=('is_success',))
   n_timesteps: !!float 5e6
   n_envs: 8
   n_steps: 128
   batch_size: 256
   n_epochs: 4
-  learning_rate: !!float 3e-4
+  learning_rate: !!float 1e-4
   gamma: 0.99
   gae_lambda: 0.95
   clip_range: 0.2
