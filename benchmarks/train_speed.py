@@ -3,8 +3,8 @@
 Every model trains on the same env with the same n_envs / n_steps / batch_size / n_epochs; each is timed
 over whole rollouts (collection + update) after one warm-up rollout, with the env's scenes compiled
 beforehand. Ours uses the FastSequenceBuffer callback, as zoo_configs/ppo_lstm.yml does. Stock
-RecurrentPPO is slow, so it is timed over fewer rollouts. Also prints the per-step inference latency of
-IOMLstmPolicy (batch 1).
+RecurrentPPO is slow, so it is timed over fewer rollouts. For scale, also PPO with IOMMultiInputPolicy
+(the same extractor without the LSTM), and the per-step inference latency of IOMLstmPolicy (batch 1).
 
 With a random policy most episodes end at an early Done, so sequences are short, which flatters stock
 RecurrentPPO (its LSTM loops over the longest sequence of each minibatch). ``--long-episodes`` turns
@@ -30,7 +30,7 @@ from stable_baselines3.common.env_util import make_vec_env
 
 import iomnav_sb3  # noqa: F401  (registers the envs)
 from iomnav_sb3.constants import DONE, ROTATE_RIGHT
-from iomnav_sb3.policies import FastSequenceBuffer, IOMLstmPolicy
+from iomnav_sb3.policies import FastSequenceBuffer, IOMLstmPolicy, IOMMultiInputPolicy
 
 
 class NoDone(gym.ActionWrapper):
@@ -81,6 +81,7 @@ def main() -> None:
         "stock RecurrentPPO(MultiInputLstmPolicy)": (RecurrentPPO, "MultiInputLstmPolicy", args.stock_rollouts, None),
         "RecurrentPPO(IOMLstmPolicy)": (RecurrentPPO, IOMLstmPolicy, args.rollouts, FastSequenceBuffer()),
         "PPO(MultiInputPolicy)": (PPO, "MultiInputPolicy", args.rollouts, None),
+        "PPO(IOMMultiInputPolicy)": (PPO, IOMMultiInputPolicy, args.rollouts, None),  # same extractor, no LSTM
     }
     gym.make(args.env).unwrapped.load_scenes()  # compile every scene once (cached per process)
     setting = f"n_envs={args.n_envs} n_steps={args.n_steps} batch_size={args.batch_size} n_epochs={args.n_epochs}"
@@ -93,7 +94,7 @@ def main() -> None:
             models[name] = algo(policy, env, **hyper)
             speed[name] = steps_per_second(models[name], rollouts, callback)
             print(f"[{threads} thread(s)] {name}: {speed[name]:.1f} steps/s")
-        stock, ours, ppo = speed.values()
+        stock, ours, ppo, _ = speed.values()
         print(f"[{threads} thread(s)] ours / stock = {ours / stock:.1f}x, ours / PPO = {ours / ppo:.2f}x")
         latency = inference_latency_ms(models["RecurrentPPO(IOMLstmPolicy)"], args.env)
         print(f"[{threads} thread(s)] IOMLstmPolicy inference (batch 1): {latency:.3f} ms/step")

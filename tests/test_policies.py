@@ -180,7 +180,7 @@ def test_ntma_matches_formula_9_computed_head_by_head(batch):
     with th.no_grad():
         ntma.head_mix.copy_(th.tensor([0.7, -0.2, 0.4, 0.1]))
     memory, mask, pose, goal = batch["target_memory"], batch["target_mask"], batch["pose"], batch["goal"]
-    t_hat = ntma.memory(memory, pose)
+    t_hat = ntma.memory(memory, mask, pose)
     p_hat = ntma.query_net(th.cat((ntma.semantic(goal), pose), dim=-1))
     d_k = 32 // 4
     w_q, w_k = ntma.query.weight.T, ntma.key.weight.T  # x @ W, as in the paper

@@ -31,8 +31,9 @@ def relative_iom(iom: th.Tensor, pose: th.Tensor, mask: th.Tensor) -> th.Tensor:
     return th.cat((iom[..., :NUM_CODES], position), dim=-1) * mask.unsqueeze(-1)
 
 
-def relative_memory(memory: th.Tensor, pose: th.Tensor) -> th.Tensor:
-    """Target-memory rows (B, tau, 9) as (B, tau, 11): detection, dx, dz, sin/cos of yaw and pitch offsets."""
-    offset = memory[..., 5:] - pose[:, None, :]
+def relative_memory(rows: th.Tensor, poses: th.Tensor) -> th.Tensor:
+    """Target-memory rows (..., 9), each with the agent's current pose (..., 4), as (..., 11): detection,
+    dx, dz, sin/cos of the yaw and pitch offsets."""
+    offset = rows[..., 5:] - poses
     angles = offset[..., 2:]
-    return th.cat((memory[..., :5], offset[..., :2], th.sin(angles), th.cos(angles)), dim=-1)
+    return th.cat((rows[..., :5], offset[..., :2], th.sin(angles), th.cos(angles)), dim=-1)

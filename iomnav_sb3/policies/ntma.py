@@ -10,13 +10,16 @@ from torch import nn
 from iomnav_sb3.policies.target_embedding import TargetEmbedding
 
 
+_MASKED_SCORE = 1e9  # subtracted from the scores of empty rows: finite, so an empty memory stays NaN-free
+
+
 class NTMA(nn.Module):
     """F_t: target memory weighted by a cross-attention with the target semantic.
 
     p = MLP(goal) (64); P-hat = MLP([p, pose]) (``dim``); per head i, Q_i = P-hat W_i^Q, K_i = T-hat W_i^K and
     h_i = softmax(Q_i K_i^T / sqrt(d_k)) over the filled rows only. The head maps are mixed by W^O (one
     weight per head, initialised to their mean) into one map over the rows, which weights
-    V = T-hat W^V. Empty rows get zero weight in every head, so an empty memory gives zeros.
+    V = T-hat W^V. Empty rows get zero weight in every head (and a zero T-hat), so an empty memory gives zeros.
     :attr:`last_attention` holds the last mixed map (B, tau), oldest row first.
     """
 
@@ -40,20 +43,17 @@ class NTMA(nn.Module):
         self.last_attention: th.Tensor | None = None
 
     def forward(self, memory: th.Tensor, mask: th.Tensor, pose: th.Tensor, goal: th.Tensor) -> th.Tensor:
-        # Same values as formula (9), in a cheaper order (the projections are linear and bias-free):
-        # Q_i K_i^T = T-hat (W_i^K Q_i^T), and w (T-hat W^V) = (w T-hat) W^V, so no row is projected.
-        batch, dim = memory.shape[0], self.out_dim
-        t_hat = self.memory(memory, pose)  # (B, tau, dim)
+        batch = memory.shape[0]
+        t_hat = self.memory(memory, mask, pose)  # (B, tau, dim)
         p_hat = self.query_net(th.cat((self.semantic(goal), pose), dim=-1))
-        query = self.query(p_hat).view(batch, self.heads, 1, -1).transpose(0, 1)  # (heads, B, 1, d_k)
-        key_weight = self.key.weight.view(self.heads, 1, -1, dim)  # (heads, 1, d_k, dim)
-        folded = (query @ key_weight).squeeze(2).permute(1, 2, 0)  # (B, dim, heads)
-        scores = (t_hat @ folded).transpose(1, 2) * self.scale  # (B, heads, tau)
-        mask = mask.unsqueeze(1)
-        heads = th.softmax(scores.masked_fill(mask == 0, th.finfo(scores.dtype).min), dim=-1) * mask
-        weights = self.head_mix @ self._dropout(heads)  # (B, tau)
+        query = self.query(p_hat).view(batch, self.heads, 1, -1)  # (B, heads, 1, d_k)
+        key = self.key(t_hat).view(batch, -1, self.heads, query.shape[-1]).transpose(1, 2)  # (B, heads, tau, d_k)
+        # Broadcast products, not batched matmuls: several times faster for these tiny matrices on CPU.
+        scores = (query * key).sum(dim=-1) * self.scale + (mask.unsqueeze(1) - 1.0) * _MASKED_SCORE
+        heads = th.softmax(scores, dim=-1) * mask.unsqueeze(1)  # (B, heads, tau), zero on empty rows
+        weights = (self._dropout(heads) * self.head_mix.view(1, -1, 1)).sum(dim=1)  # cat(h_i) W^O: (B, tau)
         self.last_attention = weights.detach()
-        return self.value((weights.unsqueeze(1) @ t_hat).squeeze(1))
+        return self.value((weights.unsqueeze(-1) * t_hat).sum(dim=1))  # w V = (w T-hat) W^V
 
     def _dropout(self, heads: th.Tensor) -> th.Tensor:
         """Inverted dropout from a uniform draw: same as ``nn.Dropout``, about 5x faster than its CPU kernel."""

@@ -9,7 +9,7 @@ from iomnav_sb3.policies.target_embedding import TargetEmbedding
 
 
 class TAMSA(nn.Module):
-    """T-hat with empty rows zeroed, convolved along the memory with each (odd) kernel size, same padding,
+    """T-hat (zero on empty rows), convolved along the memory with each (odd) kernel size, same padding,
     ReLU, averaged over the full (padded) length, concatenated and projected to ``dim``.
     """
 
@@ -21,5 +21,5 @@ class TAMSA(nn.Module):
         self.project = nn.Sequential(nn.Linear(dim * len(kernels), dim), nn.ReLU())
 
     def forward(self, memory: th.Tensor, mask: th.Tensor, pose: th.Tensor, goal: th.Tensor) -> th.Tensor:
-        t_hat = (self.memory(memory, pose) * mask.unsqueeze(-1)).transpose(1, 2)
+        t_hat = self.memory(memory, mask, pose).transpose(1, 2)
         return self.project(th.cat([th.relu(conv(t_hat)).mean(dim=-1) for conv in self.convs], dim=-1))
