@@ -43,7 +43,8 @@ class NTMA(nn.Module):
         self.last_attention: th.Tensor | None = None
 
     def forward(self, memory: th.Tensor, mask: th.Tensor, pose: th.Tensor, goal: th.Tensor) -> th.Tensor:
-        batch = memory.shape[0]
+        (batch, size), rows = mask.shape, _rows_in_use(mask)
+        memory, mask = memory[:, :rows], mask[:, :rows]  # the rows after are empty in every sample
         t_hat = self.memory(memory, mask, pose)  # (B, tau, dim)
         p_hat = self.query_net(th.cat((self.semantic(goal), pose), dim=-1))
         query = self.query(p_hat).view(batch, self.heads, 1, -1)  # (B, heads, 1, d_k)
@@ -52,7 +53,7 @@ class NTMA(nn.Module):
         scores = (query * key).sum(dim=-1) * self.scale + (mask.unsqueeze(1) - 1.0) * _MASKED_SCORE
         heads = th.softmax(scores, dim=-1) * mask.unsqueeze(1)  # (B, heads, tau), zero on empty rows
         weights = (self._dropout(heads) * self.head_mix.view(1, -1, 1)).sum(dim=1)  # cat(h_i) W^O: (B, tau)
-        self.last_attention = weights.detach()
+        self.last_attention = nn.functional.pad(weights.detach(), (0, size - rows))
         return self.value((weights.unsqueeze(-1) * t_hat).sum(dim=1))  # w V = (w T-hat) W^V
 
     def _dropout(self, heads: th.Tensor) -> th.Tensor:
@@ -60,6 +61,11 @@ class NTMA(nn.Module):
         if not self.training or self.dropout == 0.0:
             return heads
         return heads * (th.rand_like(heads) >= self.dropout) / (1.0 - self.dropout)
+
+
+def _rows_in_use(mask: th.Tensor) -> int:
+    """1 + the index of the last row filled in any sample of ``mask`` (B, tau); at least 1."""
+    return int((mask > 0).any(dim=0).cumsum(dim=0).argmax()) + 1
 
 
 def _mlp(in_dim: int, hidden_dim: int, out_dim: int) -> nn.Sequential:
