@@ -137,7 +137,7 @@ def cmd_tune(args: argparse.Namespace) -> None:
 
     settings = TuneSettings(
         out_dir=args.out, algo=args.algo, env_id=args.env, conf_file=args.conf_file, timesteps=args.timesteps,
-        n_envs=args.n_envs, seed=args.seed, imitation=_imitation(args), metric=args.metric, per_room_type=args.episodes,
+        n_envs=args.n_envs, vec_env=args.vec_env, seed=args.seed, imitation=_imitation(args), metric=args.metric, per_room_type=args.episodes,
         repeats=args.repeats, n_evaluations=args.n_evaluations, fixed=_key_values(args.fixed),
     )
     study = tune(settings, _storage(args), args.n_trials, args.sampler, args.pruner)

@@ -46,6 +46,7 @@ METRICS = ("sr", "spl")
 TRIAL_CONFIG = "config.yml"
 NO_TRAINER_EVAL = 2**62  # trials evaluate themselves (and report to Optuna), not through the trainer's callback
 LIVE = (TrialState.WAITING, TrialState.RUNNING, TrialState.COMPLETE)
+POLL_S = 5  # how often an idle ablation worker looks for jobs to take over
 
 
 @dataclass(frozen=True)
@@ -161,6 +162,7 @@ class TuneSettings:
     conf_file: str | None = None  # None: <algo>.yml
     timesteps: int | None = None  # None: the config's n_timesteps
     n_envs: int | None = None
+    vec_env: str = "dummy"
     seed: int = 0
     imitation: dict[str, Any] | None = None
     metric: str = "sr"
@@ -229,7 +231,7 @@ def trial_train_settings(settings: TuneSettings, params: dict[str, Any], run_dir
     return TrainSettings(
         run_dir=str(run_dir), algo=settings.algo, env_id=settings.env_id,
         conf_file=str(write_trial_config(settings, params, run_dir)), timesteps=settings.total_timesteps,
-        n_envs=settings.n_envs, seed=settings.seed, imitation=settings.imitation, eval_freq=NO_TRAINER_EVAL,
+        n_envs=settings.n_envs, vec_env=settings.vec_env, seed=settings.seed, imitation=settings.imitation, eval_freq=NO_TRAINER_EVAL,
         eval_episodes_per_room_type=settings.per_room_type,
         checkpoint_freq=settings.total_timesteps // settings.n_evaluations,
     )
@@ -331,7 +333,7 @@ def run_ablation_worker(settings: AblationSettings, rows: list[str], seeds: list
         if any(t.state == TrialState.WAITING for t in ours):
             study.optimize(objective, n_trials=1)
         elif ours and storage.heartbeats:  # running elsewhere: wait, in case its worker dies
-            time.sleep(storage.heartbeat_interval)
+            time.sleep(min(POLL_S, storage.heartbeat_interval))
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
                 fail_stale_trials(study)

@@ -1,0 +1,219 @@
+"""Distributed tuning and ablation on Optuna: a real PostgreSQL server on loopback, worker
+subprocesses sharing one study, a worker killed mid-job, storage errors."""
+
+import glob
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import optuna
+import pytest
+import yaml
+from optuna.trial import TrialState
+
+from iomnav_sb3.cli import main
+from iomnav_sb3.experiments.ablation import AblationJob
+from iomnav_sb3.experiments.tuning import (
+    StorageSettings, TuneSettings, enqueue_jobs, fail_dead_local_trials, load_study, open_storage, trial_train_settings,
+)
+from iomnav_sb3.policies import IOMNavExtractor
+from iomnav_sb3.training.trainer import load_run_model, train
+
+TINY = Path(__file__).parent / "configs" / "tiny.yml"
+FAST = ["--fixed", "n_steps=64", "--fixed", "batch_size=64", "--fixed", "n_epochs=2", "--fixed", "features_dim=64",
+        "--fixed", "lstm_hidden_size=32"]
+# `iomnav ablate` with the ablation rows read from argv[1] (tiny rows instead of zoo_configs/ablations).
+ABLATE = ("import sys; from pathlib import Path; import iomnav_sb3.experiments.ablation as a; "
+          "a.ABLATION_DIR = Path(sys.argv[1]); from iomnav_sb3.cli import main; sys.exit(main(sys.argv[2:]))")
+WORKER_TIMEOUT_S = 240
+
+
+def _pg_bin() -> Path | None:
+    found = shutil.which("initdb") or next(iter(sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb"), reverse=True)), None)
+    return Path(found).parent if found else None
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def postgres():
+    """A throw-away PostgreSQL server on 127.0.0.1 (as the postgres user when run as root); yields a
+    function that creates a database and returns its URL."""
+    bin_dir = _pg_bin()
+    if bin_dir is None:
+        pytest.skip("PostgreSQL server binaries (initdb, pg_ctl) not found: apt-get install -y postgresql")
+    as_user = ["runuser", "-u", "postgres", "--"] if os.geteuid() == 0 else []
+    root = Path(tempfile.mkdtemp(prefix="iomnav-pg-"))
+    data = root / "data"
+    if as_user:
+        shutil.chown(root, "postgres")
+    port = _free_port()
+
+    def run(*command):
+        subprocess.run([*as_user, *command], check=True, capture_output=True, timeout=60)
+
+    run(str(bin_dir / "initdb"), "-D", str(data), "-U", "postgres", "--auth=trust", "-E", "UTF8")
+    run(str(bin_dir / "pg_ctl"), "-D", str(data), "-l", str(root / "log"), "-w", "-t", "30", "start",
+        "-o", f"-p {port} -k {root} -c listen_addresses=127.0.0.1 -c fsync=off")
+    import psycopg2
+
+    def create_database(name: str) -> str:
+        connection = psycopg2.connect(host="127.0.0.1", port=port, user="postgres", dbname="postgres", connect_timeout=10)
+        connection.autocommit = True
+        connection.cursor().execute(f"CREATE DATABASE {name}")
+        connection.close()
+        return f"postgresql://postgres@127.0.0.1:{port}/{name}"
+
+    yield create_database
+    run(str(bin_dir / "pg_ctl"), "-D", str(data), "-m", "immediate", "-w", "stop")
+    shutil.rmtree(root, ignore_errors=True)
+
+
+def _start(args: list[str], log: Path) -> subprocess.Popen:
+    return subprocess.Popen(args, stdout=log.open("w"), stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+
+def _finish(workers: list[subprocess.Popen], logs: list[Path]) -> list[str]:
+    for worker in workers:
+        try:
+            worker.wait(timeout=WORKER_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            worker.kill()
+    outputs = [log.read_text() for log in logs]
+    for worker, output in zip(workers, outputs):
+        assert worker.returncode == 0, output[-3000:]
+    return outputs
+
+
+def _ablate(rows_dir: Path, out: Path, url: str, rows: list[str], seeds: list[str], *extra: str) -> list[str]:
+    return [sys.executable, "-c", ABLATE, str(rows_dir), "ablate", "--rows", *rows, "--seeds", *seeds, "--out", str(out),
+            "--storage", url, "--study-name", "ablation", "--timesteps", "64", "--imitation-episodes", "0",
+            "--split", "val", "--episodes", "1", "--repeats", "1", "--heartbeat-interval", "1", "--grace-period", "3", *extra]
+
+
+@pytest.fixture
+def rows_dir(tmp_path):
+    """Two tiny ablation rows: IOM + NTMA, and no obstacle memory."""
+    base = yaml.safe_load(TINY.read_text())
+    entry = base["ObjectNav-IOM-v0"]
+    for row, memory in (("tiny_full", "iom"), ("tiny_none", "none")):
+        entry["policy_kwargs"] = f"dict(lstm_hidden_size=32, features_extractor_kwargs=dict(obstacle_memory='{memory}', features_dim=64))"
+        (tmp_path / "rows").mkdir(exist_ok=True)
+        (tmp_path / "rows" / f"{row}.yml").write_text(yaml.safe_dump(base))
+    return tmp_path / "rows"
+
+
+def test_two_tune_workers_share_a_study(postgres, tmp_path):
+    url = postgres("tune")
+    command = ["iomnav", "tune", "--conf-file", str(TINY), "--timesteps", "64", "--imitation-episodes", "0",
+               "--episodes", "1", "--n-trials", "2", "--n-evaluations", "2", "--metric", "spl", "--out", str(tmp_path / "runs"),
+               "--storage", url, "--study-name", "tiny", "--heartbeat-interval", "5", *FAST]
+    logs = [tmp_path / f"worker{i}.log" for i in range(2)]
+    outputs = _finish([_start(command, log) for log in logs], logs)
+    assert all("Best trial" in output for output in outputs)
+
+    study = optuna.load_study(study_name="tiny", storage=open_storage(StorageSettings(url, "tiny")))
+    trials = study.get_trials()
+    assert len(trials) == 4 and all(t.state == TrialState.COMPLETE for t in trials)
+    workers = [t.user_attrs["worker"] for t in trials]
+    assert len(set(workers)) == 2 and all(workers.count(w) == 2 for w in workers)  # 2 trials each, none twice
+    assert sorted(t.user_attrs["run_dir"] for t in trials) == sorted(str(tmp_path / "runs" / "tiny" / f"trial_{t.number}") for t in trials)
+    assert all(sorted(t.intermediate_values) == [1, 2] and t.value == t.user_attrs["spl"] for t in trials)
+    assert len({t.params["learning_rate"] for t in trials}) == 4 and all(t.params["n_steps"] == 64 for t in trials)
+
+    best = study.best_trial
+    model, _, _ = load_run_model(best.user_attrs["run_dir"])
+    assert isinstance(model.policy.features_extractor, IOMNavExtractor)
+    settings = TuneSettings(out_dir=str(tmp_path), conf_file=str(TINY), timesteps=64, per_room_type=1)
+    rebuilt = train(trial_train_settings(settings, best.params, tmp_path / "best"), progress_bar=False)
+    assert rebuilt.lr_schedule(1.0) == best.params["learning_rate"] and rebuilt.n_steps == 64
+    assert rebuilt.policy.lstm_actor.hidden_size == 32 and rebuilt.policy.features_extractor.features_dim == 64
+
+
+def test_two_ablation_workers_run_each_job_once(postgres, tmp_path, rows_dir):
+    url = postgres("ablation")
+    command = _ablate(rows_dir, tmp_path / "out", url, ["tiny_full", "tiny_none"], ["0", "1"])
+    logs = [tmp_path / f"worker{i}.log" for i in range(2)]
+    outputs = _finish([_start(command, log) for log in logs], logs)
+
+    study = load_study(StorageSettings(url, "ablation"))
+    done = [t for t in study.get_trials() if t.state == TrialState.COMPLETE]
+    assert sorted(t.user_attrs["job"] for t in done) == ["tiny_full_seed0", "tiny_full_seed1", "tiny_none_seed0", "tiny_none_seed1"]
+    assert not [t for t in study.get_trials() if t.state in (TrialState.FAIL, TrialState.RUNNING, TrialState.WAITING)]
+    assert len({t.user_attrs["worker"] for t in done}) == 2  # both workers took jobs
+    table = (tmp_path / "out" / "comparison.md").read_text()
+    assert all(table in output for output in outputs)  # each worker printed the full table
+    assert "| tiny_full | 2 |" in table and "| tiny_none | 2 |" in table
+
+    again = subprocess.run(command, capture_output=True, text=True, timeout=WORKER_TIMEOUT_S)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "queued 0 of 4 jobs" in again.stdout and table in again.stdout
+    assert len(study.get_trials()) == len(load_study(StorageSettings(url, "ablation")).get_trials())
+
+
+def test_killed_worker_job_is_retried_by_another(postgres, tmp_path, rows_dir):
+    url = postgres("killed")
+    out = tmp_path / "out"
+    command = _ablate(rows_dir, out, url, ["tiny_full"], ["0"], "--timesteps", "512", "--eval-freq", "128")
+    first = _start(command, tmp_path / "first.log")
+    checkpoints = out / "runs" / "tiny_full_seed0" / "checkpoints"
+    deadline = time.monotonic() + WORKER_TIMEOUT_S
+    while not list(checkpoints.glob("model_*[0-9].zip")) and first.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert first.poll() is None, (tmp_path / "first.log").read_text()[-3000:]
+    second = _start(command, tmp_path / "second.log")
+    while "queued 0 of 1 jobs" not in (tmp_path / "second.log").read_text() and time.monotonic() < deadline:
+        time.sleep(0.2)  # until it finds the job running and waits
+    first.send_signal(signal.SIGKILL)
+    first.wait()
+    [output] = _finish([second], [tmp_path / "second.log"])
+
+    trials = load_study(StorageSettings(url, "ablation")).get_trials()
+    assert [t.state for t in trials] == [TrialState.FAIL, TrialState.COMPLETE]
+    assert trials[1].system_attrs["failed_trial"] == trials[0].number
+    assert trials[0].user_attrs["worker"] != trials[1].user_attrs["worker"]
+    assert "Resuming from" in output and "| tiny_full | 1 |" in output
+    model, _, _ = load_run_model(out / "runs" / "tiny_full_seed0")
+    assert model.num_timesteps >= 512
+
+
+def test_journal_storage_requeues_jobs_of_dead_local_workers(tmp_path):
+    storage = StorageSettings(str(tmp_path / "journal.log"), "jobs")
+    study = load_study(storage)
+    jobs = [AblationJob("full", 0), AblationJob("full", 1)]
+    assert enqueue_jobs(study, jobs) == jobs and enqueue_jobs(study, jobs) == []
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    trial = study.ask()  # the worker popped a job, then was killed
+    trial.set_user_attr("worker", f"{socket.gethostname()}:{dead.pid}")
+    alive = study.ask()
+    alive.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
+    fail_dead_local_trials(study)
+    states = {t.number: t.state for t in study.get_trials()}
+    assert states == {trial.number: TrialState.FAIL, alive.number: TrialState.RUNNING}
+    assert enqueue_jobs(study, jobs) == [AblationJob(trial.user_attrs["row"], trial.user_attrs["seed"])]
+
+
+def test_storage_errors_are_clear_and_quick(tmp_path, capsys):
+    port = _free_port()
+    begin = time.monotonic()
+    with pytest.raises(ValueError, match=rf"Cannot reach the study database postgresql\+psycopg2://u:\*\*\*@127.0.0.1:{port}/db .*createdb"):
+        open_storage(StorageSettings(f"postgresql://u:secret@127.0.0.1:{port}/db", "s"))
+    assert time.monotonic() - begin < 15
+    for bad in ("postgresql:/u@host/db", "nosuchdb://host/db", "postgresql://u@host:port/db"):
+        with pytest.raises(ValueError, match="Bad storage URL"):
+            open_storage(StorageSettings(bad, "s"))
+    assert main(["tune", "--storage", "postgresql:/u@host/db", "--timesteps", "64"]) == 2
+    assert "Bad storage URL 'postgresql:/u@host/db'" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="metric"):
+        TuneSettings(out_dir=str(tmp_path), metric="reward", timesteps=64)
