@@ -9,7 +9,6 @@ from torch import nn
 
 from iomnav_sb3.policies.target_embedding import TargetEmbedding
 
-
 _MASKED_SCORE = 1e9  # subtracted from the scores of empty rows: finite, so an empty memory stays NaN-free
 
 
