@@ -18,9 +18,11 @@ import yaml
 from optuna.trial import TrialState
 
 from iomnav_sb3.cli import main
-from iomnav_sb3.experiments.ablation import AblationJob
+from iomnav_sb3.experiments import ablation
+from iomnav_sb3.experiments.ablation import AblationJob, AblationSettings
 from iomnav_sb3.experiments.tuning import (
-    StorageSettings, TuneSettings, enqueue_jobs, fail_dead_local_trials, load_study, open_storage, trial_train_settings,
+    StorageSettings, TuneSettings, enqueue_jobs, load_study, open_storage, run_ablation_worker, take_over_dead_workers,
+    trial_train_settings,
 )
 from iomnav_sb3.policies import IOMNavExtractor
 from iomnav_sb3.training.trainer import load_run_model, train
@@ -140,7 +142,7 @@ def test_two_tune_workers_share_a_study(postgres, tmp_path):
     assert rebuilt.policy.lstm_actor.hidden_size == 32 and rebuilt.policy.features_extractor.features_dim == 64
 
 
-def test_two_ablation_workers_run_each_job_once(postgres, tmp_path, rows_dir):
+def test_two_ablation_workers_run_each_job_once(postgres, tmp_path, rows_dir, monkeypatch, capsys):
     url = postgres("ablation")
     command = _ablate(rows_dir, tmp_path / "out", url, ["tiny_full", "tiny_none"], ["0", "1"])
     logs = [tmp_path / f"worker{i}.log" for i in range(2)]
@@ -155,9 +157,10 @@ def test_two_ablation_workers_run_each_job_once(postgres, tmp_path, rows_dir):
     assert all(table in output for output in outputs)  # each worker printed the full table
     assert "| tiny_full | 2 |" in table and "| tiny_none | 2 |" in table
 
-    again = subprocess.run(command, capture_output=True, text=True, timeout=WORKER_TIMEOUT_S)
-    assert again.returncode == 0, again.stderr[-3000:]
-    assert "queued 0 of 4 jobs" in again.stdout and table in again.stdout
+    monkeypatch.setattr(ablation, "ABLATION_DIR", rows_dir)  # a rerun, in this process
+    settings = AblationSettings(out_dir=str(tmp_path / "out"), timesteps=64, split="val", per_room_type=1, repeats=1)
+    assert run_ablation_worker(settings, ["tiny_full", "tiny_none"], [0, 1], StorageSettings(url, "ablation", 1, 3)) == table
+    assert "queued 0 of 4 jobs" in capsys.readouterr().out
     assert len(study.get_trials()) == len(load_study(StorageSettings(url, "ablation")).get_trials())
 
 
@@ -188,6 +191,7 @@ def test_killed_worker_job_is_retried_by_another(postgres, tmp_path, rows_dir):
 
 
 def test_journal_storage_requeues_jobs_of_dead_local_workers(tmp_path):
+    """A journal file has no heartbeats: a job whose worker process is gone is queued again."""
     storage = StorageSettings(str(tmp_path / "journal.log"), "jobs")
     study = load_study(storage)
     jobs = [AblationJob("full", 0), AblationJob("full", 1)]
@@ -198,10 +202,11 @@ def test_journal_storage_requeues_jobs_of_dead_local_workers(tmp_path):
     trial.set_user_attr("worker", f"{socket.gethostname()}:{dead.pid}")
     alive = study.ask()
     alive.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
-    fail_dead_local_trials(study)
-    states = {t.number: t.state for t in study.get_trials()}
-    assert states == {trial.number: TrialState.FAIL, alive.number: TrialState.RUNNING}
-    assert enqueue_jobs(study, jobs) == [AblationJob(trial.user_attrs["row"], trial.user_attrs["seed"])]
+    take_over_dead_workers(study, storage)
+    states = [(t.state, t.user_attrs["job"]) for t in study.get_trials()]
+    assert states == [(TrialState.FAIL, trial.user_attrs["job"]), (TrialState.RUNNING, alive.user_attrs["job"]),
+                      (TrialState.WAITING, trial.user_attrs["job"])]
+    assert enqueue_jobs(study, jobs) == []
 
 
 def test_storage_errors_are_clear_and_quick(tmp_path, capsys):
@@ -215,5 +220,7 @@ def test_storage_errors_are_clear_and_quick(tmp_path, capsys):
             open_storage(StorageSettings(bad, "s"))
     assert main(["tune", "--storage", "postgresql:/u@host/db", "--timesteps", "64"]) == 2
     assert "Bad storage URL 'postgresql:/u@host/db'" in capsys.readouterr().err
+    assert main(["ablate", "--rows", "nope", "--storage", str(tmp_path / "journal.log")]) == 2
+    assert "Unknown ablation row 'nope'" in capsys.readouterr().err
     with pytest.raises(ValueError, match="metric"):
         TuneSettings(out_dir=str(tmp_path), metric="reward", timesteps=64)

@@ -130,14 +130,15 @@ def _worker() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
 
 
-def fail_dead_local_trials(study: optuna.Study) -> None:
-    """Fail the running trials of workers of this machine that no longer exist (a killed worker on a
-    journal storage, which has no heartbeats), so they are queued again."""
-    host = socket.gethostname()
+def fail_dead_local_trials(study: optuna.Study) -> list[optuna.trial.FrozenTrial]:
+    """Fail (and return) the running trials whose worker ran on this machine and no longer exists."""
+    host, failed = socket.gethostname(), []
     for trial in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
         worker_host, _, pid = str(trial.user_attrs.get("worker", "")).rpartition(":")
         if worker_host == host and pid.isdigit() and not _pid_alive(int(pid)):
             study.tell(trial.number, state=TrialState.FAIL)
+            failed.append(trial)
+    return failed
 
 
 def _pid_alive(pid: int) -> bool:
@@ -319,27 +320,42 @@ def ablation_objective(settings: AblationSettings, study: optuna.Study):
     return objective
 
 
+def take_over_dead_workers(study: optuna.Study, storage: StorageSettings) -> None:
+    """Queue again the jobs of dead workers: those whose heartbeat stopped (database storage), or, on a
+    journal file (one machine, no heartbeats), those whose worker process no longer exists."""
+    if storage.heartbeats:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+            fail_stale_trials(study)  # the storage's retry callback queues them
+    else:
+        enqueue_jobs(study, [job for job in map(_job_of, fail_dead_local_trials(study)) if job is not None])
+
+
 def run_ablation_worker(settings: AblationSettings, rows: list[str], seeds: list[int], storage: StorageSettings) -> str:
     """Queue the jobs missing from the study, run queued jobs until none is waiting or running (taking
-    over those of dead workers), then write the comparison table."""
-    study = load_study(storage)
-    fail_dead_local_trials(study)
+    over those of dead workers), then write the comparison table. A job that raises is left failed
+    (the worker goes on; a rerun queues it again)."""
     jobs = jobs_for(rows, seeds)
+    for job in jobs:
+        settings.job_settings(job)  # unknown rows fail here, before anything is queued
+    study = load_study(storage)
+    take_over_dead_workers(study, storage)
     queued = enqueue_jobs(study, jobs)
     print(f"Study {storage.study_name!r}: queued {len(queued)} of {len(jobs)} jobs.")
     objective = ablation_objective(settings, study)
     while True:
         ours = [t for t in study.get_trials(deepcopy=False, states=(TrialState.WAITING, TrialState.RUNNING)) if _job_of(t) in jobs]
         if any(t.state == TrialState.WAITING for t in ours):
-            study.optimize(objective, n_trials=1)
-        elif ours and storage.heartbeats:  # running elsewhere: wait, in case its worker dies
+            study.optimize(objective, n_trials=1, catch=(Exception,))
+        elif ours:  # running in other workers: wait, in case one dies
             time.sleep(min(POLL_S, storage.heartbeat_interval))
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-                fail_stale_trials(study)
+            take_over_dead_workers(study, storage)
         else:
             break
     _write_missing_results(settings, study, jobs)
+    unfinished = [job.name for job in jobs if job_result(settings, job) is None]
+    if unfinished:
+        print(f"Not finished (failed; rerun to retry): {unfinished}")
     return write_comparison(settings, rows, seeds)
 
 
