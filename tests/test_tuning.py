@@ -168,18 +168,22 @@ def test_killed_worker_job_is_retried_by_another(postgres, tmp_path, rows_dir):
     url = postgres("killed")
     out = tmp_path / "out"
     command = _ablate(rows_dir, out, url, ["tiny_full"], ["0"], "--timesteps", "512", "--eval-freq", "128")
-    first = _start(command, tmp_path / "first.log")
+    logs = [tmp_path / f"worker{i}.log" for i in range(2)]
+    workers = [_start(command, log) for log in logs]
+    study = load_study(StorageSettings(url, "ablation"))
     checkpoints = out / "runs" / "tiny_full_seed0" / "checkpoints"
     deadline = time.monotonic() + WORKER_TIMEOUT_S
-    while not list(checkpoints.glob("model_*[0-9].zip")) and first.poll() is None and time.monotonic() < deadline:
+    holder = None
+    while holder is None and time.monotonic() < deadline:  # until one runs the job and the other waits
         time.sleep(0.2)
-    assert first.poll() is None, (tmp_path / "first.log").read_text()[-3000:]
-    second = _start(command, tmp_path / "second.log")
-    while "queued 0 of 1 jobs" not in (tmp_path / "second.log").read_text() and time.monotonic() < deadline:
-        time.sleep(0.2)  # until it finds the job running and waits
-    first.send_signal(signal.SIGKILL)
-    first.wait()
-    [output] = _finish([second], [tmp_path / "second.log"])
+        running = [t.user_attrs.get("worker", "") for t in study.get_trials(states=(TrialState.RUNNING,))]
+        ready = list(checkpoints.glob("model_*[0-9].zip")) and all("queued" in log.read_text() for log in logs)
+        holder = next((w for w in workers if running and running[0].endswith(f":{w.pid}")), None) if ready else None
+    assert holder is not None and holder.poll() is None, [log.read_text()[-2000:] for log in logs]
+    holder.send_signal(signal.SIGKILL)
+    holder.wait()
+    [survivor] = [w for w in workers if w is not holder]
+    [output] = _finish([survivor], [logs[workers.index(survivor)]])
 
     trials = load_study(StorageSettings(url, "ablation")).get_trials()
     assert [t.state for t in trials] == [TrialState.FAIL, TrialState.COMPLETE]
