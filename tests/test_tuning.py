@@ -228,3 +228,30 @@ def test_storage_errors_are_clear_and_quick(tmp_path, capsys):
     assert "Unknown ablation row 'nope'" in capsys.readouterr().err
     with pytest.raises(ValueError, match="metric"):
         TuneSettings(out_dir=str(tmp_path), metric="reward", timesteps=64)
+
+
+def test_rl_zoo3_optimize_keeps_the_extractor_class_but_not_its_kwargs(tmp_path, rows_dir):
+    """rl_zoo3 -optimize on our storage: its ppo_lstm sampler replaces policy_kwargs, so the
+    IOMLstmPolicy defaults give IOM + NTMA even for a row without obstacle memory (see docs/distributed.md)."""
+    journal = str(tmp_path / "zoo.log")  # rl_zoo3 takes a journal file by its .log suffix
+    study = load_study(StorageSettings(journal, "zoo"))
+    study.enqueue_trial({  # small values, so the trial takes seconds
+        "batch_size_pow": 6, "n_steps_pow": 6, "one_minus_gamma": 0.01, "one_minus_gae_lambda": 0.05, "learning_rate": 3e-4,
+        "ent_coef": 0.01, "clip_range": 0.2, "n_epochs": 1, "max_grad_norm": 0.5, "net_arch": "tiny", "activation_fn": "tanh",
+    })
+    zoo = subprocess.run(
+        [sys.executable, "-m", "rl_zoo3.train", "--algo", "ppo_lstm", "--env", "ObjectNav-IOM-v0", "--gym-packages", "iomnav_sb3",
+         "--conf-file", str(rows_dir / "tiny_none.yml"), "-optimize", "--storage", journal, "--study-name", "zoo",
+         "--n-trials", "1", "-n", "64", "--n-evaluations", "1", "--eval-episodes", "1", "--num-threads", "1",
+         "--optimization-log-path", str(tmp_path / "trials"), "-f", str(tmp_path / "logs")],
+        capture_output=True, text=True, timeout=WORKER_TIMEOUT_S,
+    )
+    # rl_zoo3 writes a CSV report at the end, which needs pandas (not a dependency of ours).
+    assert zoo.returncode == 0 or "pandas" in zoo.stderr.splitlines()[-1], zoo.stderr[-3000:]
+    assert [t.state for t in load_study(StorageSettings(journal, "zoo")).get_trials()] == [TrialState.COMPLETE]
+    from sb3_contrib import RecurrentPPO
+
+    policy = RecurrentPPO.load(tmp_path / "trials" / "trial_0" / "best_model.zip", device="cpu").policy
+    assert isinstance(policy.features_extractor, IOMNavExtractor)
+    assert type(policy.features_extractor.obstacle_memory).__name__ == "IOMEncoder"  # the row asked for none
+    assert policy.lstm_actor.hidden_size == 64 and policy.net_arch == {"pi": [64], "vf": [64]}  # not the row's 32
