@@ -174,21 +174,23 @@ def test_killed_worker_job_is_retried_by_another(postgres, tmp_path, rows_dir):
     checkpoints = out / "runs" / "tiny_full_seed0" / "checkpoints"
     deadline = time.monotonic() + WORKER_TIMEOUT_S
     holder = None
-    while holder is None and time.monotonic() < deadline:  # until one runs the job and the other waits
-        time.sleep(0.2)
+    while holder is None and time.monotonic() < deadline:  # until a worker runs the job and has saved a checkpoint
+        time.sleep(0.1)
         running = [t.user_attrs.get("worker", "") for t in study.get_trials(states=(TrialState.RUNNING,))]
-        ready = list(checkpoints.glob("model_*[0-9].zip")) and all("queued" in log.read_text() for log in logs)
-        holder = next((w for w in workers if running and running[0].endswith(f":{w.pid}")), None) if ready else None
-    assert holder is not None and holder.poll() is None, [log.read_text()[-2000:] for log in logs]
+        if running and list(checkpoints.glob("model_*[0-9].zip")):
+            holder = next(w for w in workers if running[0].endswith(f":{w.pid}"))
+    assert holder is not None, [log.read_text()[-2000:] for log in logs]
     holder.send_signal(signal.SIGKILL)
     holder.wait()
     [survivor] = [w for w in workers if w is not holder]
     [output] = _finish([survivor], [logs[workers.index(survivor)]])
 
     trials = load_study(StorageSettings(url, "ablation")).get_trials()
-    assert [t.state for t in trials] == [TrialState.FAIL, TrialState.COMPLETE]
-    assert trials[1].system_attrs["failed_trial"] == trials[0].number
-    assert trials[0].user_attrs["worker"] != trials[1].user_attrs["worker"]
+    [failed] = [t for t in trials if t.state == TrialState.FAIL]
+    [done] = [t for t in trials if t.state == TrialState.COMPLETE]
+    assert done.system_attrs["failed_trial"] == failed.number and done.user_attrs["worker"] != failed.user_attrs["worker"]
+    others = [t for t in trials if t not in (failed, done)]  # both workers queued the job at once: one copy yields
+    assert all(t.state == TrialState.PRUNED and t.user_attrs["duplicate"] for t in others)
     assert "Resuming from" in output and "| tiny_full | 1 |" in output
     model, _, _ = load_run_model(out / "runs" / "tiny_full_seed0")
     assert model.num_timesteps >= 512
