@@ -189,8 +189,9 @@ def test_killed_worker_job_is_retried_by_another(postgres, tmp_path, rows_dir):
     [failed] = [t for t in trials if t.state == TrialState.FAIL]
     [done] = [t for t in trials if t.state == TrialState.COMPLETE]
     assert done.system_attrs["failed_trial"] == failed.number and done.user_attrs["worker"] != failed.user_attrs["worker"]
-    others = [t for t in trials if t not in (failed, done)]  # both workers queued the job at once: one copy yields
-    assert all(t.state == TrialState.PRUNED and t.user_attrs["duplicate"] for t in others)
+    # Workers that start at once may both queue the job (one copy yields), or pick just after the queue ran dry.
+    others = [t for t in trials if t not in (failed, done)]
+    assert all(t.state == TrialState.PRUNED and ("duplicate" in t.user_attrs or "idle" in t.user_attrs) for t in others)
     assert "Resuming from" in output and "| tiny_full | 1 |" in output
     model, _, _ = load_run_model(out / "runs" / "tiny_full_seed0")
     assert model.num_timesteps >= 512
