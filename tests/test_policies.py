@@ -8,9 +8,13 @@ import pytest
 import torch as th
 from sb3_contrib import RecurrentPPO
 from sb3_contrib.common.recurrent.buffers import RecurrentDictRolloutBuffer
-from sb3_contrib.common.recurrent.policies import RecurrentActorCriticPolicy
+from sb3_contrib.common.recurrent.policies import (
+    RecurrentActorCriticPolicy,
+    RecurrentMultiInputActorCriticPolicy,
+)
 from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.policies import MultiInputActorCriticPolicy
 from torch import nn
 
 import iomnav_sb3  # noqa: F401  (registers the envs)
@@ -23,11 +27,12 @@ from iomnav_sb3.policies import (
     IOMNavExtractor,
     PaddedDictRolloutBuffer,
 )
-from iomnav_sb3.policies.geometry import iom_row_mask
+from iomnav_sb3.policies.geometry import iom_row_mask, relative_iom, relative_memory
 from iomnav_sb3.policies.grid_map import GridMapEncoder
 from iomnav_sb3.policies.iom import IOMEncoder
 from iomnav_sb3.policies.mean_memory import MeanMemory
 from iomnav_sb3.policies.ntma import NTMA
+from iomnav_sb3.policies.target_embedding import TargetEmbedding
 
 ENV_ID = "ObjectNav-IOM-v0"
 ENV_KWARGS = dict(scenes=["FloorPlan1", "FloorPlan201"])  # two scenes: compiled once, fast resets
@@ -147,6 +152,25 @@ def test_grid_map_marks_blocked_neighbour_cells():
     free, blocked = th.nonzero(grid[0, 0]).tolist(), th.nonzero(grid[0, 1]).tolist()
     assert sorted(free) == [[4, 3], [4, 4], [4, 5]]  # (row z, column x): start, agent, east of the agent
     assert blocked == [[5, 3]]
+
+
+def test_relative_iom_offsets_only_the_positions(batch):
+    iom, pose = batch["iom"], batch["pose"]
+    expected = th.cat((iom[..., :8], iom[..., 8:] - pose[:, None, :2]), dim=-1)
+    assert th.equal(relative_iom(iom, pose), expected)
+
+
+def test_target_embedding_equals_embedding_only_the_filled_rows(batch):
+    """Every row embedded, then masked: the same as embedding the filled rows and zeros elsewhere."""
+    th.manual_seed(0)
+    embedding = TargetEmbedding()
+    memory, mask, pose = batch["target_memory"], batch["target_mask"], batch["pose"]
+    filled = mask > 0
+    rows = relative_memory(memory[filled], pose.unsqueeze(1).expand(-1, memory.shape[1], -1)[filled])
+    embedded = th.relu(embedding.out(th.relu(embedding.hidden(rows))))
+    expected = th.zeros(*memory.shape[:2], 32).index_put((filled,), embedded)
+    th.testing.assert_close(embedding(memory, mask, pose), expected)
+    assert filled.any() and (~filled).any()
 
 
 @pytest.mark.parametrize("aggregator_class", [NTMA, MeanMemory])
@@ -373,3 +397,33 @@ def test_padded_buffer_gives_the_stock_minibatches():
             assert th.equal(getattr(stock, field), getattr(ours, field)), field
         for stock_states, our_states in zip(stock.lstm_states, ours.lstm_states, strict=True):
             assert all(th.equal(a, b) for a, b in zip(stock_states, our_states, strict=True))
+
+
+@pytest.mark.parametrize(
+    ("algo", "policy", "sb3_class"),
+    [
+        (RecurrentPPO, IOMLstmPolicy, RecurrentMultiInputActorCriticPolicy),
+        (PPO, IOMMultiInputPolicy, MultiInputActorCriticPolicy),
+    ],
+)
+def test_fast_predict_matches_sb3(env, algo, policy, sb3_class):
+    """FastPredictMixin: the observation tensors, actions and states of SB3's own obs_to_tensor and predict."""
+    model = algo(policy, make_env(), n_steps=32, batch_size=32, seed=0, device="cpu")
+    obs, _ = env.reset(seed=2)
+    vectorized = {key: np.stack([value, value * 0.5]) for key, value in obs.items()}
+    for observation in (obs, vectorized):
+        tensors, is_vectorized = model.policy.obs_to_tensor(observation)
+        expected, expected_vectorized = sb3_class.obs_to_tensor(model.policy, observation)
+        assert is_vectorized == expected_vectorized
+        assert tensors.keys() == expected.keys() and all(th.equal(tensors[k], expected[k]) for k in expected)
+        n_envs = tensors["goal"].shape[0]
+        for deterministic in (True, False):
+            results = []
+            for predict in (model.policy.predict, sb3_class.predict.__get__(model.policy)):
+                th.manual_seed(0)
+                results.append(predict(observation, None, np.ones(n_envs, dtype=bool), deterministic))
+            (actions, states), (expected_actions, expected_states) = results
+            assert np.array_equal(actions, expected_actions)
+            assert (states is None) == (expected_states is None)
+            if states is not None:
+                assert all(np.array_equal(a, b) for a, b in zip(states, expected_states, strict=True))

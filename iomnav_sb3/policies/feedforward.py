@@ -10,9 +10,10 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import Schedule
 
 from iomnav_sb3.policies.extractor import IOMNavExtractor
+from iomnav_sb3.policies.inference import FastPredictMixin
 
 
-class IOMMultiInputPolicy(MultiInputActorCriticPolicy):
+class IOMMultiInputPolicy(FastPredictMixin, MultiInputActorCriticPolicy):
     """``MultiInputPolicy`` with :class:`IOMNavExtractor` and 64-unit actor and critic layers by default."""
 
     def __init__(

@@ -7,6 +7,7 @@ rows are ``[x1, y1, x2, y2, confidence, x, z, yaw, pitch]``; ``pose`` is ``[x, z
 from __future__ import annotations
 
 import torch as th
+from torch import nn
 
 NUM_CODES = 8  # heading codes at the front of an IOM row
 RELATIVE_MEMORY_SIZE = 11  # bbox (4), confidence, dx, dz, sin/cos dyaw, sin/cos dpitch
@@ -21,19 +22,16 @@ def iom_row_mask(iom: th.Tensor) -> th.Tensor:
     origin) filled.
     """
     rank = th.arange(1, iom.shape[1] + 1, device=iom.device)
-    filled = ((iom != 0).any(dim=-1) * rank).amax(dim=-1).clamp(min=1)
-    return rank <= filled.unsqueeze(-1)
+    return rank <= ((iom != 0).any(dim=-1) * rank).amax(dim=-1, keepdim=True).clamp(min=1)
 
 
-def relative_iom(iom: th.Tensor, pose: th.Tensor, mask: th.Tensor) -> th.Tensor:
-    """IOM rows with positions relative to the current position; empty rows are zeros."""
-    position = iom[..., NUM_CODES:] - pose[:, None, :2]
-    return th.cat((iom[..., :NUM_CODES], position), dim=-1) * mask.unsqueeze(-1)
+def relative_iom(iom: th.Tensor, pose: th.Tensor) -> th.Tensor:
+    """IOM rows with positions relative to the current position (one subtraction of the zero-padded position)."""
+    return iom - nn.functional.pad(pose[:, None, :2], (NUM_CODES, 0))
 
 
 def relative_memory(rows: th.Tensor, poses: th.Tensor) -> th.Tensor:
-    """Target-memory rows (..., 9), each with the agent's current pose (..., 4), as (..., 11): detection,
-    dx, dz, sin/cos of the yaw and pitch offsets."""
-    offset = rows[..., 5:] - poses
-    angles = offset[..., 2:]
-    return th.cat((rows[..., :5], offset[..., :2], th.sin(angles), th.cos(angles)), dim=-1)
+    """Target-memory rows (..., 9) with the agent's current pose (..., 4; broadcast against the rows) as
+    (..., 11): detection, dx, dz, sin/cos of the yaw and pitch offsets."""
+    angles = rows[..., 7:] - poses[..., 2:]  # a contiguous tensor: sin and cos of a strided one are ~50x slower
+    return th.cat((rows[..., :5], rows[..., 5:7] - poses[..., :2], th.sin(angles), th.cos(angles)), dim=-1)

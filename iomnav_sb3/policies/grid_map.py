@@ -36,7 +36,7 @@ class GridMapEncoder(nn.Module):
 
     def rasterise(self, iom: th.Tensor, pose: th.Tensor, mask: th.Tensor) -> th.Tensor:
         """Evidence counts (B, 2, size, size); row index is z (forward at yaw 0), column index is x."""
-        rows = relative_iom(iom, pose, mask)
+        rows = relative_iom(iom, pose) * mask.unsqueeze(-1)  # empty rows: zeros
         cells = th.round(rows[..., NUM_CODES:] / self.cell).unsqueeze(2) + self.steps + self.size // 2
         inside = ((cells >= 0) & (cells < self.size)).all(dim=-1)
         index = (cells[..., 1] * self.size + cells[..., 0]).long().clamp(0, self.size**2 - 1).flatten(1)

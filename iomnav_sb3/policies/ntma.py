@@ -9,7 +9,7 @@ from torch import nn
 
 from iomnav_sb3.policies.target_embedding import TargetEmbedding
 
-_MASKED_SCORE = 1e9  # subtracted from the scores of empty rows: finite, so an empty memory stays NaN-free
+_MASKED_SCORE = 1e9  # minus the score of empty rows: finite, so an empty memory stays NaN-free
 
 
 class NTMA(nn.Module):
@@ -49,9 +49,10 @@ class NTMA(nn.Module):
         query = self.query(p_hat).view(batch, self.heads, 1, -1)  # (B, heads, 1, d_k)
         key = self.key(t_hat).view(batch, -1, self.heads, query.shape[-1]).transpose(1, 2)  # (B, heads, tau, d_k)
         # Broadcast products, not batched matmuls: several times faster for these tiny matrices on CPU.
-        scores = (query * key).sum(dim=-1) * self.scale + (mask.unsqueeze(1) - 1.0) * _MASKED_SCORE
-        heads = th.softmax(scores, dim=-1) * mask.unsqueeze(1)  # (B, heads, tau), zero on empty rows
-        weights = (self._dropout(heads) * self.head_mix.view(1, -1, 1)).sum(dim=1)  # cat(h_i) W^O: (B, tau)
+        scores = ((query * key).sum(dim=-1) * self.scale).masked_fill(mask.unsqueeze(1) == 0, -_MASKED_SCORE)
+        heads = self._dropout(th.softmax(scores, dim=-1))  # (B, heads, tau)
+        # cat(h_i) W^O: (B, tau), zero on empty rows (where a head is non-zero only if the memory is empty)
+        weights = (heads * self.head_mix.view(1, -1, 1)).sum(dim=1) * mask
         self.last_attention = nn.functional.pad(weights.detach(), (0, size - rows))
         return self.value((weights.unsqueeze(-1) * t_hat).sum(dim=1))  # w V = (w T-hat) W^V
 

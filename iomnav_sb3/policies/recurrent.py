@@ -12,9 +12,10 @@ from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
 from iomnav_sb3.policies.extractor import IOMNavExtractor
+from iomnav_sb3.policies.inference import FastPredictMixin
 
 
-class IOMLstmPolicy(RecurrentMultiInputActorCriticPolicy):
+class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
     """RecurrentPPO policy with CPU-friendly defaults, so it needs no ``policy_kwargs``.
 
     Defaults: :class:`IOMNavExtractor` (128 features) shared by actor and critic; one LSTM (64 units)

@@ -11,7 +11,8 @@ from iomnav_sb3.policies.geometry import RELATIVE_MEMORY_SIZE, relative_memory
 class TargetEmbedding(nn.Module):
     """Embed the filled target-memory rows (B, tau, 9) given ``pose`` (B, 4) into (B, tau, ``out_dim``).
 
-    Only the filled rows are computed (memories are mostly empty early in episodes); empty rows are zeros.
+    Every row is computed, then empty rows (their contents must be finite) are zeroed by the 0/1 ``mask``:
+    cheaper on CPU than gathering the filled rows, which needs a data-dependent shape.
     """
 
     def __init__(self, out_dim: int = 32, hidden_dim: int = 16) -> None:
@@ -20,7 +21,5 @@ class TargetEmbedding(nn.Module):
         self.out = nn.Linear(hidden_dim, out_dim)
 
     def forward(self, memory: th.Tensor, mask: th.Tensor, pose: th.Tensor) -> th.Tensor:
-        filled = mask > 0
-        rows = relative_memory(memory[filled], pose.unsqueeze(1).expand(-1, memory.shape[1], -1)[filled])
-        t_hat = memory.new_zeros((*memory.shape[:2], self.out.out_features))
-        return t_hat.index_put((filled,), th.relu(self.out(th.relu(self.hidden(rows)))))
+        rows = relative_memory(memory, pose.unsqueeze(1))
+        return th.relu(self.out(th.relu(self.hidden(rows)))) * mask.unsqueeze(-1)

@@ -1,0 +1,42 @@
+"""Cheaper ``predict`` for the IOM policies: the same actions and states as SB3's, with less work per call."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.preprocessing import is_image_space, maybe_transpose
+from stable_baselines3.common.utils import is_vectorized_observation
+
+
+class FastPredictMixin:
+    """For an SB3 policy (listed before it in the bases): ``predict`` in ``torch.inference_mode``, and a Dict
+    observation turned into tensors without SB3's deep copy of it (each array is copied once) and with
+    ``torch.from_numpy``, several times cheaper than ``torch.as_tensor`` for small arrays.
+    """
+
+    observation_space: spaces.Space
+    device: th.device
+
+    def obs_to_tensor(
+        self, observation: np.ndarray | dict[str, np.ndarray]
+    ) -> tuple[th.Tensor | dict[str, th.Tensor], bool]:
+        if not isinstance(observation, dict):
+            return super().obs_to_tensor(observation)  # type: ignore[misc]
+        tensors, vectorized, device = {}, False, self.device
+        for key, obs in observation.items():
+            space = self.observation_space[key]
+            array = maybe_transpose(obs, space) if is_image_space(space) else np.asarray(obs)
+            vectorized = vectorized or is_vectorized_observation(array, space)
+            tensors[key] = th.from_numpy(np.array(array.reshape((-1, *space.shape)))).to(device)
+        return tensors, vectorized
+
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        with th.inference_mode():
+            return super().predict(observation, state, episode_start, deterministic)  # type: ignore[misc]
