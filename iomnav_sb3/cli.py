@@ -41,6 +41,15 @@ def _add_training_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--exploration", type=float, default=ImitationConfig.exploration, help="share of random actions in expert episodes")
 
 
+def _add_run_arguments(parser: argparse.ArgumentParser, config_help: str, out: str, out_help: str) -> None:
+    """Options of a command that trains from a zoo config into a folder."""
+    parser.add_argument("--algo", default="ppo_lstm", choices=("ppo_lstm", "ppo"))
+    parser.add_argument("--conf-file", default=None, help=f"{config_help} (default: zoo_configs/<algo>.yml)")
+    parser.add_argument("--out", default=out, help=out_help)
+    parser.add_argument("--seed", type=int, default=0)
+    _add_training_arguments(parser)
+
+
 def _add_protocol_arguments(parser: argparse.ArgumentParser, default_episodes: int) -> None:
     parser.add_argument("--split", default="test", choices=("train", "val", "test"))
     parser.add_argument("--episodes", type=int, default=default_episodes, help="episodes per room type")
@@ -174,11 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True)
 
     train = commands.add_parser("train", help="imitation pre-training, then RecurrentPPO with our policy")
-    train.add_argument("--algo", default="ppo_lstm", choices=("ppo_lstm", "ppo"))
-    train.add_argument("--conf-file", default=None, help="zoo config (default: zoo_configs/<algo>.yml)")
-    train.add_argument("--out", default="runs/default", help="run folder (rerun the same command to resume)")
-    train.add_argument("--seed", type=int, default=0)
-    _add_training_arguments(train)
+    _add_run_arguments(train, "zoo config", "runs/default", "run folder (rerun the same command to resume)")
     train.add_argument("--env-kwarg", action="append", metavar="KEY=VALUE", help="override an env kwarg")
     train.add_argument("--policy-kwarg", action="append", metavar="KEY=VALUE", help="override a policy kwarg")
     train.add_argument("--eval-freq", type=int, default=20_000, help="steps between val-split evaluations")
@@ -212,11 +217,7 @@ def build_parser() -> argparse.ArgumentParser:
     ablate.set_defaults(func=cmd_ablate)
 
     tune = commands.add_parser("tune", help="Optuna study of PPO/RecurrentPPO hyperparameters, val-split SR or SPL")
-    tune.add_argument("--algo", default="ppo_lstm", choices=("ppo_lstm", "ppo"))
-    tune.add_argument("--conf-file", default=None, help="base zoo config (default: zoo_configs/<algo>.yml)")
-    tune.add_argument("--out", default="runs/tune", help="trial run folders: <out>/<study name>/trial_<n>")
-    tune.add_argument("--seed", type=int, default=0)
-    _add_training_arguments(tune)
+    _add_run_arguments(tune, "base zoo config", "runs/tune", "trial run folders: <out>/<study name>/trial_<n>")
     tune.add_argument("--metric", default="sr", choices=("sr", "spl"))
     tune.add_argument("--episodes", type=int, default=10, help="val episodes per room type")
     tune.add_argument("--repeats", type=int, default=1)
