@@ -87,7 +87,7 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
         """
         n_seq = lstm_states[0].shape[1]
         starts = episode_starts.reshape((n_seq, -1))
-        if starts[:, 1:].any():
+        if starts.shape[1] > 1 and starts[:, 1:].any():  # one step: no later start to look for
             return RecurrentMultiInputActorCriticPolicy._process_sequence(features, lstm_states, episode_starts, lstm)
         keep = (1.0 - starts[:, 0]).view(1, n_seq, 1)
         lstm_states = (keep * lstm_states[0], keep * lstm_states[1])
