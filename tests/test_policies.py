@@ -39,15 +39,6 @@ ENV_KWARGS = dict(scenes=["FloorPlan1", "FloorPlan201"])  # two scenes: compiled
 VARIANTS = [(o, t) for o in OBSTACLE_MEMORIES for t in TARGET_AGGREGATIONS]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """Small networks on a shared CPU: one thread is faster, and immune to oversubscription."""
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
-
-
 def make_env() -> gym.Env:
     return gym.make(ENV_ID, **ENV_KWARGS)
 

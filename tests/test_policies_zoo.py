@@ -9,7 +9,6 @@ from pathlib import Path
 
 import gymnasium as gym
 import pytest
-import torch as th
 import yaml
 from sb3_contrib import RecurrentPPO
 
@@ -30,14 +29,6 @@ spec.loader.exec_module(iomnav_configs)
 
 MODULES = {"iom": IOMEncoder, "grid_map": GridMapEncoder, "ntma": NTMA, "mean": MeanMemory, "tamsa": TAMSA,
            "none": type(None)}
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
 
 
 def load(path: Path) -> dict:
