@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any
 
 from iomnav_sb3.constants import TARGET_CATEGORIES
@@ -29,9 +29,6 @@ class EpisodeSpec:
 
     def reset_options(self) -> dict[str, Any]:
         return {"scene": self.scene, "target": self.target, "start_state": self.start_state}
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 def evaluation_episodes(

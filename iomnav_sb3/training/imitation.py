@@ -75,7 +75,7 @@ def collect_expert_episodes(env: ObjectNavEnv, config: ImitationConfig, progress
     return episodes
 
 
-def _padded_batch(episodes: list[Episode], device: th.device) -> tuple[dict[str, th.Tensor], th.Tensor, th.Tensor, int]:
+def _padded_batch(episodes: list[Episode], device: th.device) -> tuple[dict[str, th.Tensor], th.Tensor, th.Tensor]:
     """Sequence-major flattening (episode 0 steps 0..T-1, episode 1 ...), zero padding, a mask."""
     length = max(len(labels) for _, labels in episodes)
     observations = {}
@@ -90,7 +90,7 @@ def _padded_batch(episodes: list[Episode], device: th.device) -> tuple[dict[str,
     for i, (_, episode_labels) in enumerate(episodes):
         labels[i, : len(episode_labels)] = episode_labels
         mask[i, : len(episode_labels)] = 1.0
-    return observations, th.as_tensor(labels.reshape(-1), device=device), th.as_tensor(mask.reshape(-1), device=device), length
+    return observations, th.as_tensor(labels.reshape(-1), device=device), th.as_tensor(mask.reshape(-1), device=device)
 
 
 def _log_likelihood(policy: ActorCriticPolicy, observations: dict[str, th.Tensor], labels: th.Tensor, n_seq: int) -> th.Tensor:
@@ -120,7 +120,7 @@ def pretrain(policy: ActorCriticPolicy, episodes: list[Episode], config: Imitati
         epoch_losses = []
         for start in range(0, len(order), config.batch_episodes):
             batch = [episodes[i] for i in order[start:start + config.batch_episodes]]
-            observations, labels, mask, _ = _padded_batch(batch, policy.device)
+            observations, labels, mask = _padded_batch(batch, policy.device)
             log_prob = _log_likelihood(policy, observations, labels, len(batch))
             loss = -(log_prob * mask).sum() / mask.sum()
             optimizer.zero_grad()
@@ -137,7 +137,7 @@ def pretrain(policy: ActorCriticPolicy, episodes: list[Episode], config: Imitati
 
 def expert_accuracy(policy: ActorCriticPolicy, episodes: list[Episode]) -> float:
     """Share of steps where the policy's most likely action is the expert's (Done included)."""
-    observations, labels, mask, _ = _padded_batch(episodes, policy.device)
+    observations, labels, mask = _padded_batch(episodes, policy.device)
     policy.set_training_mode(False)
     with th.no_grad():
         correct = []
