@@ -133,7 +133,9 @@ def test_episode_limits_and_done():
     results = [env.step(1) for _ in range(3)]
     assert [r[3] for r in results] == [False, False, True] and not any(r[2] for r in results)
     assert results[-1][4]["episode_metrics"]["path_length"] == 3
-    assert ObjectNavEnv(scenes=["FloorPlan201"]).reset(seed=0) and ObjectNavEnv(scenes=["FloorPlan201"]).max_episode_steps == 200
+    living_room = ObjectNavEnv(scenes=["FloorPlan201"])
+    living_room.reset(seed=0)
+    assert living_room.max_episode_steps == 200
     env = ObjectNavEnv(scenes=["FloorPlan1"])
     env.reset(seed=0)
     assert env.max_episode_steps == 100
