@@ -160,7 +160,7 @@ def test_target_embedding_equals_embedding_only_the_filled_rows(batch):
     rows = relative_memory(memory[filled], pose.unsqueeze(1).expand(-1, memory.shape[1], -1)[filled])
     embedded = th.relu(embedding.out(th.relu(embedding.hidden(rows))))
     expected = th.zeros(*memory.shape[:2], 32).index_put((filled,), embedded)
-    th.testing.assert_close(embedding(memory, mask, pose), expected)
+    th.testing.assert_close(embedding(memory, pose, mask), expected)
     assert filled.any() and (~filled).any()
 
 
@@ -195,7 +195,7 @@ def test_ntma_matches_formula_9_computed_head_by_head(batch):
     with th.no_grad():
         ntma.head_mix.copy_(th.tensor([0.7, -0.2, 0.4, 0.1]))
     memory, mask, pose, goal = batch["target_memory"], batch["target_mask"], batch["pose"], batch["goal"]
-    t_hat = ntma.memory(memory, mask, pose)
+    t_hat = ntma.memory(memory, pose, mask)
     p_hat = ntma.query_net(th.cat((ntma.semantic(goal), pose), dim=-1))
     d_k = 32 // 4
     w_q, w_k = ntma.query.weight.T, ntma.key.weight.T  # x @ W, as in the paper

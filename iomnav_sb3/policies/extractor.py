@@ -11,6 +11,7 @@ from iomnav_sb3.policies.geometry import iom_row_mask
 from iomnav_sb3.policies.grid_map import GridMapEncoder
 from iomnav_sb3.policies.image import ImageEncoder
 from iomnav_sb3.policies.iom import IOMEncoder
+from iomnav_sb3.policies.layers import dense
 from iomnav_sb3.policies.mean_memory import MeanMemory
 from iomnav_sb3.policies.ntma import NTMA
 from iomnav_sb3.policies.objects import ObjectAttention
@@ -83,4 +84,4 @@ class IOMNavExtractor(BaseFeaturesExtractor):
             parts.append(self.obstacle_memory(iom, pose, iom_row_mask(iom)))
         if self.target_memory is not None:
             parts.append(self.target_memory(observations["target_memory"], observations["target_mask"], pose, goal))
-        return th.relu(self.fuse(th.cat(parts, dim=-1)))
+        return th.relu(dense(self.fuse, th.cat(parts, dim=-1)))

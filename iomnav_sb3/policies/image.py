@@ -6,6 +6,8 @@ import numpy as np
 import torch as th
 from torch import nn
 
+from iomnav_sb3.policies.layers import dense
+
 
 class ImageEncoder(nn.Module):
     """Flatten ``image`` of shape ``image_shape`` and embed it to ``out_dim`` (Linear + ReLU)."""
@@ -16,4 +18,4 @@ class ImageEncoder(nn.Module):
         self.linear = nn.Linear(int(np.prod(image_shape)), out_dim)
 
     def forward(self, image: th.Tensor) -> th.Tensor:
-        return th.relu(self.linear(image.flatten(1)))
+        return th.relu(dense(self.linear, image.flatten(1)))

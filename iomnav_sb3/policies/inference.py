@@ -10,13 +10,20 @@ from stable_baselines3.common.utils import is_vectorized_observation
 
 
 class FastPredictMixin:
-    """For an SB3 policy (listed before it in the bases): ``predict`` in ``torch.inference_mode``, and a Dict
+    """For an SB3 policy (listed before it in the bases): ``predict`` in ``torch.inference_mode``, a Dict
     observation turned into tensors without SB3's deep copy of it (each array is copied once) and with
-    ``torch.from_numpy``, several times cheaper than ``torch.as_tensor`` for small arrays.
+    ``torch.from_numpy``, several times cheaper than ``torch.as_tensor`` for small arrays, and a cheap
+    ``device``.
     """
 
     observation_space: spaces.Space
-    device: th.device
+
+    @property
+    def device(self) -> th.device:
+        """The parameters' device, read from the action head once it exists (SB3 walks the module tree for
+        it, ~20 us a call, several calls a ``predict``)."""
+        head = self._modules.get("action_net")  # type: ignore[attr-defined]
+        return head.weight.device if head is not None else super().device  # type: ignore[misc]
 
     def obs_to_tensor(
         self, observation: np.ndarray | dict[str, np.ndarray]

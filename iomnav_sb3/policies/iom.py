@@ -6,13 +6,14 @@ import torch as th
 from torch import nn
 
 from iomnav_sb3.policies.geometry import relative_iom
+from iomnav_sb3.policies.layers import dense
 
 
 class IOMEncoder(nn.Module):
     """M_t from ``iom`` (B, e, 10) with positions made relative to the current pose.
 
-    Empty rows (their contents must be finite) are zeroed after the row layer and the row-mixing layer
-    has no bias, so empty rows contribute nothing and an empty map gives exactly zeros.
+    Empty rows (their contents must be finite) get zero weight in the row-mixing layer, which has no
+    bias, so they contribute nothing and an empty map gives exactly zeros.
     """
 
     def __init__(self, rows: int, row_size: int = 10, out_dim: int = 32) -> None:
@@ -22,5 +23,6 @@ class IOMEncoder(nn.Module):
         self.across_rows = nn.Linear(rows, 1, bias=False)
 
     def forward(self, iom: th.Tensor, pose: th.Tensor, mask: th.Tensor) -> th.Tensor:
-        y1 = th.relu(self.row_layer(relative_iom(iom, pose))) * mask.unsqueeze(-1)
-        return th.relu(self.across_rows(y1.transpose(1, 2)).squeeze(-1))
+        y1 = th.relu(dense(self.row_layer, relative_iom(iom, pose)))  # (B, e, out_dim)
+        row_weights = (self.across_rows.weight * mask).unsqueeze(1)  # (B, 1, e): the mask folded into W
+        return th.relu(th.bmm(row_weights, y1).squeeze(1))

@@ -17,4 +17,4 @@ class MeanMemory(nn.Module):
         self.memory = TargetEmbedding(dim)
 
     def forward(self, memory: th.Tensor, mask: th.Tensor, pose: th.Tensor, goal: th.Tensor) -> th.Tensor:
-        return self.memory(memory, mask, pose).sum(dim=1) / mask.sum(dim=1, keepdim=True).clamp(min=1.0)
+        return self.memory(memory, pose, mask).sum(dim=1) / mask.sum(dim=1, keepdim=True).clamp(min=1.0)

@@ -7,6 +7,7 @@ import math
 import torch as th
 from torch import nn
 
+from iomnav_sb3.policies.layers import ReluMLP, dense
 from iomnav_sb3.policies.target_embedding import TargetEmbedding
 
 _MASKED_SCORE = 1e9  # minus the score of empty rows: finite, so an empty memory stays NaN-free
@@ -18,8 +19,11 @@ class NTMA(nn.Module):
     p = MLP(goal) (64); P-hat = MLP([p, pose]) (``dim``); per head i, Q_i = P-hat W_i^Q, K_i = T-hat W_i^K and
     h_i = softmax(Q_i K_i^T / sqrt(d_k)) over the filled rows only. The head maps are mixed by W^O (one
     weight per head, initialised to their mean) into one map over the rows, which weights
-    V = T-hat W^V. Empty rows get zero weight in every head (and a zero T-hat), so an empty memory gives zeros.
+    V = T-hat W^V. Empty rows get zero weight, so an empty memory gives zeros.
     :attr:`last_attention` holds the last mixed map (B, tau), oldest row first.
+
+    Computed in an equal, cheaper order: Q_i K_i^T = (Q_i W_i^K^T) T-hat^T maps each query into T-hat's
+    space instead of computing a key per memory row, and w V = (w T-hat) W^V.
     """
 
     def __init__(
@@ -32,8 +36,8 @@ class NTMA(nn.Module):
         self.out_dim, self.heads = dim, heads
         self.scale = 1.0 / math.sqrt(dim // heads)
         self.memory = TargetEmbedding(dim)
-        self.semantic = _mlp(num_categories, semantic_dim, semantic_dim)  # g -> p
-        self.query_net = _mlp(semantic_dim + pose_size, semantic_dim, dim)  # P = [p, l_t] -> P-hat
+        self.semantic = ReluMLP(num_categories, semantic_dim, semantic_dim)  # g -> p
+        self.query_net = ReluMLP(semantic_dim + pose_size, semantic_dim, dim)  # P = [p, l_t] -> P-hat
         self.query = nn.Linear(dim, dim, bias=False)  # the W_i^Q side by side
         self.key = nn.Linear(dim, dim, bias=False)  # the W_i^K side by side
         self.value = nn.Linear(dim, dim, bias=False)  # W^V
@@ -44,17 +48,23 @@ class NTMA(nn.Module):
     def forward(self, memory: th.Tensor, mask: th.Tensor, pose: th.Tensor, goal: th.Tensor) -> th.Tensor:
         (batch, size), rows = mask.shape, _rows_in_use(mask)
         memory, mask = memory[:, :rows], mask[:, :rows]  # the rows after are empty in every sample
-        t_hat = self.memory(memory, mask, pose)  # (B, tau, dim)
+        t_hat = self.memory(memory, pose)  # (B, tau, dim); empty rows are weighted 0 below
         p_hat = self.query_net(th.cat((self.semantic(goal), pose), dim=-1))
-        query = self.query(p_hat).view(batch, self.heads, 1, -1)  # (B, heads, 1, d_k)
-        key = self.key(t_hat).view(batch, -1, self.heads, query.shape[-1]).transpose(1, 2)  # (B, heads, tau, d_k)
-        # Broadcast products, not batched matmuls: several times faster for these tiny matrices on CPU.
-        scores = ((query * key).sum(dim=-1) * self.scale).masked_fill(mask.unsqueeze(1) == 0, -_MASKED_SCORE)
-        heads = self._dropout(th.softmax(scores, dim=-1))  # (B, heads, tau)
+        scores = th.bmm(self._query_in_memory_space(p_hat), t_hat.transpose(1, 2))  # (B, heads, tau)
+        heads = self._dropout(th.softmax(scores.masked_fill(mask.unsqueeze(1) == 0, -_MASKED_SCORE), dim=-1))
         # cat(h_i) W^O: (B, tau), zero on empty rows (where a head is non-zero only if the memory is empty)
         weights = (heads * self.head_mix.view(1, -1, 1)).sum(dim=1) * mask
         self.last_attention = nn.functional.pad(weights.detach(), (0, size - rows))
-        return self.value((weights.unsqueeze(-1) * t_hat).sum(dim=1))  # w V = (w T-hat) W^V
+        return dense(self.value, th.bmm(weights.unsqueeze(1), t_hat).squeeze(1))  # w V = (w T-hat) W^V
+
+    def _query_in_memory_space(self, p_hat: th.Tensor) -> th.Tensor:
+        """Q_i W_i^K^T / sqrt(d_k) for every head: (B, heads, dim), by one product of P-hat with the
+        per-head products W_i^Q W_i^K^T side by side (dim, heads * dim)."""
+        dim = self.out_dim
+        query_weight = self.query.weight.view(self.heads, -1, dim)  # W_i^Q^T: (heads, d_k, dim)
+        key_weight = self.key.weight.view(self.heads, -1, dim)  # W_i^K^T: (heads, d_k, dim)
+        combined = th.bmm(query_weight.transpose(1, 2), key_weight * self.scale)  # (heads, dim, dim)
+        return (p_hat @ combined.transpose(0, 1).reshape(dim, -1)).view(-1, self.heads, dim)
 
     def _dropout(self, heads: th.Tensor) -> th.Tensor:
         """Inverted dropout from a uniform draw: same as ``nn.Dropout``, about 5x faster than its CPU kernel."""
@@ -67,6 +77,3 @@ def _rows_in_use(mask: th.Tensor) -> int:
     """1 + the index of the last row filled in any sample of ``mask`` (B, tau); at least 1."""
     return int((mask > 0).any(dim=0).cumsum(dim=0).argmax()) + 1
 
-
-def _mlp(in_dim: int, hidden_dim: int, out_dim: int) -> nn.Sequential:
-    return nn.Sequential(nn.Linear(in_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, out_dim), nn.ReLU())

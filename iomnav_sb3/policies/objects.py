@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch as th
 from torch import nn
 
+from iomnav_sb3.policies.layers import dense
+
 
 class ObjectAttention(nn.Module):
     """Embed the best detection per category and weight the categories by the goal.
@@ -26,5 +28,5 @@ class ObjectAttention(nn.Module):
         return th.softmax(goal @ self.relation, dim=-1)
 
     def forward(self, objects: th.Tensor, goal: th.Tensor) -> th.Tensor:
-        rows = th.relu(self.embed(objects)) * self.weights(goal).unsqueeze(-1)
-        return th.relu(self.project(rows.flatten(1)))
+        rows = th.relu(dense(self.embed, objects)) * self.weights(goal).unsqueeze(-1)
+        return th.relu(dense(self.project, rows.flatten(1)))

@@ -1,18 +1,25 @@
-"""IOMLstmPolicy: the IOM/NTMA extractor, an LSTM actor, and a single-call LSTM pass for training batches."""
+"""IOMLstmPolicy: the IOM/NTMA extractor, an LSTM actor, and CPU-fast training, rollout and predict passes."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
+import numpy as np
 import torch as th
 from gymnasium import spaces
 from sb3_contrib.common.recurrent.policies import RecurrentMultiInputActorCriticPolicy
+from sb3_contrib.common.recurrent.type_aliases import RNNStates
+from stable_baselines3.common.distributions import CategoricalDistribution
+from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
+from iomnav_sb3.policies.actions import categorical_actions
 from iomnav_sb3.policies.extractor import IOMNavExtractor
 from iomnav_sb3.policies.inference import FastPredictMixin
+from iomnav_sb3.policies.sequences import LengthBuckets
 
 
 class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
@@ -23,9 +30,10 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
     the IOM and target memories), so the value loss also trains the extractor; a linear action head
     and a 64-unit value layer; fused Adam. Pass ``enable_critic_lstm=True`` for a second LSTM in the critic.
 
-    Training is fast on CPU: the LSTM runs a padded batch in one call (see :meth:`_process_sequence`),
-    and the zero padding RecurrentPPO adds to its training batches (often more than half the rows)
-    skips the features extractor (see :meth:`extract_features`).
+    Fast on CPU: a training batch runs its real rows only, the LSTM one call per group of sequences of
+    similar length (see :meth:`evaluate_actions`; RecurrentPPO pads its batches, often to more than
+    half padding rows); rollouts and ``predict`` step the LSTM with ``lstm_cell`` (see
+    :meth:`_process_sequence`) and draw actions without distribution objects.
     """
 
     def __init__(
@@ -56,22 +64,97 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
             **kwargs,
         )
 
-    def extract_features(  # type: ignore[override]
-        self, obs: dict[str, th.Tensor], features_extractor: BaseFeaturesExtractor | None = None
-    ) -> th.Tensor | tuple[th.Tensor, th.Tensor]:
-        """As the parent, but in training mode the padding rows of a batch (RecurrentPPO pads sequences
-        with all-zero observations; a real one has a one-hot ``goal``) skip the extractor and get zero
-        features. Padding only follows the real steps of a sequence and is masked out of the losses.
+    def forward(
+        self, obs: dict[str, th.Tensor], lstm_states: RNNStates, episode_starts: th.Tensor, deterministic: bool = False
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor, RNNStates]:
+        """As the parent (rollout collection), with :func:`categorical_actions` for a Discrete action space."""
+        if not isinstance(self.action_dist, CategoricalDistribution):
+            return super().forward(obs, lstm_states, episode_starts, deterministic)
+        pi_features, vf_features = self._split_features(self.extract_features(obs))
+        latent_pi, states_pi = self._process_sequence(pi_features, lstm_states.pi, episode_starts, self.lstm_actor)
+        latent_vf, states_vf = self._critic_latent(
+            vf_features, latent_pi, states_pi,
+            lambda lstm: self._process_sequence(vf_features, lstm_states.vf, episode_starts, lstm),
+        )
+        values = self.value_net(self.mlp_extractor.forward_critic(latent_vf))
+        actions, log_prob = categorical_actions(self.action_net(self.mlp_extractor.forward_actor(latent_pi)), deterministic)
+        return actions, values, log_prob, RNNStates(states_pi, states_vf)
+
+    def evaluate_actions(  # type: ignore[override]
+        self, obs: dict[str, th.Tensor], actions: th.Tensor, lstm_states: RNNStates, episode_starts: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
+        """As the parent, computed on the real rows only when episodes start only at a sequence's first
+        step (every RecurrentPPO training batch): the extractor and heads see no padding rows, and the LSTM
+        runs the sequences grouped by length (:class:`LengthBuckets`). Padding rows (all-zero observations;
+        a real one has a one-hot ``goal``) get zero values, log-probabilities and entropies; RecurrentPPO
+        masks them out of its losses. Other batches take the parent's pass.
         """
-        real = obs["goal"].any(dim=-1)
-        if not self.training or bool(real.all()):
-            return super().extract_features(obs, features_extractor)
-        features = super().extract_features({key: value[real] for key, value in obs.items()}, features_extractor)
+        buckets = LengthBuckets.of(obs["goal"].any(dim=-1), episode_starts, lstm_states.pi[0].shape[1])
+        if buckets is None:
+            return super().evaluate_actions(obs, actions, lstm_states, episode_starts)
+        rows = buckets.rows
+        pi_features, vf_features = self._split_features(
+            super().extract_features({key: value.index_select(0, rows) for key, value in obs.items()})
+        )
+        latent_pi = buckets.run_lstm(pi_features, lstm_states.pi, episode_starts, self.lstm_actor)
+        latent_vf, _ = self._critic_latent(
+            vf_features, latent_pi, None,
+            lambda lstm: (buckets.run_lstm(vf_features, lstm_states.vf, episode_starts, lstm), None),
+        )
+        distribution = self._get_action_dist_from_latent(self.mlp_extractor.forward_actor(latent_pi))
+        log_prob = distribution.log_prob(actions.index_select(0, rows))
+        values = self.value_net(self.mlp_extractor.forward_critic(latent_vf))
+        entropy = distribution.entropy()
+        return buckets.scatter(values), buckets.scatter(log_prob), None if entropy is None else buckets.scatter(entropy)
 
-        def pad(rows: th.Tensor) -> th.Tensor:
-            return rows.new_zeros((real.shape[0], *rows.shape[1:])).index_put((real,), rows)
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """As the parent (the same actions and states), with less work per call for a Discrete action space."""
+        if not isinstance(self.action_dist, CategoricalDistribution):
+            return super().predict(observation, state, episode_start, deterministic)
+        self.set_training_mode(False)
+        device = self.device
+        with th.inference_mode():
+            obs, vectorized = self.obs_to_tensor(observation)
+            n_envs = next(iter(obs.values())).shape[0] if isinstance(obs, dict) else obs.shape[0]
+            if state is None:
+                zeros = th.zeros((self.lstm_actor.num_layers, n_envs, self.lstm_actor.hidden_size), device=device)
+                states = (zeros, zeros)
+            else:
+                states = tuple(th.as_tensor(s, dtype=th.float32, device=device) for s in state[:2])
+            starts = th.zeros(n_envs, device=device) if episode_start is None else th.as_tensor(
+                np.asarray(episode_start), dtype=th.float32, device=device
+            )
+            features = super(ActorCriticPolicy, self).extract_features(obs, self.pi_features_extractor)
+            latent, states = self._process_sequence(features, states, starts, self.lstm_actor)
+            actions, _ = categorical_actions(self.action_net(self.mlp_extractor.forward_actor(latent)), deterministic)
+            actions = actions.cpu().numpy().reshape((-1, *self.action_space.shape))
+            next_state = (states[0].cpu().numpy(), states[1].cpu().numpy())
+        return (actions if vectorized else actions.squeeze(axis=0)), next_state
 
-        return tuple(map(pad, features)) if isinstance(features, tuple) else pad(features)
+    def _split_features(self, features: th.Tensor | tuple[th.Tensor, th.Tensor]) -> tuple[th.Tensor, th.Tensor]:
+        """(actor features, critic features) from ``extract_features``' result."""
+        return (features, features) if self.share_features_extractor else features
+
+    def _critic_latent(
+        self,
+        vf_features: th.Tensor,
+        latent_pi: th.Tensor,
+        states_pi: tuple[th.Tensor, th.Tensor] | None,
+        run_critic_lstm: Callable[[nn.LSTM], tuple[th.Tensor, tuple[th.Tensor, th.Tensor] | None]],
+    ) -> tuple[th.Tensor, tuple[th.Tensor, th.Tensor] | None]:
+        """The critic's latent and LSTM states, by the parent's three critic layouts: its own LSTM (run by
+        ``run_critic_lstm``), the actor's LSTM without gradient, or a Linear layer on the features."""
+        if self.lstm_critic is not None:
+            return run_critic_lstm(self.lstm_critic)
+        if self.shared_lstm:
+            return latent_pi.detach(), None if states_pi is None else (states_pi[0].detach(), states_pi[1].detach())
+        return self.critic(vf_features), states_pi
 
     @staticmethod
     def _process_sequence(

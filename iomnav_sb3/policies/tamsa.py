@@ -21,5 +21,5 @@ class TAMSA(nn.Module):
         self.project = nn.Sequential(nn.Linear(dim * len(kernels), dim), nn.ReLU())
 
     def forward(self, memory: th.Tensor, mask: th.Tensor, pose: th.Tensor, goal: th.Tensor) -> th.Tensor:
-        t_hat = self.memory(memory, mask, pose).transpose(1, 2)
+        t_hat = self.memory(memory, pose, mask).transpose(1, 2)
         return self.project(th.cat([th.relu(conv(t_hat)).mean(dim=-1) for conv in self.convs], dim=-1))

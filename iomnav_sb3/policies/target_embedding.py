@@ -6,13 +6,14 @@ import torch as th
 from torch import nn
 
 from iomnav_sb3.policies.geometry import RELATIVE_MEMORY_SIZE, relative_memory
+from iomnav_sb3.policies.layers import dense
 
 
 class TargetEmbedding(nn.Module):
-    """Embed the filled target-memory rows (B, tau, 9) given ``pose`` (B, 4) into (B, tau, ``out_dim``).
+    """Embed the target-memory rows (B, tau, 9) given ``pose`` (B, 4) into (B, tau, ``out_dim``).
 
-    Every row is computed, then empty rows (their contents must be finite) are zeroed by the 0/1 ``mask``:
-    cheaper on CPU than gathering the filled rows, which needs a data-dependent shape.
+    Every row is computed (cheaper on CPU than gathering the filled rows, which needs a data-dependent
+    shape); with a 0/1 ``mask`` the empty rows (their contents must be finite) are then zeroed.
     """
 
     def __init__(self, out_dim: int = 32, hidden_dim: int = 16) -> None:
@@ -20,6 +21,6 @@ class TargetEmbedding(nn.Module):
         self.hidden = nn.Linear(RELATIVE_MEMORY_SIZE, hidden_dim)
         self.out = nn.Linear(hidden_dim, out_dim)
 
-    def forward(self, memory: th.Tensor, mask: th.Tensor, pose: th.Tensor) -> th.Tensor:
-        rows = relative_memory(memory, pose.unsqueeze(1))
-        return th.relu(self.out(th.relu(self.hidden(rows)))) * mask.unsqueeze(-1)
+    def forward(self, memory: th.Tensor, pose: th.Tensor, mask: th.Tensor | None = None) -> th.Tensor:
+        rows = th.relu(dense(self.out, th.relu(dense(self.hidden, relative_memory(memory, pose.unsqueeze(1))))))
+        return rows if mask is None else rows * mask.unsqueeze(-1)
