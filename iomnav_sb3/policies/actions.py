@@ -16,3 +16,11 @@ def categorical_actions(logits: th.Tensor, deterministic: bool) -> tuple[th.Tens
     log_probs = th.log_softmax(logits, dim=-1)
     actions = logits.argmax(dim=-1) if deterministic else th.multinomial(th.softmax(logits, dim=-1), 1, True).squeeze(-1)
     return actions, log_probs.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+
+
+def categorical_log_prob_entropy(logits: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+    """Log-probabilities of ``actions`` (B,) and entropies (B,) under ``logits`` (B, n): SB3's
+    ``CategoricalDistribution.log_prob`` and ``entropy``, up to float rounding, in four operations."""
+    log_probs = th.log_softmax(logits, dim=-1)
+    entropy = -(log_probs.exp() * log_probs).sum(dim=-1)
+    return log_probs.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1), entropy

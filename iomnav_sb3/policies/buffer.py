@@ -17,7 +17,25 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 class PaddedDictRolloutBuffer(RecurrentDictRolloutBuffer):
     """The same minibatches as the parent (sequences cut at episode starts and env changes, zero padded
-    to the longest), built with one fancy-index gather per array."""
+    to the longest), each array gathered by one ``index_select`` from a tensor copy of the rollout made
+    once (with a zero row after it, which padding cells point at)."""
+
+    _FIELDS = ("actions", "values", "log_probs", "advantages", "returns", "episode_starts")
+
+    def reset(self) -> None:
+        super().reset()
+        self._sources: dict[str, th.Tensor] | None = None
+
+    def _padded_sources(self) -> dict[str, th.Tensor]:
+        """Observation keys and per-step fields as (steps + 1, ...) float32 tensors, the last row zero."""
+        if getattr(self, "_sources", None) is None:
+            arrays = {**{f"obs/{key}": obs for key, obs in self.observations.items()},
+                      **{name: getattr(self, name) for name in self._FIELDS}}
+            self._sources = {
+                name: th.from_numpy(np.concatenate((array, np.zeros_like(array[:1]))).astype(np.float32, copy=False)).to(self.device)
+                for name, array in arrays.items()
+            }
+        return self._sources
 
     def _get_samples(  # type: ignore[override]
         self, batch_inds: np.ndarray, env_change: np.ndarray, env: VecNormalize | None = None
@@ -28,27 +46,26 @@ class PaddedDictRolloutBuffer(RecurrentDictRolloutBuffer):
         lengths = np.diff(np.append(self.seq_start_indices, len(batch_inds)))
         steps = np.arange(lengths.max())
         valid = steps < lengths[:, None]  # (n_seq, max_length)
-        rows = batch_inds[np.where(valid, self.seq_start_indices[:, None] + steps, 0)]
-
-        def pad(array: np.ndarray) -> th.Tensor:
-            padded = array[rows] * valid.reshape(*valid.shape, *(1,) * (array.ndim - 1))
-            return self.to_torch(padded.reshape(-1, *array.shape[1:]).astype(np.float32, copy=False))
+        padding_row = self.buffer_size * self.n_envs
+        cells = np.where(valid, batch_inds[np.where(valid, self.seq_start_indices[:, None] + steps, 0)], padding_row)
+        index = th.from_numpy(cells.ravel()).to(self.device)
+        padded = {name: source.index_select(0, index) for name, source in self._padded_sources().items()}
 
         def states(array: np.ndarray) -> th.Tensor:  # (n_layers, n_seq, dim)
             return self.to_torch(array[batch_inds[self.seq_start_indices]].swapaxes(0, 1)).contiguous()
 
         return RecurrentDictRolloutBufferSamples(
-            observations={key: pad(obs) for key, obs in self.observations.items()},
-            actions=pad(self.actions),
-            old_values=pad(self.values).flatten(),
-            old_log_prob=pad(self.log_probs).flatten(),
-            advantages=pad(self.advantages).flatten(),
-            returns=pad(self.returns).flatten(),
+            observations={key: padded[f"obs/{key}"] for key in self.observations},
+            actions=padded["actions"],
+            old_values=padded["values"].flatten(),
+            old_log_prob=padded["log_probs"].flatten(),
+            advantages=padded["advantages"].flatten(),
+            returns=padded["returns"].flatten(),
             lstm_states=RNNStates(
                 (states(self.hidden_states_pi), states(self.cell_states_pi)),
                 (states(self.hidden_states_vf), states(self.cell_states_vf)),
             ),
-            episode_starts=pad(self.episode_starts).flatten(),
+            episode_starts=padded["episode_starts"].flatten(),
             mask=self.to_torch(valid.flatten().astype(np.float32)),
         )
 

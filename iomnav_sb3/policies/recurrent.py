@@ -16,7 +16,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
-from iomnav_sb3.policies.actions import categorical_actions
+from iomnav_sb3.policies.actions import categorical_actions, categorical_log_prob_entropy
 from iomnav_sb3.policies.extractor import IOMNavExtractor
 from iomnav_sb3.policies.inference import FastPredictMixin
 from iomnav_sb3.policies.sequences import LengthBuckets
@@ -101,10 +101,13 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
             vf_features, latent_pi, None,
             lambda lstm: (buckets.run_lstm(vf_features, lstm_states.vf, episode_starts, lstm), None),
         )
-        distribution = self._get_action_dist_from_latent(self.mlp_extractor.forward_actor(latent_pi))
-        log_prob = distribution.log_prob(actions.index_select(0, rows))
+        latent_pi, actions = self.mlp_extractor.forward_actor(latent_pi), actions.index_select(0, rows)
+        if isinstance(self.action_dist, CategoricalDistribution):
+            log_prob, entropy = categorical_log_prob_entropy(self.action_net(latent_pi), actions)
+        else:
+            distribution = self._get_action_dist_from_latent(latent_pi)
+            log_prob, entropy = distribution.log_prob(actions), distribution.entropy()
         values = self.value_net(self.mlp_extractor.forward_critic(latent_vf))
-        entropy = distribution.entropy()
         return buckets.scatter(values), buckets.scatter(log_prob), None if entropy is None else buckets.scatter(entropy)
 
     def predict(
