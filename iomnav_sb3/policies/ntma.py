@@ -11,6 +11,7 @@ from iomnav_sb3.policies.layers import ReluMLP, dense
 from iomnav_sb3.policies.target_embedding import TargetEmbedding
 
 _MASKED_SCORE = 1e9  # minus the score of empty rows: finite, so an empty memory stays NaN-free
+_TRIM_ABOVE = 1024  # memory rows in a batch above which trailing empty rows are cut (it costs ~5 small ops)
 
 
 class NTMA(nn.Module):
@@ -46,15 +47,17 @@ class NTMA(nn.Module):
         self.last_attention: th.Tensor | None = None
 
     def forward(self, memory: th.Tensor, mask: th.Tensor, pose: th.Tensor, goal: th.Tensor) -> th.Tensor:
-        (batch, size), rows = mask.shape, _rows_in_use(mask)
-        memory, mask = memory[:, :rows], mask[:, :rows]  # the rows after are empty in every sample
+        (batch, size), rows = mask.shape, mask.shape[1]
+        if batch * size > _TRIM_ABOVE:  # the rows after the last one filled in any sample need no work
+            rows = _rows_in_use(mask)
+            memory, mask = memory[:, :rows], mask[:, :rows]
         t_hat = self.memory(memory, pose)  # (B, tau, dim); empty rows are weighted 0 below
         p_hat = self.query_net(th.cat((self.semantic(goal), pose), dim=-1))
         scores = th.bmm(self._query_in_memory_space(p_hat), t_hat.transpose(1, 2))  # (B, heads, tau)
         heads = self._dropout(th.softmax(scores.masked_fill(mask.unsqueeze(1) == 0, -_MASKED_SCORE), dim=-1))
         # cat(h_i) W^O: (B, tau), zero on empty rows (where a head is non-zero only if the memory is empty)
         weights = (heads * self.head_mix.view(1, -1, 1)).sum(dim=1) * mask
-        self.last_attention = nn.functional.pad(weights.detach(), (0, size - rows))
+        self.last_attention = weights.detach() if rows == size else nn.functional.pad(weights.detach(), (0, size - rows))
         return dense(self.value, th.bmm(weights.unsqueeze(1), t_hat).squeeze(1))  # w V = (w T-hat) W^V
 
     def _query_in_memory_space(self, p_hat: th.Tensor) -> th.Tensor:

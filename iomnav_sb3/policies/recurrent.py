@@ -70,7 +70,10 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
         """As the parent (rollout collection), with :func:`categorical_actions` for a Discrete action space."""
         if not isinstance(self.action_dist, CategoricalDistribution):
             return super().forward(obs, lstm_states, episode_starts, deterministic)
-        pi_features, vf_features = self._split_features(self.extract_features(obs))
+        if not th.is_grad_enabled() and not th.is_inference_mode_enabled():  # RecurrentPPO's rollouts
+            with th.inference_mode():
+                return self.forward(obs, lstm_states, episode_starts, deterministic)
+        pi_features, vf_features = self._features(obs)
         latent_pi, states_pi = self._process_sequence(pi_features, lstm_states.pi, episode_starts, self.lstm_actor)
         latent_vf, states_vf = self._critic_latent(
             vf_features, latent_pi, states_pi,
@@ -93,9 +96,7 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
         if buckets is None:
             return super().evaluate_actions(obs, actions, lstm_states, episode_starts)
         rows = buckets.rows
-        pi_features, vf_features = self._split_features(
-            super().extract_features({key: value.index_select(0, rows) for key, value in obs.items()})
-        )
+        pi_features, vf_features = self._features({key: value.index_select(0, rows) for key, value in obs.items()})
         latent_pi = buckets.run_lstm(pi_features, lstm_states.pi, episode_starts, self.lstm_actor)
         latent_vf, _ = self._critic_latent(
             vf_features, latent_pi, None,
@@ -133,16 +134,24 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
             starts = th.zeros(n_envs, device=device) if episode_start is None else th.as_tensor(
                 np.asarray(episode_start), dtype=th.float32, device=device
             )
-            features = super(ActorCriticPolicy, self).extract_features(obs, self.pi_features_extractor)
-            latent, states = self._process_sequence(features, states, starts, self.lstm_actor)
+            latent, states = self._process_sequence(self._features(obs)[0], states, starts, self.lstm_actor)
             actions, _ = categorical_actions(self.action_net(self.mlp_extractor.forward_actor(latent)), deterministic)
             actions = actions.cpu().numpy().reshape((-1, *self.action_space.shape))
             next_state = (states[0].cpu().numpy(), states[1].cpu().numpy())
         return (actions if vectorized else actions.squeeze(axis=0)), next_state
 
-    def _split_features(self, features: th.Tensor | tuple[th.Tensor, th.Tensor]) -> tuple[th.Tensor, th.Tensor]:
-        """(actor features, critic features) from ``extract_features``' result."""
-        return (features, features) if self.share_features_extractor else features
+    def _features(self, obs: dict[str, th.Tensor]) -> tuple[th.Tensor, th.Tensor]:
+        """(actor features, critic features), as ``extract_features`` gives them; float32 tensors of Box
+        spaces skip SB3's preprocessing, which would return them unchanged."""
+        if not all(value.dtype == th.float32 for value in obs.values()) or not all(
+            isinstance(space, spaces.Box) for space in self.observation_space.spaces.values()
+        ):
+            features = self.extract_features(obs)
+            return (features, features) if self.share_features_extractor else features
+        if self.share_features_extractor:
+            features = self.features_extractor(obs)
+            return features, features
+        return self.pi_features_extractor(obs), self.vf_features_extractor(obs)
 
     def _critic_latent(
         self,
