@@ -13,6 +13,8 @@ from sb3_contrib.common.recurrent.policies import (
     RecurrentMultiInputActorCriticPolicy,
 )
 from stable_baselines3 import A2C, PPO
+from sb3_contrib.common.recurrent.type_aliases import RNNStates
+from stable_baselines3.common.distributions import CategoricalDistribution
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.policies import MultiInputActorCriticPolicy
 from torch import nn
@@ -31,7 +33,11 @@ from iomnav_sb3.policies.geometry import iom_row_mask, relative_iom, relative_me
 from iomnav_sb3.policies.grid_map import GridMapEncoder
 from iomnav_sb3.policies.iom import IOMEncoder
 from iomnav_sb3.policies.mean_memory import MeanMemory
+from iomnav_sb3.policies import ntma as ntma_module
+from iomnav_sb3.policies import sequences
+from iomnav_sb3.policies.actions import categorical_actions, categorical_log_prob_entropy
 from iomnav_sb3.policies.ntma import NTMA
+from iomnav_sb3.policies.sequences import LengthBuckets
 from iomnav_sb3.policies.target_embedding import TargetEmbedding
 
 ENV_ID = "ObjectNav-IOM-v0"
@@ -265,34 +271,121 @@ def test_first_step_starts_run_one_lstm_call():
 
 
 # --------------------------------------------------------------------------- SB3 integration
-def test_training_batches_match_the_stock_policy():
-    """evaluate_actions on RecurrentPPO's padded batches: same values, log-probs and gradients as the
-    stock per-step LSTM pass with the extractor run on every (also padding) row."""
-    model = RecurrentPPO(IOMLstmPolicy, make_env(), n_steps=96, batch_size=48, seed=0, device="cpu")
-    model.learn(96)
+@pytest.mark.parametrize("policy_kwargs", [{}, dict(enable_critic_lstm=True, n_lstm_layers=2)])
+def test_training_batches_match_the_stock_policy(policy_kwargs, monkeypatch):
+    """evaluate_actions on RecurrentPPO's padded batches (real rows only, LSTM by length buckets): the
+    values, log-probs, entropies and gradients of the stock pass (extractor on every row, per-step LSTM)."""
+    monkeypatch.setattr(sequences, "CALL_COST_IN_ROWS", 1)  # many buckets, to exercise their bookkeeping
+    model = RecurrentPPO(IOMLstmPolicy, make_vec_env(make_env, n_envs=2, seed=0), n_steps=64, batch_size=48,
+                         policy_kwargs=policy_kwargs, seed=0, device="cpu")
+    model.learn(128, callback=FastSequenceBuffer())
     policy = model.policy
     policy.features_extractor.target_memory.dropout = 0.0
     policy.set_training_mode(True)
-    padded = 0
+    padded = buckets = 0
     for data in model.rollout_buffer.get(48):
-        mask = data.mask > 0
+        mask, actions = data.mask > 0, data.actions.long().flatten()
         padded += int((~mask).sum())
+        buckets += len(LengthBuckets.of(data.observations["goal"].any(dim=-1), data.episode_starts,
+                                        data.lstm_states.pi[0].shape[1]).buckets)
         results = []
-        for process, extract in (
-            (RecurrentActorCriticPolicy._process_sequence, RecurrentActorCriticPolicy.extract_features),
-            (IOMLstmPolicy._process_sequence, IOMLstmPolicy.extract_features),
-        ):
-            policy._process_sequence = process
-            policy.extract_features = extract.__get__(policy)
+        for evaluate in (IOMLstmPolicy.evaluate_actions, RecurrentMultiInputActorCriticPolicy.evaluate_actions):
             policy.zero_grad()
-            values, log_prob, entropy = policy.evaluate_actions(
-                data.observations, data.actions.long().flatten(), data.lstm_states, data.episode_starts
-            )
+            values, log_prob, entropy = evaluate(policy, data.observations, actions, data.lstm_states,
+                                                 data.episode_starts)
             (values.flatten()[mask].sum() + log_prob[mask].sum() + entropy[mask].sum()).backward()
-            results.append([values.flatten()[mask], log_prob[mask], *(p.grad.clone() for p in policy.parameters())])
-        for expected, actual in zip(*results, strict=True):
+            results.append([values.flatten()[mask], log_prob[mask], entropy[mask],
+                            *(p.grad.clone() for p in policy.parameters())])
+        for actual, expected in zip(*results, strict=True):
             th.testing.assert_close(actual, expected, rtol=1e-5, atol=1e-6)
-    assert padded > 0
+    assert padded > 0 and buckets > len(list(model.rollout_buffer.get(48)))  # some batch ran several buckets
+
+
+def test_rollout_forward_matches_the_stock_policy():
+    """forward (rollout collection): the stock actions, values, log-probs and LSTM states."""
+    model = RecurrentPPO(IOMLstmPolicy, make_vec_env(make_env, n_envs=3, seed=0), n_steps=16, batch_size=48,
+                         seed=0, device="cpu")
+    policy, env = model.policy.eval(), model.env
+    obs, states = env.reset(), None
+    starts = th.ones(3)
+    for step in range(12):
+        tensors = {key: th.as_tensor(value) for key, value in obs.items()}
+        states = states or RNNStates(*(2 * [tuple(th.zeros(1, 3, 64) for _ in range(2))]))
+        outputs = []
+        for forward in (IOMLstmPolicy.forward, RecurrentMultiInputActorCriticPolicy.forward):
+            th.manual_seed(step)
+            with th.no_grad():
+                outputs.append(forward(policy, tensors, states, starts, deterministic=step % 2 == 0))
+        (actions, values, log_prob, new_states), (stock_actions, stock_values, stock_log_prob, stock_states) = outputs
+        assert th.equal(actions, stock_actions)
+        th.testing.assert_close(values, stock_values)
+        th.testing.assert_close(log_prob, stock_log_prob)
+        for ours, stock in zip((*new_states.pi, *new_states.vf), (*stock_states.pi, *stock_states.vf), strict=True):
+            th.testing.assert_close(ours, stock)
+        obs, _, dones, _ = env.step(actions.numpy())
+        states, starts = new_states, th.as_tensor(dones, dtype=th.float32)
+
+
+@pytest.mark.parametrize(
+    ("lengths", "starts_mid_sequence"), [([5, 1, 3, 1, 1, 2], False), ([40, 2, 2, 1, 1, 1, 1, 1, 1], False),
+                                         ([3, 3], True)]
+)
+def test_length_buckets_run_the_padded_lstm_on_real_rows_only(lengths, starts_mid_sequence):
+    th.manual_seed(0)
+    n_seq, longest, lstm = len(lengths), max(lengths), nn.LSTM(5, 7)
+    real = th.arange(longest) < th.tensor(lengths)[:, None]  # (n_seq, longest)
+    episode_starts = th.zeros(n_seq, longest)
+    episode_starts[::2, 0] = 1.0
+    if starts_mid_sequence:
+        episode_starts[0, 1] = 1.0
+    buckets = LengthBuckets.of(real.flatten(), episode_starts.flatten(), n_seq)
+    if starts_mid_sequence:
+        assert buckets is None
+        return
+    assert sorted(buckets.rows.tolist()) == real.flatten().nonzero().flatten().tolist()
+    features = th.randn(n_seq * longest, 5)
+    states = (th.randn(1, n_seq, 7), th.randn(1, n_seq, 7))
+    expected, _ = RecurrentActorCriticPolicy._process_sequence(features, states, episode_starts.flatten(), lstm)
+    output = buckets.run_lstm(features[buckets.rows], states, episode_starts.flatten(), lstm)
+    th.testing.assert_close(output, expected[buckets.rows], rtol=1e-6, atol=1e-6)
+    scattered = buckets.scatter(output)
+    th.testing.assert_close(scattered[real.flatten()], expected[real.flatten()], rtol=1e-6, atol=1e-6)
+    assert (scattered[~real.flatten()] == 0).all()
+    assert len(buckets.buckets) == (1 if longest < 10 else 2)  # the 40-step sequence runs alone
+
+
+def test_length_buckets_refuse_gaps():
+    real = th.tensor([[True, False, True], [True, True, False]])
+    assert LengthBuckets.of(real.flatten(), th.zeros(6), 2) is None
+
+
+def test_categorical_helpers_match_sb3_distribution():
+    th.manual_seed(0)
+    logits = th.randn(64, 7) * 3
+    distribution = CategoricalDistribution(7).proba_distribution(logits)
+    actions = distribution.sample()
+    log_prob, entropy = categorical_log_prob_entropy(logits, actions)
+    th.testing.assert_close(log_prob, distribution.log_prob(actions))
+    th.testing.assert_close(entropy, distribution.entropy())
+    for deterministic in (True, False):
+        th.manual_seed(1)
+        expected = distribution.get_actions(deterministic=deterministic)
+        th.manual_seed(1)
+        drawn, drawn_log_prob = categorical_actions(logits, deterministic)
+        assert th.equal(drawn, expected)
+        th.testing.assert_close(drawn_log_prob, distribution.log_prob(expected))
+
+
+def test_ntma_trimming_empty_rows_changes_nothing(batch, monkeypatch):
+    th.manual_seed(0)
+    ntma = NTMA(22).eval()
+    inputs = [batch[key].repeat(40, *([1] * (batch[key].dim() - 1))) for key in ("target_memory", "target_mask",
+                                                                                 "pose", "goal")]
+    assert inputs[1].shape[0] * inputs[1].shape[1] > ntma_module._TRIM_ABOVE
+    assert not inputs[1][:, -1].any()  # trailing rows empty in every sample: trimming applies
+    trimmed = ntma(*inputs)
+    monkeypatch.setattr(ntma_module, "_TRIM_ABOVE", 10**9)
+    th.testing.assert_close(ntma(*inputs), trimmed)
 
 
 @pytest.mark.parametrize(
@@ -412,7 +505,8 @@ def test_fast_predict_matches_sb3(env, algo, policy, sb3_class):
             results = []
             for predict in (model.policy.predict, sb3_class.predict.__get__(model.policy)):
                 th.manual_seed(0)
-                results.append(predict(observation, None, np.ones(n_envs, dtype=bool), deterministic))
+                _, state = predict(observation, None, np.ones(n_envs, dtype=bool), deterministic)
+                results.append(predict(observation, state, np.zeros(n_envs, dtype=bool), deterministic))  # carried
             (actions, states), (expected_actions, expected_states) = results
             assert np.array_equal(actions, expected_actions)
             assert (states is None) == (expected_states is None)
