@@ -2,9 +2,11 @@
 
 Every model trains on the same env with the same n_envs / n_steps / batch_size / n_epochs; each is timed
 over whole rollouts (collection + update) after one warm-up rollout, with the env's scenes compiled
-beforehand. Ours uses the FastSequenceBuffer callback, as zoo_configs/ppo_lstm.yml does. Stock
-RecurrentPPO is slow, so it is timed over fewer rollouts. For scale, also PPO with IOMMultiInputPolicy
-(the same extractor without the LSTM), and the per-step inference latency of IOMLstmPolicy (batch 1).
+beforehand. Ours uses the FastSequenceBuffer callback, as zoo_configs/ppo_lstm.yml does. The models take
+turns, one rollout each per round, and each one's median over the rounds is reported: a shared machine's
+speed drifts by tens of percent within minutes, and turns expose every model to the same drift. For
+scale, also PPO with IOMMultiInputPolicy (the same extractor without the LSTM), and the per-step inference
+latency of IOMLstmPolicy (batch 1, over whole episodes: median and best of several episodes).
 
 With a random policy most episodes end at an early Done, so sequences are short, which flatters stock
 RecurrentPPO (its LSTM loops over the longest sequence of each minibatch). ``--long-episodes`` turns
@@ -40,27 +42,33 @@ class NoDone(gym.ActionWrapper):
         return ROTATE_RIGHT if action == DONE else action
 
 
-def steps_per_second(model: BaseAlgorithm, rollouts: int, callback: BaseCallback | None) -> float:
-    """Training steps per second over ``rollouts`` rollouts, after one warm-up rollout."""
-    rollout = model.n_steps * model.n_envs
-    model.learn(rollout, callback=callback)
+def rollout_seconds(model: BaseAlgorithm, callback: BaseCallback | None) -> float:
+    """Wall time of one more rollout (collection + update)."""
     start = time.perf_counter()
-    model.learn(rollout * rollouts, reset_num_timesteps=False, callback=callback)
-    return rollout * rollouts / (time.perf_counter() - start)
+    model.learn(model.n_steps * model.n_envs, reset_num_timesteps=False, callback=callback)
+    return time.perf_counter() - start
 
 
-def inference_latency_ms(model: RecurrentPPO, env_id: str, calls: int = 500) -> float:
-    """Mean wall time of one ``predict`` call (batch 1, deterministic, recurrent state carried)."""
+def inference_latency_ms(model: RecurrentPPO, env_id: str, episodes: int = 5) -> tuple[float, float]:
+    """Median and best over ``episodes`` of the mean wall time of one ``predict`` call (batch 1,
+    deterministic, recurrent state carried) on an episode's observations, recorded beforehand so that
+    only ``predict`` is timed."""
     env = gym.make(env_id)
-    obs, _ = env.reset(seed=0)
-    state, start = None, np.ones(1, dtype=bool)
-    for _ in range(20):
-        _, state = model.predict(obs, state=state, episode_start=start, deterministic=True)
-    begin = time.perf_counter()
-    for _ in range(calls):
-        _, state = model.predict(obs, state=state, episode_start=start, deterministic=True)
-        start[:] = False
-    return (time.perf_counter() - begin) / calls * 1e3
+    means = []
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=episode)
+        observations, state, done = [], None, False
+        while not done:
+            observations.append(obs)
+            action, state = model.predict(obs, state=state, episode_start=np.array([len(observations) == 1]),
+                                          deterministic=True)
+            obs, _, terminated, truncated, _ = env.step(int(action))
+            done = terminated or truncated
+        state, begin = None, time.perf_counter()
+        for step, obs in enumerate(observations):
+            _, state = model.predict(obs, state=state, episode_start=np.array([step == 0]), deterministic=True)
+        means.append((time.perf_counter() - begin) / len(observations) * 1e3)
+    return float(np.median(means)), min(means)
 
 
 def main() -> None:
@@ -70,34 +78,39 @@ def main() -> None:
     parser.add_argument("--n-steps", type=int, default=128)
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--n-epochs", type=int, default=4)
-    parser.add_argument("--rollouts", type=int, default=3, help="timed rollouts for ours and PPO")
-    parser.add_argument("--stock-rollouts", type=int, default=1, help="timed rollouts for stock RecurrentPPO")
+    parser.add_argument("--rounds", type=int, default=5, help="timed rollouts per model, taken in turns")
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--long-episodes", action="store_true", help="disable Done (see above)")
     args = parser.parse_args()
     wrapper = NoDone if args.long_episodes else None
     hyper = dict(n_steps=args.n_steps, batch_size=args.batch_size, n_epochs=args.n_epochs, seed=0, device="cpu")
     runs = {
-        "stock RecurrentPPO(MultiInputLstmPolicy)": (RecurrentPPO, "MultiInputLstmPolicy", args.stock_rollouts, None),
-        "RecurrentPPO(IOMLstmPolicy)": (RecurrentPPO, IOMLstmPolicy, args.rollouts, FastSequenceBuffer()),
-        "PPO(MultiInputPolicy)": (PPO, "MultiInputPolicy", args.rollouts, None),
-        "PPO(IOMMultiInputPolicy)": (PPO, IOMMultiInputPolicy, args.rollouts, None),  # same extractor, no LSTM
+        "stock RecurrentPPO(MultiInputLstmPolicy)": (RecurrentPPO, "MultiInputLstmPolicy", None),
+        "RecurrentPPO(IOMLstmPolicy)": (RecurrentPPO, IOMLstmPolicy, FastSequenceBuffer()),
+        "PPO(MultiInputPolicy)": (PPO, "MultiInputPolicy", None),
+        "PPO(IOMMultiInputPolicy)": (PPO, IOMMultiInputPolicy, None),  # same extractor, no LSTM
     }
     gym.make(args.env).unwrapped.load_scenes()  # compile every scene once (cached per process)
     setting = f"n_envs={args.n_envs} n_steps={args.n_steps} batch_size={args.batch_size} n_epochs={args.n_epochs}"
     print(f"{args.env}{' without Done' if wrapper else ''}: {setting}")
     for threads in args.threads:
         th.set_num_threads(threads)
-        speed, models = {}, {}
-        for name, (algo, policy, rollouts, callback) in runs.items():
+        models, seconds = {}, {name: [] for name in runs}
+        for name, (algo, policy, callback) in runs.items():
             env = make_vec_env(args.env, n_envs=args.n_envs, seed=0, wrapper_class=wrapper)
             models[name] = algo(policy, env, **hyper)
-            speed[name] = steps_per_second(models[name], rollouts, callback)
-            print(f"[{threads} thread(s)] {name}: {speed[name]:.1f} steps/s")
+            models[name].learn(args.n_steps * args.n_envs, callback=callback)  # warm-up rollout
+        for _ in range(args.rounds):
+            for name, (_, _, callback) in runs.items():
+                seconds[name].append(rollout_seconds(models[name], callback))
+        speed = {name: args.n_steps * args.n_envs / float(np.median(times)) for name, times in seconds.items()}
+        for name, steps in speed.items():
+            spread = args.n_steps * args.n_envs / max(seconds[name]), args.n_steps * args.n_envs / min(seconds[name])
+            print(f"[{threads} thread(s)] {name}: {steps:.1f} steps/s (rounds: {spread[0]:.0f}-{spread[1]:.0f})")
         stock, ours, ppo, _ = speed.values()
         print(f"[{threads} thread(s)] ours / stock = {ours / stock:.1f}x, ours / PPO = {ours / ppo:.2f}x")
-        latency = inference_latency_ms(models["RecurrentPPO(IOMLstmPolicy)"], args.env)
-        print(f"[{threads} thread(s)] IOMLstmPolicy inference (batch 1): {latency:.3f} ms/step")
+        median, best = inference_latency_ms(models["RecurrentPPO(IOMLstmPolicy)"], args.env)
+        print(f"[{threads} thread(s)] IOMLstmPolicy inference (batch 1): {median:.3f} ms/step (best episode {best:.3f})")
 
 
 if __name__ == "__main__":

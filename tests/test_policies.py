@@ -217,6 +217,13 @@ def test_ntma_matches_formula_9_computed_head_by_head(batch):
     th.testing.assert_close(ntma.last_attention, weights)
 
 
+def test_ntma_empty_memory_gives_zeros_without_autograd():
+    ntma = NTMA(22).eval()
+    with th.inference_mode():
+        out = ntma(th.randn(4, 27, 9), th.zeros(4, 27), th.randn(4, 4), th.eye(22)[:4])
+    assert out.shape == (4, ntma.out_dim) and (out == 0).all() and (ntma.last_attention == 0).all()
+
+
 def test_ntma_empty_memory_has_finite_gradients():
     ntma = NTMA(22).train()
     goal = th.eye(22)[:4]

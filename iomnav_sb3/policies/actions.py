@@ -5,17 +5,18 @@ from __future__ import annotations
 import torch as th
 
 
-def categorical_actions(logits: th.Tensor, deterministic: bool) -> tuple[th.Tensor, th.Tensor]:
-    """Actions (B,) and their log-probabilities (B,) for action ``logits`` (B, n).
-
-    The distribution of SB3's ``CategoricalDistribution`` (torch's ``Categorical``), drawn the same way
-    (the most likely action, or one ``multinomial`` draw per row), so a random state gives the same
+def draw_categorical(logits: th.Tensor, deterministic: bool) -> th.Tensor:
+    """Actions (B,) for action ``logits`` (B, n), as SB3's ``CategoricalDistribution.get_actions`` draws
+    them (the most likely action, or one ``multinomial`` draw per row), so a random state gives the same
     actions up to float rounding of the probabilities; building and validating the distribution costs
-    more than these few operations at rollout batch sizes.
-    """
-    log_probs = th.log_softmax(logits, dim=-1)
-    actions = logits.argmax(dim=-1) if deterministic else th.multinomial(th.softmax(logits, dim=-1), 1, True).squeeze(-1)
-    return actions, log_probs.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+    more than these few operations at rollout batch sizes."""
+    return logits.argmax(dim=-1) if deterministic else th.multinomial(th.softmax(logits, dim=-1), 1, True).squeeze(-1)
+
+
+def categorical_actions(logits: th.Tensor, deterministic: bool) -> tuple[th.Tensor, th.Tensor]:
+    """Actions (B,) drawn by :func:`draw_categorical` and their log-probabilities (B,)."""
+    actions = draw_categorical(logits, deterministic)
+    return actions, th.log_softmax(logits, dim=-1).gather(-1, actions.unsqueeze(-1)).squeeze(-1)
 
 
 def categorical_log_prob_entropy(logits: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:

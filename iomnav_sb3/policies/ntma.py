@@ -48,6 +48,9 @@ class NTMA(nn.Module):
 
     def forward(self, memory: th.Tensor, mask: th.Tensor, pose: th.Tensor, goal: th.Tensor) -> th.Tensor:
         (batch, size), rows = mask.shape, mask.shape[1]
+        if not th.is_grad_enabled() and not bool(mask.any()):  # inference on empty memories: F_t = 0
+            self.last_attention = th.zeros_like(mask)
+            return mask.new_zeros((batch, self.out_dim))
         if batch * size > _TRIM_ABOVE:  # the rows after the last one filled in any sample need no work
             rows = _rows_in_use(mask)
             memory, mask = memory[:, :rows], mask[:, :rows]

@@ -16,7 +16,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
-from iomnav_sb3.policies.actions import categorical_actions, categorical_log_prob_entropy
+from iomnav_sb3.policies.actions import categorical_actions, categorical_log_prob_entropy, draw_categorical
 from iomnav_sb3.policies.extractor import IOMNavExtractor
 from iomnav_sb3.policies.inference import FastPredictMixin
 from iomnav_sb3.policies.sequences import LengthBuckets
@@ -130,12 +130,12 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
                 zeros = th.zeros((self.lstm_actor.num_layers, n_envs, self.lstm_actor.hidden_size), device=device)
                 states = (zeros, zeros)
             else:
-                states = tuple(th.as_tensor(s, dtype=th.float32, device=device) for s in state[:2])
-            starts = th.zeros(n_envs, device=device) if episode_start is None else th.as_tensor(
-                np.asarray(episode_start), dtype=th.float32, device=device
-            )
+                states = tuple(th.from_numpy(np.asarray(s, dtype=np.float32)).to(device) for s in state[:2])
+            starts = th.zeros(n_envs, device=device) if episode_start is None else th.from_numpy(
+                np.asarray(episode_start, dtype=np.float32)
+            ).to(device)
             latent, states = self._process_sequence(self._features(obs)[0], states, starts, self.lstm_actor)
-            actions, _ = categorical_actions(self.action_net(self.mlp_extractor.forward_actor(latent)), deterministic)
+            actions = draw_categorical(self.action_net(self.mlp_extractor.forward_actor(latent)), deterministic)
             actions = actions.cpu().numpy().reshape((-1, *self.action_space.shape))
             next_state = (states[0].cpu().numpy(), states[1].cpu().numpy())
         return (actions if vectorized else actions.squeeze(axis=0)), next_state
@@ -209,4 +209,6 @@ def _lstm_step(
         hidden.append(h)
         cell.append(c)
         features = h
+    if len(hidden) == 1:  # unsqueeze: cheaper than stacking one tensor
+        return features, (hidden[0].unsqueeze(0), cell[0].unsqueeze(0))
     return features, (th.stack(hidden), th.stack(cell))
