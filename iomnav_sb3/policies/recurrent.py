@@ -125,7 +125,7 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
         device = self.device
         with th.inference_mode():
             obs, vectorized = self.obs_to_tensor(observation)
-            n_envs = next(iter(obs.values())).shape[0] if isinstance(obs, dict) else obs.shape[0]
+            n_envs = next(iter(obs.values())).shape[0]
             if state is None:
                 zeros = th.zeros((self.lstm_actor.num_layers, n_envs, self.lstm_actor.hidden_size), device=device)
                 states = (zeros, zeros)

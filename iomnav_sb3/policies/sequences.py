@@ -91,19 +91,20 @@ class LengthBuckets:
         return values.new_zeros((self.padded_size, *values.shape[1:])).index_put((self.rows,), values)
 
 
-def _bucket_starts(lengths: np.ndarray) -> np.ndarray:
+def _bucket_starts(lengths: np.ndarray) -> list[int]:
     """Where groups start in ``lengths`` (sorted longest first) for the fewest padded rows plus
     ``CALL_COST_IN_ROWS`` per group: a dynamic programme over the distinct lengths (sequences of one
-    length always share a group)."""
-    distinct, first = np.unique(-lengths, return_index=True)  # distinct lengths, longest first
-    ends = np.append(first[1:], len(lengths))  # one past the last sequence of each distinct length
-    best, start = np.zeros(len(distinct) + 1), np.zeros(len(distinct) + 1, dtype=np.int64)
-    for j in range(1, len(distinct) + 1):  # groups covering distinct lengths [i, j)
-        costs = best[:j] + CALL_COST_IN_ROWS - distinct[:j] * (ends[j - 1] - first[:j])
-        start[j] = np.argmin(costs)
-        best[j] = costs[start[j]]
+    length always share a group), in plain Python (a few dozen lengths: cheaper than numpy calls)."""
+    values, first = np.unique(-lengths, return_index=True)  # distinct lengths (negated), longest first
+    distinct, first = (-values).tolist(), first.tolist()
+    ends = [*first[1:], len(lengths)]  # one past the last sequence of each distinct length
+    best, start = [0] + [0] * len(distinct), [0] * (len(distinct) + 1)
+    for j in range(1, len(distinct) + 1):  # the last group covers distinct lengths [i, j)
+        best[j], start[j] = min(
+            (best[i] + CALL_COST_IN_ROWS + distinct[i] * (ends[j - 1] - first[i]), i) for i in range(j)
+        )
     starts, j = [], len(distinct)
     while j > 0:
-        j = int(start[j])
+        j = start[j]
         starts.append(first[j])
-    return np.array(starts[::-1][1:], dtype=np.int64)  # np.split points: without the first group's 0
+    return starts[::-1][1:]  # np.split points: without the first group's 0
