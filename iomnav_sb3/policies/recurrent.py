@@ -175,10 +175,10 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
         episode_starts: th.Tensor,
         lstm: nn.LSTM,
     ) -> tuple[th.Tensor, tuple[th.Tensor, th.Tensor]]:
-        """The stock pass, computed faster when episodes only start at a sequence's first step (always so
-        in RecurrentPPO training batches and in rollouts): the initial states of the sequences that start
-        an episode are zeroed, then the padded (n_seq x length) batch runs in one LSTM call, or through
-        ``lstm_cell`` when the length is 1. A start later in a sequence falls back to the stock pass.
+        """The stock pass (rollouts, ``predict``, ``predict_values`` and the parent's evaluation), computed
+        faster when episodes only start at a sequence's first step: the initial states of the sequences
+        that start an episode are zeroed, then the padded (n_seq x length) batch runs in one LSTM call, or
+        through ``lstm_cell`` when the length is 1. A start later in a sequence falls back to the stock pass.
         """
         n_seq = lstm_states[0].shape[1]
         starts = episode_starts.reshape((n_seq, -1))
