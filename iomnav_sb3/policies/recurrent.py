@@ -90,9 +90,11 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
         step (every RecurrentPPO training batch): the extractor and heads see no padding rows, and the LSTM
         runs the sequences grouped by length (:class:`LengthBuckets`). Padding rows (all-zero observations;
         a real one has a one-hot ``goal``) get zero values, log-probabilities and entropies; RecurrentPPO
-        masks them out of its losses. Other batches take the parent's pass.
+        masks them out of its losses. Other batches (or observations without ``goal``) take the parent's pass.
         """
-        buckets = LengthBuckets.of(obs["goal"].any(dim=-1), episode_starts, lstm_states.pi[0].shape[1])
+        buckets = None if "goal" not in obs else LengthBuckets.of(
+            obs["goal"].any(dim=-1), episode_starts, lstm_states.pi[0].shape[1]
+        )
         if buckets is None:
             return super().evaluate_actions(obs, actions, lstm_states, episode_starts)
         rows = buckets.rows
