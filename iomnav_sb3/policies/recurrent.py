@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -145,15 +146,18 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
     def _features(self, obs: dict[str, th.Tensor]) -> tuple[th.Tensor, th.Tensor]:
         """(actor features, critic features), as ``extract_features`` gives them; float32 tensors of Box
         spaces skip SB3's preprocessing, which would return them unchanged."""
-        if not all(value.dtype == th.float32 for value in obs.values()) or not all(
-            isinstance(space, spaces.Box) for space in self.observation_space.spaces.values()
-        ):
+        if not self._box_observations or not all(value.dtype == th.float32 for value in obs.values()):
             features = self.extract_features(obs)
             return (features, features) if self.share_features_extractor else features
         if self.share_features_extractor:
             features = self.features_extractor(obs)
             return features, features
         return self.pi_features_extractor(obs), self.vf_features_extractor(obs)
+
+    @functools.cached_property
+    def _box_observations(self) -> bool:
+        """Whether every observation space is a Box (their float32 tensors need no preprocessing)."""
+        return all(isinstance(space, spaces.Box) for space in self.observation_space.spaces.values())
 
     def _critic_latent(
         self,

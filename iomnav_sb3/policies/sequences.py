@@ -21,8 +21,8 @@ CALL_COST_IN_ROWS = 230
 @dataclass(frozen=True)
 class _Bucket:
     sequences: th.Tensor  # indices of its sequences in the batch, longest first (n,)
-    length: int  # its longest sequence
     cells: th.Tensor  # per (step, sequence) cell, time-major: index of the real row, or the zero row (length * n,)
+    length: int  # its longest sequence
     filled: th.Tensor  # the cells holding a real row, in the order of the real rows (rows,)
 
 
@@ -45,8 +45,8 @@ class LengthBuckets:
         real = real.reshape(n_seq, -1)
         if bool((real[:, 1:] > real[:, :-1]).any()) or bool(episode_starts.reshape(n_seq, -1)[:, 1:].any()):
             return None
-        lengths = real.sum(dim=1).numpy()
-        max_length = real.shape[1]
+        lengths, device = real.sum(dim=1).cpu().numpy(), real.device
+        max_length, padding_cell = real.shape[1], int(lengths.sum())  # the zero row after the real rows
         order = np.argsort(-lengths, kind="stable")
         order = order[lengths[order] > 0]
         rows, buckets, offset = [], [], 0
@@ -56,14 +56,12 @@ class LengthBuckets:
             filled = steps < lengths[sequences][None, :]  # (longest, n) time-major
             count = int(filled.sum())
             rows.append((sequences[None, :] * max_length + steps)[filled])
-            cells = np.full(filled.shape, -1, dtype=np.int64)
+            cells = np.full(filled.shape, padding_cell, dtype=np.int64)
             cells[filled] = offset + np.arange(count)
-            buckets.append(_Bucket(th.from_numpy(sequences), longest, th.from_numpy(cells.ravel()),
-                                   th.from_numpy(np.flatnonzero(filled.ravel()))))
+            buckets.append(_Bucket(*(th.from_numpy(array).to(device) for array in (sequences, cells.ravel())),
+                                   longest, th.from_numpy(np.flatnonzero(filled.ravel())).to(device)))
             offset += count
-        for bucket in buckets:
-            bucket.cells.masked_fill_(bucket.cells < 0, offset)  # the zero row after the real rows
-        return cls(th.from_numpy(np.concatenate(rows)), real.numel(), tuple(buckets))
+        return cls(th.from_numpy(np.concatenate(rows)).to(device), real.numel(), tuple(buckets))
 
     def run_lstm(
         self, features: th.Tensor, lstm_states: tuple[th.Tensor, th.Tensor], episode_starts: th.Tensor,
