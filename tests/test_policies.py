@@ -37,7 +37,7 @@ from iomnav_sb3.policies import ntma as ntma_module
 from iomnav_sb3.policies import sequences
 from iomnav_sb3.policies.actions import categorical_actions, categorical_log_prob_entropy
 from iomnav_sb3.policies.ntma import NTMA
-from iomnav_sb3.policies.sequences import LengthBuckets
+from iomnav_sb3.policies.sequences import BucketedObservations, LengthBuckets
 from iomnav_sb3.policies.target_embedding import TargetEmbedding
 
 ENV_ID = "ObjectNav-IOM-v0"
@@ -278,34 +278,56 @@ def test_first_step_starts_run_one_lstm_call():
 
 
 # --------------------------------------------------------------------------- SB3 integration
+def minibatches(buffer: PaddedDictRolloutBuffer, batch_size: int, bucketed: bool) -> list:
+    """The buffer's minibatches for one seed, with padded or bucketed observations."""
+    buffer.bucketed_observations = bucketed
+    np.random.seed(0)
+    return list(buffer.get(batch_size))
+
+
 @pytest.mark.parametrize("policy_kwargs", [{}, dict(enable_critic_lstm=True, n_lstm_layers=2)])
 def test_training_batches_match_the_stock_policy(policy_kwargs, monkeypatch):
-    """evaluate_actions on RecurrentPPO's padded batches (real rows only, LSTM by length buckets): the
-    values, log-probs, entropies and gradients of the stock pass (extractor on every row, per-step LSTM)."""
+    """evaluate_actions on RecurrentPPO's padded batches (real rows only, LSTM by length buckets), given
+    padded or bucketed observations: the values, log-probs, entropies and gradients of the stock pass
+    (extractor on every row, per-step LSTM) on the padded batch."""
     monkeypatch.setattr(sequences, "CALL_COST_IN_ROWS", 1)  # many buckets, to exercise their bookkeeping
     model = RecurrentPPO(IOMLstmPolicy, make_vec_env(make_env, n_envs=2, seed=0), n_steps=64, batch_size=48,
                          policy_kwargs=policy_kwargs, seed=0, device="cpu")
     model.learn(128, callback=FastSequenceBuffer())
+    assert model.rollout_buffer.bucketed_observations
     policy = model.policy
     policy.features_extractor.target_memory.dropout = 0.0
     policy.set_training_mode(True)
-    padded = buckets = 0
-    for data in model.rollout_buffer.get(48):
+    padded_rows = buckets = 0
+    for data, bucketed in zip(*(minibatches(model.rollout_buffer, 48, bucketed) for bucketed in (False, True))):
+        assert isinstance(bucketed.observations, BucketedObservations)
         mask, actions = data.mask > 0, data.actions.long().flatten()
-        padded += int((~mask).sum())
-        buckets += len(LengthBuckets.of(data.observations["goal"].any(dim=-1), data.episode_starts,
-                                        data.lstm_states.pi[0].shape[1]).buckets)
+        padded_rows += int((~mask).sum())
+        buckets += len(bucketed.observations.buckets.buckets)
         results = []
-        for evaluate in (IOMLstmPolicy.evaluate_actions, RecurrentMultiInputActorCriticPolicy.evaluate_actions):
+        for evaluate, observations in ((IOMLstmPolicy.evaluate_actions, bucketed.observations),
+                                       (IOMLstmPolicy.evaluate_actions, data.observations),
+                                       (RecurrentMultiInputActorCriticPolicy.evaluate_actions, data.observations)):
             policy.zero_grad()
-            values, log_prob, entropy = evaluate(policy, data.observations, actions, data.lstm_states,
-                                                 data.episode_starts)
+            values, log_prob, entropy = evaluate(policy, observations, actions, data.lstm_states, data.episode_starts)
             (values.flatten()[mask].sum() + log_prob[mask].sum() + entropy[mask].sum()).backward()
             results.append([values.flatten()[mask], log_prob[mask], entropy[mask],
                             *(p.grad.clone() for p in policy.parameters())])
-        for actual, expected in zip(*results, strict=True):
+        for actual_bucketed, actual, expected in zip(*results, strict=True):
+            th.testing.assert_close(actual_bucketed, expected, rtol=1e-5, atol=1e-6)
             th.testing.assert_close(actual, expected, rtol=1e-5, atol=1e-6)
-    assert padded > 0 and buckets > len(list(model.rollout_buffer.get(48)))  # some batch ran several buckets
+    assert padded_rows > 0 and buckets > len(list(model.rollout_buffer.get(48)))  # some batch ran several buckets
+
+
+def test_bucketed_observations_are_the_real_rows_in_bucket_order():
+    model = RecurrentPPO(IOMLstmPolicy, make_vec_env(make_env, n_envs=2, seed=0), n_steps=40, batch_size=32,
+                         seed=0, device="cpu")
+    model.learn(80, callback=FastSequenceBuffer())
+    for padded, bucketed in zip(*(minibatches(model.rollout_buffer, 32, bucketed) for bucketed in (False, True))):
+        rows = bucketed.observations.buckets.rows
+        assert sorted(rows.tolist()) == padded.mask.nonzero().flatten().tolist()
+        for key, value in padded.observations.items():
+            assert th.equal(bucketed.observations[key], value[rows])
 
 
 def test_rollout_forward_matches_the_stock_policy():
@@ -474,6 +496,7 @@ def test_padded_buffer_gives_the_stock_minibatches():
     model.learn(120, callback=FastSequenceBuffer())
     buffer = model.rollout_buffer
     assert type(buffer) is PaddedDictRolloutBuffer
+    buffer.bucketed_observations = False  # the padded observations of the stock buffer
     batches = []
     for buffer_class in (RecurrentDictRolloutBuffer, PaddedDictRolloutBuffer):
         buffer.__class__ = buffer_class

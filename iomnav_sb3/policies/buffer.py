@@ -2,7 +2,8 @@
 
 RecurrentPPO builds its rollout buffer itself, so :class:`FastSequenceBuffer` (a callback, usable as
 ``callback: iomnav_sb3.policies.FastSequenceBuffer`` in an rl_zoo3 config) switches the model's
-:class:`RecurrentDictRolloutBuffer` to :class:`PaddedDictRolloutBuffer` when training starts.
+:class:`RecurrentDictRolloutBuffer` to :class:`PaddedDictRolloutBuffer` when training starts, and, for a
+policy that takes them (``IOMLstmPolicy``), has it yield the observations of the real rows only.
 """
 
 from __future__ import annotations
@@ -14,13 +15,21 @@ from sb3_contrib.common.recurrent.type_aliases import RecurrentDictRolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecNormalize
 
+from iomnav_sb3.policies.sequences import BucketedObservations, LengthBuckets
+
 
 class PaddedDictRolloutBuffer(RecurrentDictRolloutBuffer):
     """The same minibatches as the parent (sequences cut at episode starts and env changes, zero padded
     to the longest), each array gathered by one ``index_select`` from a tensor copy of the rollout made
-    once (with a zero row after it, which padding cells point at)."""
+    once (with a zero row after it, which padding cells point at).
+
+    With ``bucketed_observations`` set, the observations come as :class:`BucketedObservations`: the
+    real rows only, in the order of their :class:`LengthBuckets` (the other fields stay padded, as
+    RecurrentPPO's losses expect).
+    """
 
     _FIELDS = ("actions", "values", "log_probs", "advantages", "returns", "episode_starts")
+    bucketed_observations = False
 
     def reset(self) -> None:
         super().reset()
@@ -49,13 +58,14 @@ class PaddedDictRolloutBuffer(RecurrentDictRolloutBuffer):
         padding_row = self.buffer_size * self.n_envs
         cells = np.where(valid, batch_inds[np.where(valid, self.seq_start_indices[:, None] + steps, 0)], padding_row)
         index = th.from_numpy(cells.ravel()).to(self.device)
-        padded = {name: source.index_select(0, index) for name, source in self._padded_sources().items()}
+        sources = self._padded_sources()
+        padded = {name: sources[name].index_select(0, index) for name in self._FIELDS}
 
         def states(array: np.ndarray) -> th.Tensor:  # (n_layers, n_seq, dim)
             return self.to_torch(array[batch_inds[self.seq_start_indices]].swapaxes(0, 1)).contiguous()
 
         return RecurrentDictRolloutBufferSamples(
-            observations={key: padded[f"obs/{key}"] for key in self.observations},
+            observations=self._observations(index, valid, padded["episode_starts"]),
             actions=padded["actions"],
             old_values=padded["values"].flatten(),
             old_log_prob=padded["log_probs"].flatten(),
@@ -69,13 +79,30 @@ class PaddedDictRolloutBuffer(RecurrentDictRolloutBuffer):
             mask=self.to_torch(valid.flatten().astype(np.float32)),
         )
 
+    def _observations(
+        self, index: th.Tensor, valid: np.ndarray, episode_starts: th.Tensor
+    ) -> dict[str, th.Tensor] | BucketedObservations:
+        """The observations at the padded cells ``index`` (n_seq * max_length,), or, with
+        ``bucketed_observations``, those of the real cells (``valid``: (n_seq, max_length)) in bucket order."""
+        sources = self._padded_sources()
+        buckets = LengthBuckets.of(
+            th.from_numpy(valid.ravel()).to(self.device), episode_starts, len(valid)
+        ) if self.bucketed_observations else None
+        if buckets is not None:
+            index = index.index_select(0, buckets.rows)
+        observations = {key: sources[f"obs/{key}"].index_select(0, index) for key in self.observations}
+        return observations if buckets is None else BucketedObservations(observations, buckets)
+
 
 class FastSequenceBuffer(BaseCallback):
-    """Switch a RecurrentPPO model's Dict rollout buffer to :class:`PaddedDictRolloutBuffer`."""
+    """Switch a RecurrentPPO model's Dict rollout buffer to :class:`PaddedDictRolloutBuffer`, yielding
+    :class:`BucketedObservations` if the policy's ``accepts_bucketed_observations`` is true."""
 
     def _on_training_start(self) -> None:
-        if type(self.model.rollout_buffer) is RecurrentDictRolloutBuffer:
-            self.model.rollout_buffer.__class__ = PaddedDictRolloutBuffer
+        buffer = self.model.rollout_buffer
+        if type(buffer) is RecurrentDictRolloutBuffer:
+            buffer.__class__ = PaddedDictRolloutBuffer
+            buffer.bucketed_observations = getattr(self.model.policy, "accepts_bucketed_observations", False)
 
     def _on_step(self) -> bool:
         return True

@@ -20,7 +20,7 @@ from torch import nn
 from iomnav_sb3.policies.actions import categorical_actions, categorical_log_prob_entropy, draw_categorical
 from iomnav_sb3.policies.extractor import IOMNavExtractor
 from iomnav_sb3.policies.inference import FastPredictMixin
-from iomnav_sb3.policies.sequences import LengthBuckets
+from iomnav_sb3.policies.sequences import BucketedObservations, LengthBuckets
 
 
 class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
@@ -36,6 +36,8 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
     half padding rows); rollouts and ``predict`` step the LSTM with ``lstm_cell`` (see
     :meth:`_process_sequence`) and draw actions without distribution objects.
     """
+
+    accepts_bucketed_observations = True  # evaluate_actions takes BucketedObservations (see FastSequenceBuffer)
 
     def __init__(
         self,
@@ -92,14 +94,20 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
         runs the sequences grouped by length (:class:`LengthBuckets`). Padding rows (all-zero observations;
         a real one has a one-hot ``goal``) get zero values, log-probabilities and entropies; RecurrentPPO
         masks them out of its losses. Other batches (or observations without ``goal``) take the parent's pass.
+        :class:`BucketedObservations` (from :class:`~iomnav_sb3.policies.buffer.FastSequenceBuffer`) hold
+        the real rows already, with their buckets.
         """
-        buckets = None if "goal" not in obs else LengthBuckets.of(
-            obs["goal"].any(dim=-1), episode_starts, lstm_states.pi[0].shape[1]
-        )
-        if buckets is None:
-            return super().evaluate_actions(obs, actions, lstm_states, episode_starts)
+        if isinstance(obs, BucketedObservations):
+            buckets, real_obs = obs.buckets, obs
+        else:
+            buckets = None if "goal" not in obs else LengthBuckets.of(
+                obs["goal"].any(dim=-1), episode_starts, lstm_states.pi[0].shape[1]
+            )
+            if buckets is None:
+                return super().evaluate_actions(obs, actions, lstm_states, episode_starts)
+            real_obs = {key: value.index_select(0, buckets.rows) for key, value in obs.items()}
         rows = buckets.rows
-        pi_features, vf_features = self._features({key: value.index_select(0, rows) for key, value in obs.items()})
+        pi_features, vf_features = self._features(real_obs)
         latent_pi = buckets.run_lstm(pi_features, lstm_states.pi, episode_starts, self.lstm_actor)
         latent_vf, _ = self._critic_latent(
             vf_features, latent_pi, None,

@@ -3,6 +3,10 @@
 RecurrentPPO pads every sequence of a minibatch to the longest one (a flat ``(n_seq * max_length)`` batch,
 sequence-major); with short episodes most rows are padding. :class:`LengthBuckets` sorts the sequences by
 length and splits them into groups, one LSTM call each, padded only to the group's longest sequence.
+
+A group's (length, sequences) shape is rounded up to a coarse grid (:func:`grid_size`): oneDNN builds an LSTM
+kernel per shape (~0.75 ms forward + backward, about as much as the call itself) and caches it, so a few
+dozen shapes that recur cost far less than hundreds that mostly do not.
 """
 
 from __future__ import annotations
@@ -14,15 +18,15 @@ import torch as th
 from torch import nn
 
 # One more LSTM call costs about as much as this many more padded rows (forward + backward of the oneDNN
-# LSTM on one CPU thread, 128 inputs, 64 units: ~0.8 ms a call, ~3.5 us a row).
-CALL_COST_IN_ROWS = 230
+# LSTM on one CPU thread, 128 inputs, 64 units, kernel cached: ~0.77 ms a call, ~4.1 us a row).
+CALL_COST_IN_ROWS = 190
 
 
 @dataclass(frozen=True)
 class _Bucket:
-    sequences: th.Tensor  # indices of its sequences in the batch, longest first (n,)
+    sequences: th.Tensor  # indices of its sequences in the batch, longest first, then n_seq (zero states) (n,)
     cells: th.Tensor  # per (step, sequence) cell, time-major: index of the real row, or the zero row (length * n,)
-    length: int  # its longest sequence
+    length: int  # its longest sequence, rounded up by grid_size
     filled: th.Tensor  # the cells holding a real row, in the order of the real rows (rows,)
 
 
@@ -51,15 +55,16 @@ class LengthBuckets:
         order = order[lengths[order] > 0]
         rows, buckets, offset = [], [], 0
         for sequences in np.split(order, _bucket_starts(lengths[order])):
-            longest = int(lengths[sequences[0]])
-            steps = np.arange(longest)[:, None]
-            filled = steps < lengths[sequences][None, :]  # (longest, n) time-major
+            length, width = grid_size(int(lengths[sequences[0]])), grid_size(len(sequences))
+            steps = np.arange(length)[:, None]
+            filled = steps < np.pad(lengths[sequences], (0, width - len(sequences)))[None, :]  # (length, width)
             count = int(filled.sum())
-            rows.append((sequences[None, :] * max_length + steps)[filled])
+            rows.append((sequences[None, :] * max_length + steps)[filled[:, :len(sequences)]])
             cells = np.full(filled.shape, padding_cell, dtype=np.int64)
             cells[filled] = offset + np.arange(count)
-            buckets.append(_Bucket(*(th.from_numpy(array).to(device) for array in (sequences, cells.ravel())),
-                                   longest, th.from_numpy(np.flatnonzero(filled.ravel())).to(device)))
+            members = np.pad(sequences, (0, width - len(sequences)), constant_values=n_seq)
+            buckets.append(_Bucket(*(th.from_numpy(array).to(device) for array in (members, cells.ravel())),
+                                   length, th.from_numpy(np.flatnonzero(filled.ravel())).to(device)))
             offset += count
         return cls(th.from_numpy(np.concatenate(rows)).to(device), real.numel(), tuple(buckets))
 
@@ -70,11 +75,12 @@ class LengthBuckets:
         """LSTM outputs for ``features`` (real rows in bucket order), in the same order.
 
         ``lstm_states`` are the initial states of all sequences (n_layers, n_seq, hidden); those of the
-        sequences whose first step starts an episode are zeroed, as in the stock pass.
+        sequences whose first step starts an episode are zeroed, as in the stock pass, and a zero state is
+        appended for the padding sequences of the buckets.
         """
         n_seq = lstm_states[0].shape[1]
-        keep = (1.0 - episode_starts.reshape(n_seq, -1)[:, 0]).view(1, n_seq, 1)
-        hidden, cell = keep * lstm_states[0], keep * lstm_states[1]
+        keep = th.cat((1.0 - episode_starts.reshape(n_seq, -1)[:, 0], episode_starts.new_zeros(1))).view(1, -1, 1)
+        hidden, cell = (keep * nn.functional.pad(state, (0, 0, 0, 1)) for state in lstm_states)
         padded = th.cat((features, features.new_zeros((1, features.shape[1]))))
         outputs = []
         for bucket in self.buckets:
@@ -89,17 +95,37 @@ class LengthBuckets:
         return values.new_zeros((self.padded_size, *values.shape[1:])).index_put((self.rows,), values)
 
 
+def grid_size(size: int) -> int:
+    """``size`` rounded up to a coarse grid: exact up to 8, then in steps of a quarter of the power of two
+    below it (10, 12, 14, 16, 20, 24, ...), so at most 25% more and 4 sizes per octave."""
+    if size <= 8:
+        return size
+    step = (1 << (size.bit_length() - 1)) // 4
+    return -(-size // step) * step
+
+
+class BucketedObservations(dict):
+    """A padded minibatch's observations as its real rows only, in the bucket order of ``buckets``: what
+    :class:`~iomnav_sb3.policies.buffer.PaddedDictRolloutBuffer` yields to a policy that takes them
+    (``accepts_bucketed_observations``), which then needs no gather of its own."""
+
+    def __init__(self, observations: dict[str, th.Tensor], buckets: LengthBuckets) -> None:
+        super().__init__(observations)
+        self.buckets = buckets
+
+
 def _bucket_starts(lengths: np.ndarray) -> list[int]:
-    """Where groups start in ``lengths`` (sorted longest first) for the fewest padded rows plus
-    ``CALL_COST_IN_ROWS`` per group: a dynamic programme over the distinct lengths (sequences of one
-    length always share a group), in plain Python (a few dozen lengths: cheaper than numpy calls)."""
+    """Where groups start in ``lengths`` (sorted longest first) for the fewest LSTM cells (shapes rounded
+    by :func:`grid_size`) plus ``CALL_COST_IN_ROWS`` per group: a dynamic programme over the distinct
+    lengths (sequences of one length always share a group), in plain Python (a few dozen lengths: cheaper
+    than numpy calls)."""
     values, first = np.unique(-lengths, return_index=True)  # distinct lengths (negated), longest first
     distinct, first = (-values).tolist(), first.tolist()
     ends = [*first[1:], len(lengths)]  # one past the last sequence of each distinct length
     best, start = [0] + [0] * len(distinct), [0] * (len(distinct) + 1)
     for j in range(1, len(distinct) + 1):  # the last group covers distinct lengths [i, j)
         best[j], start[j] = min(
-            (best[i] + CALL_COST_IN_ROWS + distinct[i] * (ends[j - 1] - first[i]), i) for i in range(j)
+            (best[i] + CALL_COST_IN_ROWS + grid_size(distinct[i]) * grid_size(ends[j - 1] - first[i]), i) for i in range(j)
         )
     starts, j = [], len(distinct)
     while j > 0:
