@@ -6,9 +6,19 @@ import torch as th
 from torch import nn
 
 
+_ACTIVATIONS = {nn.ReLU: th.relu, nn.Tanh: th.tanh}
+
+
 def dense(layer: nn.Linear, inputs: th.Tensor) -> th.Tensor:
     """``layer(inputs)`` without the module call."""
     return nn.functional.linear(inputs, layer.weight, layer.bias)
+
+
+def sequential(net: nn.Sequential, inputs: th.Tensor) -> th.Tensor:
+    """``net(inputs)`` with its Linear, ReLU and Tanh layers evaluated without module calls (others are called)."""
+    for layer in net:
+        inputs = dense(layer, inputs) if type(layer) is nn.Linear else _ACTIVATIONS.get(type(layer), layer)(inputs)
+    return inputs
 
 
 class ReluMLP(nn.Sequential):

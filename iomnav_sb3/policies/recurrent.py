@@ -13,13 +13,14 @@ from sb3_contrib.common.recurrent.policies import RecurrentMultiInputActorCritic
 from sb3_contrib.common.recurrent.type_aliases import RNNStates
 from stable_baselines3.common.distributions import CategoricalDistribution
 from stable_baselines3.common.policies import ActorCriticPolicy
-from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, MlpExtractor
 from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
 from iomnav_sb3.policies.actions import categorical_actions, categorical_log_prob_entropy, draw_categorical
 from iomnav_sb3.policies.extractor import IOMNavExtractor
 from iomnav_sb3.policies.inference import FastPredictMixin
+from iomnav_sb3.policies.layers import dense, sequential
 from iomnav_sb3.policies.sequences import BucketedObservations, LengthBuckets
 
 
@@ -82,9 +83,8 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
             vf_features, latent_pi, states_pi,
             lambda lstm: self._process_sequence(vf_features, lstm_states.vf, episode_starts, lstm),
         )
-        values = self.value_net(self.mlp_extractor.forward_critic(latent_vf))
-        actions, log_prob = categorical_actions(self.action_net(self.mlp_extractor.forward_actor(latent_pi)), deterministic)
-        return actions, values, log_prob, RNNStates(states_pi, states_vf)
+        actions, log_prob = categorical_actions(self._action_logits(latent_pi), deterministic)
+        return actions, self._values(latent_vf), log_prob, RNNStates(states_pi, states_vf)
 
     def evaluate_actions(  # type: ignore[override]
         self, obs: dict[str, th.Tensor], actions: th.Tensor, lstm_states: RNNStates, episode_starts: th.Tensor
@@ -113,13 +113,13 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
             vf_features, latent_pi, None,
             lambda lstm: (buckets.run_lstm(vf_features, lstm_states.vf, episode_starts, lstm), None),
         )
-        latent_pi, actions = self.mlp_extractor.forward_actor(latent_pi), actions.index_select(0, rows)
+        actions = actions.index_select(0, rows)
         if isinstance(self.action_dist, CategoricalDistribution):
-            log_prob, entropy = categorical_log_prob_entropy(self.action_net(latent_pi), actions)
+            log_prob, entropy = categorical_log_prob_entropy(self._action_logits(latent_pi), actions)
         else:
-            distribution = self._get_action_dist_from_latent(latent_pi)
+            distribution = self._get_action_dist_from_latent(self.mlp_extractor.forward_actor(latent_pi))
             log_prob, entropy = distribution.log_prob(actions), distribution.entropy()
-        values = self.value_net(self.mlp_extractor.forward_critic(latent_vf))
+        values = self._values(latent_vf)
         return buckets.scatter(values), buckets.scatter(log_prob), None if entropy is None else buckets.scatter(entropy)
 
     def predict(
@@ -146,7 +146,7 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
                 np.asarray(episode_start, dtype=np.float32)
             ).to(device)
             latent, states = self._process_sequence(self._features(obs)[0], states, starts, self.lstm_actor)
-            actions = draw_categorical(self.action_net(self.mlp_extractor.forward_actor(latent)), deterministic)
+            actions = draw_categorical(self._action_logits(latent), deterministic)
             actions = actions.cpu().numpy().reshape((-1, *self.action_space.shape))
             next_state = (states[0].cpu().numpy(), states[1].cpu().numpy())
         return (actions if vectorized else actions.squeeze(axis=0)), next_state
@@ -180,7 +180,19 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
             return run_critic_lstm(self.lstm_critic)
         if self.shared_lstm:
             return latent_pi.detach(), None if states_pi is None else (states_pi[0].detach(), states_pi[1].detach())
-        return self.critic(vf_features), states_pi
+        return (dense(self.critic, vf_features) if type(self.critic) is nn.Linear else self.critic(vf_features)), states_pi
+
+    def _action_logits(self, latent_pi: th.Tensor) -> th.Tensor:
+        """``action_net(mlp_extractor.forward_actor(latent_pi))``, without module calls for SB3's MlpExtractor."""
+        if type(self.mlp_extractor) is not MlpExtractor:
+            return self.action_net(self.mlp_extractor.forward_actor(latent_pi))
+        return dense(self.action_net, sequential(self.mlp_extractor.policy_net, latent_pi))
+
+    def _values(self, latent_vf: th.Tensor) -> th.Tensor:
+        """``value_net(mlp_extractor.forward_critic(latent_vf))``, without module calls for SB3's MlpExtractor."""
+        if type(self.mlp_extractor) is not MlpExtractor:
+            return self.value_net(self.mlp_extractor.forward_critic(latent_vf))
+        return dense(self.value_net, sequential(self.mlp_extractor.value_net, latent_vf))
 
     @staticmethod
     def _process_sequence(
