@@ -330,16 +330,21 @@ def test_bucketed_observations_are_the_real_rows_in_bucket_order():
             assert th.equal(bucketed.observations[key], value[rows])
 
 
-def test_rollout_forward_matches_the_stock_policy():
-    """forward (rollout collection): the stock actions, values, log-probs and LSTM states."""
+ROLLOUT_POLICIES = [{}, dict(enable_critic_lstm=True, n_lstm_layers=2), dict(shared_lstm=True, enable_critic_lstm=False)]
+
+
+@pytest.mark.parametrize("policy_kwargs", ROLLOUT_POLICIES)
+def test_rollout_forward_matches_the_stock_policy(policy_kwargs):
+    """forward (rollout collection, in numpy): the stock actions, values, log-probs and LSTM states."""
     model = RecurrentPPO(IOMLstmPolicy, make_vec_env(make_env, n_envs=3, seed=0), n_steps=16, batch_size=48,
-                         seed=0, device="cpu")
+                         policy_kwargs=policy_kwargs, seed=0, device="cpu")
     policy, env = model.policy.eval(), model.env
+    assert policy._numpy_capable
     obs, states = env.reset(), None
     starts = th.ones(3)
     for step in range(12):
         tensors = {key: th.as_tensor(value) for key, value in obs.items()}
-        states = states or RNNStates(*(2 * [tuple(th.zeros(1, 3, 64) for _ in range(2))]))
+        states = states or RNNStates(*(2 * [tuple(th.zeros(policy.lstm_actor.num_layers, 3, 64) for _ in range(2))]))
         outputs = []
         for forward in (IOMLstmPolicy.forward, RecurrentMultiInputActorCriticPolicy.forward):
             th.manual_seed(step)
@@ -353,6 +358,68 @@ def test_rollout_forward_matches_the_stock_policy():
             th.testing.assert_close(ours, stock)
         obs, _, dones, _ = env.step(actions.numpy())
         states, starts = new_states, th.as_tensor(dones, dtype=th.float32)
+
+
+@pytest.mark.parametrize(("obstacle_memory", "target_aggregation"), VARIANTS)
+def test_numpy_evaluation_matches_torch(env, batch, obstacle_memory, target_aggregation):
+    """The extractor on numpy arrays (eval mode): the torch features and NTMA weights, on real and all-zero
+    observations; the grid map and TAMSA (convolutions) take tensors only."""
+    th.manual_seed(0)
+    extractor = IOMNavExtractor(env.observation_space, obstacle_memory=obstacle_memory,
+                                target_aggregation=target_aggregation).eval()
+    assert extractor.numpy_inference == (obstacle_memory != "grid_map" and target_aggregation != "tamsa")
+    if not extractor.numpy_inference:
+        return
+    for observations in (batch, zeros_like(batch)):
+        arrays = {key: value.numpy() for key, value in observations.items()}
+        with th.no_grad():
+            expected, expected_attention = extractor(observations), extractor.attention
+        features = extractor(arrays)
+        assert isinstance(features, np.ndarray) and features.dtype == np.float32
+        np.testing.assert_allclose(features, expected.numpy(), rtol=1e-5, atol=1e-6)
+        if expected_attention is not None:
+            th.testing.assert_close(extractor.attention, expected_attention)
+
+
+def test_numpy_evaluation_sees_every_parameter_update(env):
+    """predict in numpy after an optimizer step, load_state_dict, a write through .data and a new storage
+    (.data = ...): the actions and states of the torch evaluation."""
+    model = RecurrentPPO(IOMLstmPolicy, make_env(), n_steps=32, batch_size=32, seed=0, device="cpu")
+    policy, (obs, _) = model.policy, env.reset(seed=3)
+    optimizer = th.optim.SGD(policy.parameters(), lr=1.0)
+    fuse = policy.features_extractor.fuse
+
+    def optimizer_step() -> None:
+        policy.zero_grad()
+        features = policy.features_extractor({key: th.as_tensor(value)[None] for key, value in obs.items()})
+        features.square().sum().backward()
+        optimizer.step()
+
+    updates = [
+        optimizer_step,
+        lambda: policy.load_state_dict({key: value * 0.5 for key, value in policy.state_dict().items()}),
+        lambda: fuse.weight.data.mul_(-1.0),
+        lambda: setattr(fuse.weight, "data", th.randn_like(fuse.weight)),
+    ]
+    for update in [lambda: None, *updates]:
+        update()
+        results = []
+        for numpy_inference in (True, False):
+            policy.numpy_inference = numpy_inference
+            results.append(policy.predict(obs, None, np.ones(1, dtype=bool), deterministic=True))
+        (actions, states), (expected_actions, expected_states) = results
+        assert np.array_equal(actions, expected_actions)
+        for ours, expected in zip(states, expected_states, strict=True):
+            np.testing.assert_allclose(ours, expected, rtol=1e-5, atol=1e-6)
+
+
+def test_policies_with_tensor_only_modules_evaluate_in_torch():
+    model = RecurrentPPO(IOMLstmPolicy, make_env(), n_steps=32, batch_size=32, seed=0, device="cpu",
+                         policy_kwargs=dict(features_extractor_kwargs=dict(obstacle_memory="grid_map")))
+    assert not model.policy._numpy_capable
+    model.learn(32)
+    action, state = model.predict(make_env().reset(seed=0)[0], deterministic=True)
+    assert model.action_space.contains(int(action)) and state[0].shape == (1, 1, 64)
 
 
 @pytest.mark.parametrize(
@@ -540,5 +607,6 @@ def test_fast_predict_matches_sb3(env, algo, policy, sb3_class):
             (actions, states), (expected_actions, expected_states) = results
             assert np.array_equal(actions, expected_actions)
             assert (states is None) == (expected_states is None)
-            if states is not None:
-                assert all(np.array_equal(a, b) for a, b in zip(states, expected_states, strict=True))
+            if states is not None:  # ours in numpy: equal up to float rounding
+                for ours, expected_state in zip(states, expected_states, strict=True):
+                    np.testing.assert_allclose(ours, expected_state, rtol=1e-5, atol=1e-6)

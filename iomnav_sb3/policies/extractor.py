@@ -7,6 +7,7 @@ from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
+from iomnav_sb3.policies.arrays import Array, array_ops
 from iomnav_sb3.policies.geometry import iom_row_mask
 from iomnav_sb3.policies.grid_map import GridMapEncoder
 from iomnav_sb3.policies.image import ImageEncoder
@@ -72,11 +73,19 @@ class IOMNavExtractor(BaseFeaturesExtractor):
         self.fuse = nn.Linear(fused_dim, features_dim)  # W_a
 
     @property
+    def numpy_inference(self) -> bool:
+        """Whether every part takes numpy arrays too (:mod:`~iomnav_sb3.policies.arrays`): the default
+        parts do, the grid map and TAMSA (convolutions) do not."""
+        parts = (self.image, self.objects, self.obstacle_memory, self.target_memory)
+        return all(getattr(part, "numpy_inference", False) for part in parts if part is not None)
+
+    @property
     def attention(self) -> th.Tensor | None:
         """NTMA's last weight map over the target-memory rows (B, tau), or None for other aggregations."""
         return self.target_memory.last_attention if isinstance(self.target_memory, NTMA) else None
 
-    def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:
+    def forward(self, observations: dict[str, Array]) -> Array:
+        """s_t for a Dict of tensors, or of float32 arrays where :attr:`numpy_inference` holds (eval mode)."""
         goal, pose = observations["goal"], observations["pose"]
         parts = [self.image(observations["image"]), self.objects(observations["objects"], goal)]
         if self.obstacle_memory is not None:
@@ -84,4 +93,5 @@ class IOMNavExtractor(BaseFeaturesExtractor):
             parts.append(self.obstacle_memory(iom, pose, iom_row_mask(iom)))
         if self.target_memory is not None:
             parts.append(self.target_memory(observations["target_memory"], observations["target_mask"], pose, goal))
-        return th.relu(dense(self.fuse, th.cat(parts, dim=-1)))
+        ops = array_ops(goal)
+        return ops.relu(dense(self.fuse, ops.cat(parts, -1)))

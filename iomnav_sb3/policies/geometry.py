@@ -6,14 +6,13 @@ rows are ``[x1, y1, x2, y2, confidence, x, z, yaw, pitch]``; ``pose`` is ``[x, z
 
 from __future__ import annotations
 
-import torch as th
-from torch import nn
+from iomnav_sb3.policies.arrays import Array, array_ops
 
 NUM_CODES = 8  # heading codes at the front of an IOM row
 RELATIVE_MEMORY_SIZE = 11  # bbox (4), confidence, dx, dz, sin/cos dyaw, sin/cos dpitch
 
 
-def iom_row_mask(iom: th.Tensor) -> th.Tensor:
+def iom_row_mask(iom: Array) -> Array:
     """Filled rows of ``iom`` (B, e, 10) as a bool mask (B, e).
 
     Filled rows are compact at the front. Row 0 is the start position and always filled (it may be all
@@ -21,17 +20,19 @@ def iom_row_mask(iom: th.Tensor) -> th.Tensor:
     after ``r`` holds a non-zero value. This also keeps an all-zero row in the middle (a revisited
     origin) filled.
     """
-    rank = th.arange(1, iom.shape[1] + 1, device=iom.device)
-    return rank <= ((iom != 0).any(dim=-1) * rank).amax(dim=-1, keepdim=True).clamp(min=1)
+    ops = array_ops(iom)
+    rank = ops.arange(1, iom.shape[1] + 1, iom)
+    return rank <= ops.clamp_min(ops.amax((iom != 0).any(-1) * rank, -1), 1)
 
 
-def relative_iom(iom: th.Tensor, pose: th.Tensor) -> th.Tensor:
-    """IOM rows with positions relative to the current position (one subtraction of the zero-padded position)."""
-    return iom - nn.functional.pad(pose[:, None, :2], (NUM_CODES, 0))
+def relative_iom(iom: Array, pose: Array) -> Array:
+    """IOM rows with positions relative to the current position."""
+    return array_ops(iom).cat((iom[..., :NUM_CODES], iom[..., NUM_CODES:] - pose[:, None, :2]), -1)
 
 
-def relative_memory(rows: th.Tensor, poses: th.Tensor) -> th.Tensor:
+def relative_memory(rows: Array, poses: Array) -> Array:
     """Target-memory rows (..., 9) with the agent's current pose (..., 4; broadcast against the rows) as
     (..., 11): detection, dx, dz, sin/cos of the yaw and pitch offsets."""
     angles = rows[..., 7:] - poses[..., 2:]  # a contiguous tensor: sin and cos of a strided one are ~50x slower
-    return th.cat((rows[..., :5], rows[..., 5:7] - poses[..., :2], th.sin(angles), th.cos(angles)), dim=-1)
+    ops = array_ops(rows)
+    return ops.cat((rows[..., :5], rows[..., 5:7] - poses[..., :2], ops.sin(angles), ops.cos(angles)), -1)

@@ -25,18 +25,25 @@ class FastPredictMixin:
         head = self._modules.get("action_net")  # type: ignore[attr-defined]
         return head.weight.device if head is not None else super().device  # type: ignore[misc]
 
+    def obs_to_arrays(self, observation: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], bool]:
+        """A Dict observation as arrays of shape (n_envs, *space.shape) (views where possible), and whether
+        it was vectorized."""
+        arrays, vectorized = {}, False
+        for key, obs in observation.items():
+            space = self.observation_space[key]
+            array = maybe_transpose(obs, space) if is_image_space(space) else np.asarray(obs)
+            vectorized = vectorized or is_vectorized_observation(array, space)
+            arrays[key] = array.reshape((-1, *space.shape))
+        return arrays, vectorized
+
     def obs_to_tensor(
         self, observation: np.ndarray | dict[str, np.ndarray]
     ) -> tuple[th.Tensor | dict[str, th.Tensor], bool]:
         if not isinstance(observation, dict):
             return super().obs_to_tensor(observation)  # type: ignore[misc]
-        tensors, vectorized, device = {}, False, self.device
-        for key, obs in observation.items():
-            space = self.observation_space[key]
-            array = maybe_transpose(obs, space) if is_image_space(space) else np.asarray(obs)
-            vectorized = vectorized or is_vectorized_observation(array, space)
-            tensors[key] = th.from_numpy(np.array(array.reshape((-1, *space.shape)))).to(device)
-        return tensors, vectorized
+        arrays, vectorized = self.obs_to_arrays(observation)
+        device = self.device
+        return {key: th.from_numpy(np.array(array)).to(device) for key, array in arrays.items()}, vectorized
 
     def predict(
         self,

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import torch as th
 from torch import nn
 
+from iomnav_sb3.policies.arrays import Array, array_ops
 from iomnav_sb3.policies.geometry import relative_iom
 from iomnav_sb3.policies.layers import dense
 
@@ -16,13 +16,16 @@ class IOMEncoder(nn.Module):
     bias, so they contribute nothing and an empty map gives exactly zeros.
     """
 
+    numpy_inference = True  # forward also takes numpy arrays
+
     def __init__(self, rows: int, row_size: int = 10, out_dim: int = 32) -> None:
         super().__init__()
         self.out_dim = out_dim
         self.row_layer = nn.Linear(row_size, out_dim)
         self.across_rows = nn.Linear(rows, 1, bias=False)
 
-    def forward(self, iom: th.Tensor, pose: th.Tensor, mask: th.Tensor) -> th.Tensor:
-        y1 = th.relu(dense(self.row_layer, relative_iom(iom, pose)))  # (B, e, out_dim)
-        row_weights = (self.across_rows.weight * mask).unsqueeze(1)  # (B, 1, e): the mask folded into W
-        return th.relu(th.bmm(row_weights, y1).squeeze(1))
+    def forward(self, iom: Array, pose: Array, mask: Array) -> Array:
+        ops = array_ops(iom)
+        y1 = ops.relu(dense(self.row_layer, relative_iom(iom, pose)))  # (B, e, out_dim)
+        row_weights = (ops.param(self.across_rows.weight) * mask)[:, None, :]  # (B, 1, e): the mask folded into W
+        return ops.relu((row_weights @ y1)[:, 0])

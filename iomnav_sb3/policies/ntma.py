@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch as th
 from torch import nn
 
+from iomnav_sb3.policies.arrays import Array, NumpyOps, array_ops
 from iomnav_sb3.policies.layers import ReluMLP, dense
 from iomnav_sb3.policies.target_embedding import TargetEmbedding
 
@@ -27,6 +29,8 @@ class NTMA(nn.Module):
     space instead of computing a key per memory row, and w V = (w T-hat) W^V.
     """
 
+    numpy_inference = True  # forward also takes numpy arrays (evaluated as in eval mode: no dropout)
+
     def __init__(
         self, num_categories: int, pose_size: int = 4, dim: int = 32, heads: int = 4, semantic_dim: int = 64,
         dropout: float = 0.1,
@@ -46,40 +50,49 @@ class NTMA(nn.Module):
         self.dropout = dropout
         self.last_attention: th.Tensor | None = None
 
-    def forward(self, memory: th.Tensor, mask: th.Tensor, pose: th.Tensor, goal: th.Tensor) -> th.Tensor:
+    def forward(self, memory: Array, mask: Array, pose: Array, goal: Array) -> Array:
+        ops = array_ops(memory)
         (batch, size), rows = mask.shape, mask.shape[1]
-        if not th.is_grad_enabled() and not bool(mask.any()):  # inference on empty memories: F_t = 0
+        if ops is NumpyOps and not mask.any():  # inference on empty memories: F_t = 0
+            self.last_attention = th.zeros(mask.shape)
+            return np.zeros((batch, self.out_dim), np.float32)
+        if not th.is_grad_enabled() and not bool(mask.any()):
             self.last_attention = th.zeros_like(mask)
             return mask.new_zeros((batch, self.out_dim))
         if batch * size > _TRIM_ABOVE:  # the rows after the last one filled in any sample need no work
             rows = _rows_in_use(mask)
             memory, mask = memory[:, :rows], mask[:, :rows]
         t_hat = self.memory(memory, pose)  # (B, tau, dim); empty rows are weighted 0 below
-        p_hat = self.query_net(th.cat((self.semantic(goal), pose), dim=-1))
-        scores = th.bmm(self._query_in_memory_space(p_hat), t_hat.transpose(1, 2))  # (B, heads, tau)
-        heads = self._dropout(th.softmax(scores.masked_fill(mask.unsqueeze(1) == 0, -_MASKED_SCORE), dim=-1))
+        p_hat = self.query_net(ops.cat((self.semantic(goal), pose), -1))
+        scores = self._query_in_memory_space(p_hat) @ t_hat.swapaxes(1, 2)  # (B, heads, tau)
+        heads = self._dropout(ops.softmax(ops.where(mask[:, None, :] == 0, -_MASKED_SCORE, scores), -1))
         # cat(h_i) W^O: (B, tau), zero on empty rows (where a head is non-zero only if the memory is empty)
-        weights = (heads * self.head_mix.view(1, -1, 1)).sum(dim=1) * mask
-        self.last_attention = weights.detach() if rows == size else nn.functional.pad(weights.detach(), (0, size - rows))
-        return dense(self.value, th.bmm(weights.unsqueeze(1), t_hat).squeeze(1))  # w V = (w T-hat) W^V
+        weights = (heads * ops.param(self.head_mix).reshape(1, -1, 1)).sum(1) * mask
+        self._keep_attention(weights, size)
+        return dense(self.value, (weights[:, None, :] @ t_hat)[:, 0])  # w V = (w T-hat) W^V
 
-    def _query_in_memory_space(self, p_hat: th.Tensor) -> th.Tensor:
+    def _query_in_memory_space(self, p_hat: Array) -> Array:
         """Q_i W_i^K^T / sqrt(d_k) for every head: (B, heads, dim), by one product of P-hat with the
         per-head products W_i^Q W_i^K^T side by side (dim, heads * dim)."""
-        dim = self.out_dim
-        query_weight = self.query.weight.view(self.heads, -1, dim)  # W_i^Q^T: (heads, d_k, dim)
-        key_weight = self.key.weight.view(self.heads, -1, dim)  # W_i^K^T: (heads, d_k, dim)
-        combined = th.bmm(query_weight.transpose(1, 2), key_weight * self.scale)  # (heads, dim, dim)
-        return (p_hat @ combined.transpose(0, 1).reshape(dim, -1)).view(-1, self.heads, dim)
+        dim, param = self.out_dim, array_ops(p_hat).param
+        query_weight = param(self.query.weight).reshape(self.heads, -1, dim)  # W_i^Q^T: (heads, d_k, dim)
+        key_weight = param(self.key.weight).reshape(self.heads, -1, dim)  # W_i^K^T: (heads, d_k, dim)
+        combined = query_weight.swapaxes(1, 2) @ (key_weight * self.scale)  # (heads, dim, dim)
+        return (p_hat @ combined.swapaxes(0, 1).reshape(dim, -1)).reshape(-1, self.heads, dim)
 
-    def _dropout(self, heads: th.Tensor) -> th.Tensor:
+    def _keep_attention(self, weights: Array, size: int) -> None:
+        """:attr:`last_attention`: ``weights`` as a tensor without gradient, zero padded to ``size`` rows."""
+        weights = th.from_numpy(weights) if isinstance(weights, np.ndarray) else weights.detach()
+        self.last_attention = nn.functional.pad(weights, (0, size - weights.shape[1])) if weights.shape[1] < size else weights
+
+    def _dropout(self, heads: Array) -> Array:
         """Inverted dropout from a uniform draw: same as ``nn.Dropout``, about 5x faster than its CPU kernel."""
-        if not self.training or self.dropout == 0.0:
+        if not self.training or self.dropout == 0.0 or isinstance(heads, np.ndarray):
             return heads
         return heads * (th.rand_like(heads) >= self.dropout) / (1.0 - self.dropout)
 
 
-def _rows_in_use(mask: th.Tensor) -> int:
+def _rows_in_use(mask: Array) -> int:
     """1 + the index of the last row filled in any sample of ``mask`` (B, tau); at least 1."""
-    return int((mask > 0).any(dim=0).cumsum(dim=0).argmax()) + 1
+    return int((mask > 0).any(0).cumsum(0).argmax()) + 1
 

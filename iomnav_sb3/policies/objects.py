@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch as th
 from torch import nn
 
+from iomnav_sb3.policies.arrays import Array, array_ops
 from iomnav_sb3.policies.layers import dense
 
 
@@ -16,6 +17,8 @@ class ObjectAttention(nn.Module):
     object attention graph). The weighted rows are flattened and projected to ``out_dim`` (ReLU).
     """
 
+    numpy_inference = True  # forward also takes numpy arrays
+
     def __init__(self, num_categories: int, row_size: int, out_dim: int = 64, embed_dim: int = 16) -> None:
         super().__init__()
         self.out_dim = out_dim
@@ -23,10 +26,12 @@ class ObjectAttention(nn.Module):
         self.relation = nn.Parameter(th.zeros(num_categories, num_categories))
         self.project = nn.Linear(num_categories * embed_dim, out_dim)
 
-    def weights(self, goal: th.Tensor) -> th.Tensor:
+    def weights(self, goal: Array) -> Array:
         """Category weights (B, num_categories) for the one-hot ``goal``."""
-        return th.softmax(goal @ self.relation, dim=-1)
+        ops = array_ops(goal)
+        return ops.softmax(goal @ ops.param(self.relation), -1)
 
-    def forward(self, objects: th.Tensor, goal: th.Tensor) -> th.Tensor:
-        rows = th.relu(dense(self.embed, objects)) * self.weights(goal).unsqueeze(-1)
-        return th.relu(dense(self.project, rows.flatten(1)))
+    def forward(self, objects: Array, goal: Array) -> Array:
+        relu = array_ops(objects).relu
+        rows = relu(dense(self.embed, objects)) * self.weights(goal)[..., None]
+        return relu(dense(self.project, rows.reshape(len(rows), -1)))

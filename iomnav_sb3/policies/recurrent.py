@@ -18,9 +18,10 @@ from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
 from iomnav_sb3.policies.actions import categorical_actions, categorical_log_prob_entropy, draw_categorical
+from iomnav_sb3.policies.arrays import Array, LstmStates, TorchOps, array_ops
 from iomnav_sb3.policies.extractor import IOMNavExtractor
 from iomnav_sb3.policies.inference import FastPredictMixin
-from iomnav_sb3.policies.layers import dense, sequential
+from iomnav_sb3.policies.layers import dense, sequential, supports_arrays
 from iomnav_sb3.policies.sequences import BucketedObservations, LengthBuckets
 
 
@@ -34,11 +35,13 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
 
     Fast on CPU: a training batch runs its real rows only, the LSTM one call per group of sequences of
     similar length (see :meth:`evaluate_actions`; RecurrentPPO pads its batches, often to more than
-    half padding rows); rollouts and ``predict`` step the LSTM with ``lstm_cell`` (see
-    :meth:`_process_sequence`) and draw actions without distribution objects.
+    half padding rows); rollout steps and ``predict`` run in numpy on CPU (:mod:`~iomnav_sb3.policies.arrays`:
+    about half the time of the same torch operations at these batch sizes; set ``numpy_inference = False``
+    for torch) and draw actions without distribution objects.
     """
 
     accepts_bucketed_observations = True  # evaluate_actions takes BucketedObservations (see FastSequenceBuffer)
+    numpy_inference = True  # rollout steps and predict in numpy where the modules allow (see _numpy_capable)
 
     def __init__(
         self,
@@ -75,6 +78,8 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
         if not isinstance(self.action_dist, CategoricalDistribution):
             return super().forward(obs, lstm_states, episode_starts, deterministic)
         if not th.is_grad_enabled() and not th.is_inference_mode_enabled():  # RecurrentPPO's rollouts
+            if self._numpy_step(obs, episode_starts, lstm_states):
+                return self._forward_in_numpy(obs, lstm_states, episode_starts, deterministic)
             with th.inference_mode():
                 return self.forward(obs, lstm_states, episode_starts, deterministic)
         pi_features, vf_features = self._features(obs)
@@ -129,32 +134,83 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
         episode_start: np.ndarray | None = None,
         deterministic: bool = False,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
-        """As the parent (the same actions and states), with less work per call for a Discrete action space."""
-        if not isinstance(self.action_dist, CategoricalDistribution):
+        """As the parent (the same actions and states), with less work per call for a Discrete action space
+        (in numpy where :attr:`numpy_inference` allows)."""
+        if not isinstance(self.action_dist, CategoricalDistribution) or not isinstance(observation, dict):
             return super().predict(observation, state, episode_start, deterministic)
         self.set_training_mode(False)
-        device = self.device
+        in_numpy = self.numpy_inference and self._numpy_capable and self.device.type == "cpu"
         with th.inference_mode():
-            obs, vectorized = self.obs_to_tensor(observation)
-            n_envs = next(iter(obs.values())).shape[0]
-            if state is None:
-                zeros = th.zeros((self.lstm_actor.num_layers, n_envs, self.lstm_actor.hidden_size), device=device)
-                states = (zeros, zeros)
+            if in_numpy:
+                obs, vectorized = self.obs_to_arrays(observation)
+                obs = {key: array.astype(np.float32, copy=False) for key, array in obs.items()}  # Box preprocessing
             else:
-                states = tuple(th.from_numpy(np.asarray(s, dtype=np.float32)).to(device) for s in state[:2])
-            starts = th.zeros(n_envs, device=device) if episode_start is None else th.from_numpy(
-                np.asarray(episode_start, dtype=np.float32)
-            ).to(device)
-            latent, states = self._process_sequence(self._features(obs)[0], states, starts, self.lstm_actor)
-            actions = draw_categorical(self._action_logits(latent), deterministic)
+                obs, vectorized = self.obs_to_tensor(observation)
+            n_envs, lstm = len(next(iter(obs.values()))), self.lstm_actor
+            states = (np.zeros((lstm.num_layers, n_envs, lstm.hidden_size), np.float32),) * 2 if state is None else (
+                tuple(np.asarray(s, dtype=np.float32) for s in state[:2])
+            )
+            starts = np.zeros(n_envs, np.float32) if episode_start is None else np.asarray(episode_start, np.float32)
+            if not in_numpy:
+                states, starts = tuple(th.from_numpy(s).to(self.device) for s in states), th.from_numpy(starts).to(self.device)
+            latent, states = self._lstm_step(self._features(obs)[0], states, starts, lstm)
+            actions = draw_categorical(th.as_tensor(self._action_logits(latent)), deterministic)
             actions = actions.cpu().numpy().reshape((-1, *self.action_space.shape))
-            next_state = (states[0].cpu().numpy(), states[1].cpu().numpy())
+            next_state = states if in_numpy else (states[0].cpu().numpy(), states[1].cpu().numpy())
         return (actions if vectorized else actions.squeeze(axis=0)), next_state
 
-    def _features(self, obs: dict[str, th.Tensor]) -> tuple[th.Tensor, th.Tensor]:
+    def _numpy_step(self, obs: dict[str, th.Tensor], episode_starts: th.Tensor, lstm_states: RNNStates) -> bool:
+        """Whether this rollout step runs in numpy: one step per sequence, float32 CPU observations, eval mode."""
+        return (
+            self.numpy_inference and not self.training and self._numpy_capable
+            and episode_starts.shape[0] == lstm_states.pi[0].shape[1]
+            and all(value.dtype == th.float32 and value.device.type == "cpu" for value in obs.values())
+        )
+
+    @functools.cached_property
+    def _numpy_capable(self) -> bool:
+        """Whether the modules take numpy arrays: Box observations, extractors that do, LSTMs without
+        projections, SB3's MlpExtractor of Linear/ReLU/Tanh layers and SB3's critic layouts."""
+        extractors = (self.features_extractor,) if self.share_features_extractor else (
+            self.pi_features_extractor, self.vf_features_extractor
+        )
+        return (
+            self._box_observations
+            and all(getattr(extractor, "numpy_inference", False) for extractor in extractors)
+            and all(lstm is None or lstm.proj_size == 0 for lstm in (self.lstm_actor, self.lstm_critic))
+            and type(self.mlp_extractor) is MlpExtractor
+            and supports_arrays(self.mlp_extractor.policy_net) and supports_arrays(self.mlp_extractor.value_net)
+            and (self.lstm_critic is not None or self.shared_lstm or type(self.critic) is nn.Linear)
+        )
+
+    def _forward_in_numpy(
+        self, obs: dict[str, th.Tensor], lstm_states: RNNStates, episode_starts: th.Tensor, deterministic: bool
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor, RNNStates]:
+        """:meth:`forward` for one step, computed on numpy views of the tensors; returns tensors."""
+        arrays, starts = {key: value.numpy() for key, value in obs.items()}, episode_starts.numpy()
+        pi_features, vf_features = self._features(arrays)
+        latent_pi, states_pi = self._lstm_step(pi_features, _as_arrays(lstm_states.pi), starts, self.lstm_actor)
+        latent_vf, states_vf = self._critic_latent(
+            vf_features, latent_pi, states_pi,
+            lambda lstm: self._lstm_step(vf_features, _as_arrays(lstm_states.vf), starts, lstm),
+        )
+        actions, log_prob = categorical_actions(th.from_numpy(self._action_logits(latent_pi)), deterministic)
+        states = RNNStates(*(tuple(th.from_numpy(state) for state in pair) for pair in (states_pi, states_vf)))
+        return actions, th.from_numpy(self._values(latent_vf)), log_prob, states
+
+    @staticmethod
+    def _lstm_step(features: Array, lstm_states: LstmStates, episode_starts: Array, lstm: nn.LSTM) -> tuple[Array, LstmStates]:
+        """One step of ``lstm`` for each sequence (features: (n_seq, input_size)), the states zeroed where an
+        episode starts; tensors or numpy arrays."""
+        keep = (1.0 - episode_starts).reshape(1, -1, 1)
+        return array_ops(features).lstm_step(features, (keep * lstm_states[0], keep * lstm_states[1]), lstm)
+
+    def _features(self, obs: dict[str, Array]) -> tuple[Array, Array]:
         """(actor features, critic features), as ``extract_features`` gives them; float32 tensors of Box
-        spaces skip SB3's preprocessing, which would return them unchanged."""
-        if not self._box_observations or not all(value.dtype == th.float32 for value in obs.values()):
+        spaces skip SB3's preprocessing, which would return them unchanged, and so do numpy arrays (float32,
+        of Box spaces: see :attr:`_numpy_capable`)."""
+        tensors = not isinstance(next(iter(obs.values())), np.ndarray)
+        if tensors and (not self._box_observations or not all(value.dtype == th.float32 for value in obs.values())):
             features = self.extract_features(obs)
             return (features, features) if self.share_features_extractor else features
         if self.share_features_extractor:
@@ -179,7 +235,7 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
         if self.lstm_critic is not None:
             return run_critic_lstm(self.lstm_critic)
         if self.shared_lstm:
-            return latent_pi.detach(), None if states_pi is None else (states_pi[0].detach(), states_pi[1].detach())
+            return _detached(latent_pi), None if states_pi is None else (_detached(states_pi[0]), _detached(states_pi[1]))
         return (dense(self.critic, vf_features) if type(self.critic) is nn.Linear else self.critic(vf_features)), states_pi
 
     def _action_logits(self, latent_pi: th.Tensor) -> th.Tensor:
@@ -213,7 +269,7 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
         keep = (1.0 - starts[:, 0]).view(1, n_seq, 1)
         lstm_states = (keep * lstm_states[0], keep * lstm_states[1])
         if starts.shape[1] == 1 and lstm.proj_size == 0 and lstm.dropout == 0:
-            return _lstm_step(features, lstm_states, lstm)
+            return TorchOps.lstm_step(features, lstm_states, lstm)
         output, lstm_states = lstm(features.reshape((n_seq, -1, lstm.input_size)).swapaxes(0, 1), lstm_states)
         return th.flatten(output.transpose(0, 1), start_dim=0, end_dim=1), lstm_states
 
@@ -223,18 +279,10 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
             super().set_training_mode(mode)
 
 
-def _lstm_step(
-    features: th.Tensor, lstm_states: tuple[th.Tensor, th.Tensor], lstm: nn.LSTM
-) -> tuple[th.Tensor, tuple[th.Tensor, th.Tensor]]:
-    """One time step of ``lstm`` (features: (n_seq, input_size)) with ``th.lstm_cell``, layer by layer:
-    the same result as calling ``lstm``, several times cheaper on CPU.
-    """
-    hidden, cell = [], []
-    for layer, weights in enumerate(lstm.all_weights):
-        h, c = th.lstm_cell(features, (lstm_states[0][layer], lstm_states[1][layer]), *weights)
-        hidden.append(h)
-        cell.append(c)
-        features = h
-    if len(hidden) == 1:  # unsqueeze: cheaper than stacking one tensor
-        return features, (hidden[0].unsqueeze(0), cell[0].unsqueeze(0))
-    return features, (th.stack(hidden), th.stack(cell))
+
+def _as_arrays(states: tuple[th.Tensor, th.Tensor]) -> tuple[np.ndarray, np.ndarray]:
+    return states[0].numpy(), states[1].numpy()
+
+
+def _detached(value: Array) -> Array:
+    return value.detach() if isinstance(value, th.Tensor) else value

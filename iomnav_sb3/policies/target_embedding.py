@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import torch as th
 from torch import nn
 
+from iomnav_sb3.policies.arrays import Array, array_ops
 from iomnav_sb3.policies.geometry import RELATIVE_MEMORY_SIZE, relative_memory
 from iomnav_sb3.policies.layers import dense
 
@@ -21,6 +21,7 @@ class TargetEmbedding(nn.Module):
         self.hidden = nn.Linear(RELATIVE_MEMORY_SIZE, hidden_dim)
         self.out = nn.Linear(hidden_dim, out_dim)
 
-    def forward(self, memory: th.Tensor, pose: th.Tensor, mask: th.Tensor | None = None) -> th.Tensor:
-        rows = th.relu(dense(self.out, th.relu(dense(self.hidden, relative_memory(memory, pose.unsqueeze(1))))))
-        return rows if mask is None else rows * mask.unsqueeze(-1)
+    def forward(self, memory: Array, pose: Array, mask: Array | None = None) -> Array:
+        relu = array_ops(memory).relu
+        rows = relu(dense(self.out, relu(dense(self.hidden, relative_memory(memory, pose[:, None])))))
+        return rows if mask is None else rows * mask[..., None]
