@@ -470,6 +470,13 @@ def test_categorical_helpers_match_sb3_distribution():
         drawn, drawn_log_prob = categorical_actions(logits, deterministic)
         assert th.equal(drawn, expected)
         th.testing.assert_close(drawn_log_prob, distribution.log_prob(expected))
+    assert (drawn != drawn[0]).any()  # the draws vary
+
+
+@pytest.mark.parametrize("deterministic", [True, False])
+def test_categorical_draws_refuse_non_finite_logits(deterministic):
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        categorical_actions(th.tensor([[0.0, float("nan")], [0.0, 1.0]]), deterministic)
 
 
 def test_ntma_trimming_empty_rows_changes_nothing(batch, monkeypatch):

@@ -7,10 +7,16 @@ import torch as th
 
 def draw_categorical(logits: th.Tensor, deterministic: bool) -> th.Tensor:
     """Actions (B,) for action ``logits`` (B, n), as SB3's ``CategoricalDistribution.get_actions`` draws
-    them (the most likely action, or one ``multinomial`` draw per row), so a random state gives the same
-    actions up to float rounding of the probabilities; building and validating the distribution costs
-    more than these few operations at rollout batch sizes."""
-    return logits.argmax(dim=-1) if deterministic else th.multinomial(th.softmax(logits, dim=-1), 1, True).squeeze(-1)
+    them: the most likely action, or ``multinomial``'s draw of one sample per row, argmax(p / q) with
+    q ~ Exp(1), made here without its checks of the probabilities (several reductions, most of the cost
+    at rollout batch sizes), so the same random state gives the same actions. Logits with a NaN or an
+    infinity raise a ValueError, as ``multinomial`` would."""
+    if not bool(th.isfinite(logits).all()):
+        raise ValueError("The action logits hold NaN or infinite values: the policy's parameters have diverged.")
+    if deterministic:
+        return logits.argmax(dim=-1)
+    probabilities = th.softmax(logits, dim=-1)
+    return (probabilities / th.empty_like(probabilities).exponential_()).argmax(dim=-1)
 
 
 def categorical_actions(logits: th.Tensor, deterministic: bool) -> tuple[th.Tensor, th.Tensor]:
