@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch as th
 
 
@@ -11,7 +13,7 @@ def draw_categorical(logits: th.Tensor, deterministic: bool) -> th.Tensor:
     q ~ Exp(1), made here without its checks of the probabilities (several reductions, most of the cost
     at rollout batch sizes), so the same random state gives the same actions. Logits with a NaN or an
     infinity raise a ValueError, as ``multinomial`` would."""
-    if not bool(th.isfinite(logits).all()):
+    if not math.isfinite(float(logits.sum())):  # one reduction: cheaper than isfinite(logits).all()
         raise ValueError("The action logits hold NaN or infinite values: the policy's parameters have diverged.")
     if deterministic:
         return logits.argmax(dim=-1)

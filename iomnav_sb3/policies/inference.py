@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import torch as th
 from gymnasium import spaces
@@ -30,11 +32,22 @@ class FastPredictMixin:
         it was vectorized."""
         arrays, vectorized = {}, False
         for key, obs in observation.items():
-            space = self.observation_space[key]
-            array = maybe_transpose(obs, space) if is_image_space(space) else np.asarray(obs)
-            vectorized = vectorized or is_vectorized_observation(array, space)
+            space, image, box = self._observation_layouts[key]
+            array = maybe_transpose(obs, space) if image else np.asarray(obs)
+            if box and array.shape[1:] == space.shape:  # one per env: SB3's answer for a Box, without its cost
+                vectorized = True
+            elif not box or array.shape != space.shape:
+                vectorized = is_vectorized_observation(array, space) or vectorized  # SB3's answer, or its error
             arrays[key] = array.reshape((-1, *space.shape))
         return arrays, vectorized
+
+    @functools.cached_property
+    def _observation_layouts(self) -> dict[str, tuple[spaces.Space, bool, bool]]:
+        """Each Dict key's space, whether it is an image space (SB3 transposes those) and whether a Box."""
+        return {
+            key: (space, is_image_space(space), isinstance(space, spaces.Box))
+            for key, space in self.observation_space.spaces.items()  # type: ignore[attr-defined]
+        }
 
     def obs_to_tensor(
         self, observation: np.ndarray | dict[str, np.ndarray]
