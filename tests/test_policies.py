@@ -448,6 +448,16 @@ def test_length_buckets_run_the_padded_lstm_on_real_rows_only(lengths, starts_mi
     th.testing.assert_close(scattered[real.flatten()], expected[real.flatten()], rtol=1e-6, atol=1e-6)
     assert (scattered[~real.flatten()] == 0).all()
     assert len(buckets.buckets) == (1 if longest < 10 else 2)  # the 40-step sequence runs alone
+    for bucket in buckets.buckets:  # shapes on the grid
+        assert bucket.length == sequences.grid_size(bucket.length)
+        assert len(bucket.sequences) == sequences.grid_size(len(bucket.sequences))
+
+
+def test_grid_size_rounds_up_by_at_most_a_quarter():
+    sizes = [sequences.grid_size(n) for n in range(1, 257)]
+    assert sizes[:8] == list(range(1, 9))
+    assert all(n <= size <= 1.25 * n for n, size in enumerate(sizes, start=1))
+    assert len(set(sizes)) == 8 + 4 * 5  # exact to 8, then 4 sizes per octave up to 256
 
 
 def test_length_buckets_refuse_gaps():

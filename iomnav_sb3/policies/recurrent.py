@@ -12,13 +12,12 @@ from gymnasium import spaces
 from sb3_contrib.common.recurrent.policies import RecurrentMultiInputActorCriticPolicy
 from sb3_contrib.common.recurrent.type_aliases import RNNStates
 from stable_baselines3.common.distributions import CategoricalDistribution
-from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, MlpExtractor
 from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
 from iomnav_sb3.policies.actions import categorical_actions, categorical_log_prob_entropy, draw_categorical
-from iomnav_sb3.policies.arrays import Array, LstmStates, TorchOps, array_ops
+from iomnav_sb3.policies.arrays import Array, LstmStates, NumpyOps, TorchOps
 from iomnav_sb3.policies.extractor import IOMNavExtractor
 from iomnav_sb3.policies.inference import FastPredictMixin
 from iomnav_sb3.policies.layers import dense, sequential, supports_arrays
@@ -74,7 +73,8 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
     def forward(
         self, obs: dict[str, th.Tensor], lstm_states: RNNStates, episode_starts: th.Tensor, deterministic: bool = False
     ) -> tuple[th.Tensor, th.Tensor, th.Tensor, RNNStates]:
-        """As the parent (rollout collection), with :func:`categorical_actions` for a Discrete action space."""
+        """As the parent (rollout collection), with :func:`categorical_actions` for a Discrete action space;
+        RecurrentPPO's rollout steps (without autograd, eval mode) run in numpy where :meth:`_numpy_step` allows."""
         if not isinstance(self.action_dist, CategoricalDistribution):
             return super().forward(obs, lstm_states, episode_starts, deterministic)
         if not th.is_grad_enabled() and not th.is_inference_mode_enabled():  # RecurrentPPO's rollouts
@@ -201,9 +201,11 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
     @staticmethod
     def _lstm_step(features: Array, lstm_states: LstmStates, episode_starts: Array, lstm: nn.LSTM) -> tuple[Array, LstmStates]:
         """One step of ``lstm`` for each sequence (features: (n_seq, input_size)), the states zeroed where an
-        episode starts; tensors or numpy arrays."""
+        episode starts: on numpy arrays with :meth:`NumpyOps.lstm_step`, on tensors by :meth:`_process_sequence`."""
+        if not isinstance(features, np.ndarray):
+            return IOMLstmPolicy._process_sequence(features, lstm_states, episode_starts, lstm)
         keep = (1.0 - episode_starts).reshape(1, -1, 1)
-        return array_ops(features).lstm_step(features, (keep * lstm_states[0], keep * lstm_states[1]), lstm)
+        return NumpyOps.lstm_step(features, (keep * lstm_states[0], keep * lstm_states[1]), lstm)
 
     def _features(self, obs: dict[str, Array]) -> tuple[Array, Array]:
         """(actor features, critic features), as ``extract_features`` gives them; float32 tensors of Box
