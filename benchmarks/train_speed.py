@@ -2,7 +2,8 @@
 
 Every model trains on the same env with the same n_envs / n_steps / batch_size / n_epochs; each is timed
 over whole rollouts (collection + update) after one warm-up rollout, with the env's scenes compiled
-beforehand. Ours uses the FastSequenceBuffer callback, as zoo_configs/ppo_lstm.yml does. The models take
+beforehand. Ours uses the FastSequenceBuffer callback, as zoo_configs/ppo_lstm.yml does, and its defaults
+(rollout steps and predict in numpy: ``IOMLstmPolicy.numpy_inference``). The models take
 turns, one rollout each per round, and each one's median over the rounds is reported: a shared machine's
 speed drifts by tens of percent within minutes, and turns expose every model to the same drift. For
 scale, also PPO with IOMMultiInputPolicy (the same extractor without the LSTM), and the per-step inference
