@@ -56,6 +56,10 @@ class TorchOps:
         return th.arange(start, stop, device=like.device)
 
     @staticmethod
+    def zeros(shape: tuple[int, ...], like: th.Tensor) -> th.Tensor:
+        return like.new_zeros(shape)
+
+    @staticmethod
     def lstm_step(inputs: th.Tensor, states: LstmStates, lstm: nn.LSTM) -> tuple[th.Tensor, LstmStates]:
         """One time step of ``lstm`` (inputs: (batch, input_size)) with ``th.lstm_cell``, layer by layer: the
         same result as calling ``lstm``, several times cheaper on CPU."""
@@ -123,6 +127,10 @@ class NumpyOps:
     @staticmethod
     def arange(start: int, stop: int, like: np.ndarray) -> np.ndarray:
         return np.arange(start, stop)
+
+    @staticmethod
+    def zeros(shape: tuple[int, ...], like: np.ndarray) -> np.ndarray:
+        return np.zeros(shape, like.dtype)
 
     @staticmethod
     def lstm_step(inputs: np.ndarray, states: LstmStates, lstm: nn.LSTM) -> tuple[np.ndarray, LstmStates]:

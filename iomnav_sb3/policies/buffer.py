@@ -65,7 +65,7 @@ class PaddedDictRolloutBuffer(RecurrentDictRolloutBuffer):
             return self.to_torch(array[batch_inds[self.seq_start_indices]].swapaxes(0, 1)).contiguous()
 
         return RecurrentDictRolloutBufferSamples(
-            observations=self._observations(index, valid, padded["episode_starts"]),
+            observations=self._observations(sources, index, valid, padded["episode_starts"]),
             actions=padded["actions"],
             old_values=padded["values"].flatten(),
             old_log_prob=padded["log_probs"].flatten(),
@@ -80,11 +80,10 @@ class PaddedDictRolloutBuffer(RecurrentDictRolloutBuffer):
         )
 
     def _observations(
-        self, index: th.Tensor, valid: np.ndarray, episode_starts: th.Tensor
+        self, sources: dict[str, th.Tensor], index: th.Tensor, valid: np.ndarray, episode_starts: th.Tensor
     ) -> dict[str, th.Tensor] | BucketedObservations:
-        """The observations at the padded cells ``index`` (n_seq * max_length,), or, with
+        """The observations (from ``sources``) at the padded cells ``index`` (n_seq * max_length,), or, with
         ``bucketed_observations``, those of the real cells (``valid``: (n_seq, max_length)) in bucket order."""
-        sources = self._padded_sources()
         buckets = LengthBuckets.of(
             th.from_numpy(valid.ravel()).to(self.device), episode_starts, len(valid)
         ) if self.bucketed_observations else None

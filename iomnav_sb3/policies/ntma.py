@@ -53,12 +53,9 @@ class NTMA(nn.Module):
     def forward(self, memory: Array, mask: Array, pose: Array, goal: Array) -> Array:
         ops = array_ops(memory)
         (batch, size), rows = mask.shape, mask.shape[1]
-        if ops is NumpyOps and not mask.any():  # inference on empty memories: F_t = 0
-            self.last_attention = th.zeros(mask.shape)
-            return np.zeros((batch, self.out_dim), np.float32)
-        if not th.is_grad_enabled() and not bool(mask.any()):
-            self.last_attention = th.zeros_like(mask)
-            return mask.new_zeros((batch, self.out_dim))
+        if (ops is NumpyOps or not th.is_grad_enabled()) and not mask.any():  # inference, empty memories: F_t = 0
+            self._keep_attention(ops.zeros(mask.shape, mask), size)
+            return ops.zeros((batch, self.out_dim), mask)
         if batch * size > _TRIM_ABOVE:  # the rows after the last one filled in any sample need no work
             rows = _rows_in_use(mask)
             memory, mask = memory[:, :rows], mask[:, :rows]
