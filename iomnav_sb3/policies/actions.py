@@ -1,4 +1,5 @@
-"""Categorical actions without distribution objects: what SB3's CategoricalDistribution computes, op for op."""
+"""Categorical actions without distribution objects: what SB3's CategoricalDistribution computes, op for op,
+on torch tensors or numpy arrays (see :mod:`iomnav_sb3.policies.arrays`)."""
 
 from __future__ import annotations
 
@@ -6,25 +7,28 @@ import math
 
 import torch as th
 
+from iomnav_sb3.policies.arrays import Array, TorchOps, array_ops
 
-def draw_categorical(logits: th.Tensor, deterministic: bool) -> th.Tensor:
+
+def draw_categorical(logits: Array, deterministic: bool) -> Array:
     """Actions (B,) for action ``logits`` (B, n), as SB3's ``CategoricalDistribution.get_actions`` draws
     them: the most likely action, or ``multinomial``'s draw of one sample per row, argmax(p / q) with
-    q ~ Exp(1), made here without its checks of the probabilities (several reductions, most of the cost
-    at rollout batch sizes), so the same random state gives the same actions. Logits with a NaN or an
-    infinity raise a ValueError, as ``multinomial`` would."""
+    q ~ Exp(1) from torch's generator, made here without its checks of the probabilities (several
+    reductions, most of the cost at rollout batch sizes), so the same random state gives the same actions.
+    Logits with a NaN or an infinity raise a ValueError, as ``multinomial`` would."""
     if not math.isfinite(float(logits.sum())):  # one reduction: cheaper than isfinite(logits).all()
         raise ValueError("The action logits hold NaN or infinite values: the policy's parameters have diverged.")
     if deterministic:
-        return logits.argmax(dim=-1)
-    probabilities = th.softmax(logits, dim=-1)
-    return (probabilities / th.empty_like(probabilities).exponential_()).argmax(dim=-1)
+        return logits.argmax(-1)
+    ops = array_ops(logits)
+    probabilities = ops.softmax(logits, -1)
+    return (probabilities / ops.exponential_like(probabilities)).argmax(-1)
 
 
-def categorical_actions(logits: th.Tensor, deterministic: bool) -> tuple[th.Tensor, th.Tensor]:
+def categorical_actions(logits: Array, deterministic: bool) -> tuple[Array, Array]:
     """Actions (B,) drawn by :func:`draw_categorical` and their log-probabilities (B,)."""
-    actions = draw_categorical(logits, deterministic)
-    return actions, th.log_softmax(logits, dim=-1).gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+    ops, actions = array_ops(logits), draw_categorical(logits, deterministic)
+    return actions, ops.take_last(ops.log_softmax(logits), actions)
 
 
 def categorical_log_prob_entropy(logits: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
@@ -32,4 +36,4 @@ def categorical_log_prob_entropy(logits: th.Tensor, actions: th.Tensor) -> tuple
     ``CategoricalDistribution.log_prob`` and ``entropy``, up to float rounding, in four operations."""
     log_probs = th.log_softmax(logits, dim=-1)
     entropy = -(log_probs.exp() * log_probs).sum(dim=-1)
-    return log_probs.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1), entropy
+    return TorchOps.take_last(log_probs, actions.long()), entropy

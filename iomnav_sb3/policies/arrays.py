@@ -43,6 +43,21 @@ class TorchOps:
         return th.softmax(inputs, dim=axis)
 
     @staticmethod
+    def log_softmax(inputs: th.Tensor) -> th.Tensor:
+        """Log-softmax over the last axis."""
+        return th.log_softmax(inputs, dim=-1)
+
+    @staticmethod
+    def take_last(values: th.Tensor, indices: th.Tensor) -> th.Tensor:
+        """``values[i, indices[i]]`` for each row i: (B, n) and (B,) to (B,)."""
+        return values.gather(-1, indices.unsqueeze(-1)).squeeze(-1)
+
+    @staticmethod
+    def exponential_like(like: th.Tensor) -> th.Tensor:
+        """Draws of Exp(1) in ``like``'s shape, from torch's generator."""
+        return th.empty_like(like).exponential_()
+
+    @staticmethod
     def amax(inputs: th.Tensor, axis: int) -> th.Tensor:
         """Maximum along ``axis``, which is kept (size 1)."""
         return inputs.amax(dim=axis, keepdim=True)
@@ -115,6 +130,20 @@ class NumpyOps:
         exp = np.exp(inputs - inputs.max(axis=axis, keepdims=True))
         exp /= exp.sum(axis=axis, keepdims=True)
         return exp
+
+    @staticmethod
+    def log_softmax(inputs: np.ndarray) -> np.ndarray:
+        shifted = inputs - inputs.max(axis=-1, keepdims=True)
+        return shifted - np.log(np.exp(shifted).sum(axis=-1, keepdims=True))
+
+    @staticmethod
+    def take_last(values: np.ndarray, indices: np.ndarray) -> np.ndarray:
+        return np.take_along_axis(values, indices[:, None], -1)[:, 0]
+
+    @staticmethod
+    def exponential_like(like: np.ndarray) -> np.ndarray:
+        """The same draws as :meth:`TorchOps.exponential_like` (torch's generator), as an array."""
+        return th.empty(like.shape, dtype=th.float32).exponential_().numpy()
 
     @staticmethod
     def amax(inputs: np.ndarray, axis: int) -> np.ndarray:

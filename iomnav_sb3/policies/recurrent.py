@@ -154,8 +154,8 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
             if not in_numpy:
                 states, starts = tuple(th.from_numpy(s).to(self.device) for s in states), th.from_numpy(starts).to(self.device)
             latent, states = self._lstm_step(self._features(obs)[0], states, starts, lstm)
-            actions = draw_categorical(th.as_tensor(self._action_logits(latent)), deterministic)
-            actions = actions.cpu().numpy().reshape((-1, *self.action_space.shape))
+            actions = draw_categorical(self._action_logits(latent), deterministic)
+            actions = (actions if in_numpy else actions.cpu().numpy()).reshape((-1, *self.action_space.shape))
             next_state = states if in_numpy else (states[0].cpu().numpy(), states[1].cpu().numpy())
         return (actions if vectorized else actions.squeeze(axis=0)), next_state
 
@@ -194,9 +194,9 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
             vf_features, latent_pi, states_pi,
             lambda lstm: self._lstm_step(vf_features, _as_arrays(lstm_states.vf), starts, lstm),
         )
-        actions, log_prob = categorical_actions(th.from_numpy(self._action_logits(latent_pi)), deterministic)
+        actions, log_prob = categorical_actions(self._action_logits(latent_pi), deterministic)
         states = RNNStates(*(tuple(th.from_numpy(state) for state in pair) for pair in (states_pi, states_vf)))
-        return actions, th.from_numpy(self._values(latent_vf)), log_prob, states
+        return th.from_numpy(actions), th.from_numpy(self._values(latent_vf)), th.from_numpy(log_prob), states
 
     @staticmethod
     def _lstm_step(features: Array, lstm_states: LstmStates, episode_starts: Array, lstm: nn.LSTM) -> tuple[Array, LstmStates]:
