@@ -24,7 +24,7 @@ LstmStates: TypeAlias = tuple[Array, Array]  # hidden and cell states, (n_layers
 class TorchOps:
     """The operations on torch tensors."""
 
-    relu, tanh, sin, cos, where = th.relu, th.tanh, th.sin, th.cos, th.where
+    relu, tanh, sin, cos = th.relu, th.tanh, th.sin, th.cos
 
     @staticmethod
     def param(parameter: nn.Parameter) -> th.Tensor:
@@ -41,6 +41,12 @@ class TorchOps:
     @staticmethod
     def softmax(inputs: th.Tensor, axis: int = -1) -> th.Tensor:
         return th.softmax(inputs, dim=axis)
+
+    @staticmethod
+    def weighted_sum(weights: th.Tensor, rows: th.Tensor) -> th.Tensor:
+        """``sum_r weights[b, r] * rows[b, r]``: (B, R) and (B, R, D) to (B, D). A product and a sum: with
+        autograd on CPU, several times cheaper than a bmm of (1, R) rows, whose backward is an outer product."""
+        return (weights[..., None] * rows).sum(1)
 
     @staticmethod
     def log_softmax(inputs: th.Tensor) -> th.Tensor:
@@ -92,7 +98,7 @@ class TorchOps:
 class NumpyOps:
     """The same operations on float32 numpy arrays, with the parameters of CPU modules."""
 
-    tanh, sin, cos, where = np.tanh, np.sin, np.cos, np.where
+    tanh, sin, cos = np.tanh, np.sin, np.cos
 
     @staticmethod
     def relu(inputs: np.ndarray) -> np.ndarray:
@@ -130,6 +136,11 @@ class NumpyOps:
         exp = np.exp(inputs - inputs.max(axis=axis, keepdims=True))
         exp /= exp.sum(axis=axis, keepdims=True)
         return exp
+
+    @staticmethod
+    def weighted_sum(weights: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """As :meth:`TorchOps.weighted_sum`; a stacked matmul, several times cheaper in numpy than broadcasting."""
+        return (weights[:, None, :] @ rows)[:, 0]
 
     @staticmethod
     def log_softmax(inputs: np.ndarray) -> np.ndarray:

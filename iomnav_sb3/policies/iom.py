@@ -27,5 +27,5 @@ class IOMEncoder(nn.Module):
     def forward(self, iom: Array, pose: Array, mask: Array) -> Array:
         ops = array_ops(iom)
         y1 = ops.relu(dense(self.row_layer, relative_iom(iom, pose)))  # (B, e, out_dim)
-        row_weights = (ops.param(self.across_rows.weight) * mask)[:, None, :]  # (B, 1, e): the mask folded into W
-        return ops.relu((row_weights @ y1)[:, 0])
+        row_weights = ops.param(self.across_rows.weight) * mask  # (B, e): the mask folded into W
+        return ops.relu(ops.weighted_sum(row_weights, y1))

@@ -12,7 +12,7 @@ from iomnav_sb3.policies.arrays import Array, NumpyOps, array_ops
 from iomnav_sb3.policies.layers import ReluMLP, dense
 from iomnav_sb3.policies.target_embedding import TargetEmbedding
 
-_MASKED_SCORE = 1e9  # minus the score of empty rows: finite, so an empty memory stays NaN-free
+_MASKED_SCORE = 1e9  # subtracted from the scores of empty rows: finite, so an empty memory stays NaN-free
 _TRIM_ABOVE = 1024  # memory rows in a batch above which trailing empty rows are cut (it costs ~5 small ops)
 
 
@@ -62,11 +62,11 @@ class NTMA(nn.Module):
         t_hat = self.memory(memory, pose)  # (B, tau, dim); empty rows are weighted 0 below
         p_hat = self.query_net(ops.cat((self.semantic(goal), pose), -1))
         scores = self._query_in_memory_space(p_hat) @ t_hat.swapaxes(1, 2)  # (B, heads, tau)
-        heads = self._dropout(ops.softmax(ops.where(mask[:, None, :] == 0, -_MASKED_SCORE, scores), -1))
+        heads = self._dropout(ops.softmax(scores + ((mask - 1.0) * _MASKED_SCORE)[:, None, :], -1))  # mask: 0 or 1
         # cat(h_i) W^O: (B, tau), zero on empty rows (where a head is non-zero only if the memory is empty)
         weights = (heads * ops.param(self.head_mix).reshape(1, -1, 1)).sum(1) * mask
         self._keep_attention(weights, size)
-        return dense(self.value, (weights[:, None, :] @ t_hat)[:, 0])  # w V = (w T-hat) W^V
+        return dense(self.value, ops.weighted_sum(weights, t_hat))  # w V = (w T-hat) W^V
 
     def _query_in_memory_space(self, p_hat: Array) -> Array:
         """Q_i W_i^K^T / sqrt(d_k) for every head: (B, heads, dim), by one product of P-hat with the
@@ -86,7 +86,7 @@ class NTMA(nn.Module):
         """Inverted dropout from a uniform draw: same as ``nn.Dropout``, about 5x faster than its CPU kernel."""
         if not self.training or self.dropout == 0.0 or isinstance(heads, np.ndarray):
             return heads
-        return heads * (th.rand_like(heads) >= self.dropout) / (1.0 - self.dropout)
+        return heads * ((th.rand_like(heads) >= self.dropout) / (1.0 - self.dropout))  # one autograd node
 
 
 def _rows_in_use(mask: Array) -> int:
