@@ -335,7 +335,8 @@ ROLLOUT_POLICIES = [{}, dict(enable_critic_lstm=True, n_lstm_layers=2), dict(sha
 
 @pytest.mark.parametrize("policy_kwargs", ROLLOUT_POLICIES)
 def test_rollout_forward_matches_the_stock_policy(policy_kwargs):
-    """forward (rollout collection, in numpy): the stock actions, values, log-probs and LSTM states."""
+    """forward and predict_values (rollout collection, in numpy): the stock actions, values, log-probs and
+    LSTM states."""
     model = RecurrentPPO(IOMLstmPolicy, make_vec_env(make_env, n_envs=3, seed=0), n_steps=16, batch_size=48,
                          policy_kwargs=policy_kwargs, seed=0, device="cpu")
     policy, env = model.policy.eval(), model.env
@@ -356,6 +357,11 @@ def test_rollout_forward_matches_the_stock_policy(policy_kwargs):
         th.testing.assert_close(log_prob, stock_log_prob)
         for ours, stock in zip((*new_states.pi, *new_states.vf), (*stock_states.pi, *stock_states.vf), strict=True):
             th.testing.assert_close(ours, stock)
+        with th.no_grad():
+            values_only = [predict(policy, tensors, states.vf, starts) for predict in
+                           (IOMLstmPolicy.predict_values, RecurrentMultiInputActorCriticPolicy.predict_values)]
+        th.testing.assert_close(*values_only)
+        th.testing.assert_close(values_only[0], values)
         obs, _, dones, _ = env.step(actions.numpy())
         states, starts = new_states, th.as_tensor(dones, dtype=th.float32)
 

@@ -78,7 +78,7 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
         if not isinstance(self.action_dist, CategoricalDistribution):
             return super().forward(obs, lstm_states, episode_starts, deterministic)
         if not th.is_grad_enabled() and not th.is_inference_mode_enabled():  # RecurrentPPO's rollouts
-            if self._numpy_step(obs, episode_starts, lstm_states):
+            if self._numpy_step(obs, episode_starts, lstm_states.pi[0].shape[1]):
                 return self._forward_in_numpy(obs, lstm_states, episode_starts, deterministic)
             with th.inference_mode():
                 return self.forward(obs, lstm_states, episode_starts, deterministic)
@@ -159,11 +159,26 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
             next_state = states if in_numpy else (states[0].cpu().numpy(), states[1].cpu().numpy())
         return (actions if vectorized else actions.squeeze(axis=0)), next_state
 
-    def _numpy_step(self, obs: dict[str, th.Tensor], episode_starts: th.Tensor, lstm_states: RNNStates) -> bool:
+    def predict_values(
+        self, obs: dict[str, th.Tensor], lstm_states: tuple[th.Tensor, th.Tensor], episode_starts: th.Tensor
+    ) -> th.Tensor:
+        """As the parent (RecurrentPPO's values of a rollout's last and truncated steps), in numpy where
+        :meth:`_numpy_step` allows."""
+        if th.is_grad_enabled() or not self._numpy_step(obs, episode_starts, lstm_states[0].shape[1]):
+            return super().predict_values(obs, lstm_states, episode_starts)
+        arrays, starts, states = {key: value.numpy() for key, value in obs.items()}, episode_starts.numpy(), _as_arrays(lstm_states)
+        vf_features = self._features(arrays)[1]
+        latent_pi = self._lstm_step(vf_features, states, starts, self.lstm_actor)[0] if self.shared_lstm else None
+        latent_vf, _ = self._critic_latent(
+            vf_features, latent_pi, None, lambda lstm: self._lstm_step(vf_features, states, starts, lstm)
+        )
+        return th.from_numpy(self._values(latent_vf))
+
+    def _numpy_step(self, obs: dict[str, th.Tensor], episode_starts: th.Tensor, n_seq: int) -> bool:
         """Whether this rollout step runs in numpy: one step per sequence, float32 CPU observations, eval mode."""
         return (
             self.numpy_inference and not self.training and self._numpy_capable
-            and episode_starts.shape[0] == lstm_states.pi[0].shape[1]
+            and episode_starts.shape[0] == n_seq
             and all(value.dtype == th.float32 and value.device.type == "cpu" for value in obs.values())
         )
 
