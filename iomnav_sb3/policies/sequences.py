@@ -11,6 +11,7 @@ dozen shapes that recur cost far less than hundreds that mostly do not.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,27 +47,28 @@ class LengthBuckets:
     def of(cls, real: th.Tensor, episode_starts: th.Tensor, n_seq: int) -> LengthBuckets | None:
         """Buckets for a padded batch with real-row mask ``real`` (n_seq * max_length,), or None where
         a sequence has a gap or an episode start after its first step (the stock pass handles those)."""
-        real = real.reshape(n_seq, -1)
-        if bool((real[:, 1:] > real[:, :-1]).any()) or bool(episode_starts.reshape(n_seq, -1)[:, 1:].any()):
+        device, real = real.device, real.reshape(n_seq, -1).cpu().numpy()  # small: cheaper in numpy
+        if (real[:, 1:] > real[:, :-1]).any() or episode_starts.reshape(n_seq, -1)[:, 1:].cpu().numpy().any():
             return None
-        lengths, device = real.sum(dim=1).cpu().numpy(), real.device
+        lengths = real.sum(axis=1)
         max_length, padding_cell = real.shape[1], int(lengths.sum())  # the zero row after the real rows
         order = np.argsort(-lengths, kind="stable")
         order = order[lengths[order] > 0]
         rows, buckets, offset = [], [], 0
         for sequences in np.split(order, _bucket_starts(lengths[order])):
             length, width = grid_size(int(lengths[sequences[0]])), grid_size(len(sequences))
+            members, member_lengths = np.full(width, n_seq), np.zeros(width, lengths.dtype)  # then padding sequences
+            members[:len(sequences)], member_lengths[:len(sequences)] = sequences, lengths[sequences]
             steps = np.arange(length)[:, None]
-            filled = steps < np.pad(lengths[sequences], (0, width - len(sequences)))[None, :]  # (length, width)
+            filled = steps < member_lengths  # (length, width)
             count = int(filled.sum())
             rows.append((sequences[None, :] * max_length + steps)[filled[:, :len(sequences)]])
-            cells = np.full(filled.shape, padding_cell, dtype=np.int64)
+            cells = np.full(filled.shape, padding_cell)
             cells[filled] = offset + np.arange(count)
-            members = np.pad(sequences, (0, width - len(sequences)), constant_values=n_seq)
             buckets.append(_Bucket(*(th.from_numpy(array).to(device) for array in (members, cells.ravel())),
-                                   length, th.from_numpy(np.flatnonzero(filled.ravel())).to(device)))
+                                   length, th.from_numpy(np.flatnonzero(filled)).to(device)))
             offset += count
-        return cls(th.from_numpy(np.concatenate(rows)).to(device), real.numel(), tuple(buckets))
+        return cls(th.from_numpy(np.concatenate(rows)).to(device), real.size, tuple(buckets))
 
     def run_lstm(
         self, features: th.Tensor, lstm_states: tuple[th.Tensor, th.Tensor], episode_starts: th.Tensor,
@@ -95,6 +97,7 @@ class LengthBuckets:
         return values.new_zeros((self.padded_size, *values.shape[1:])).index_put((self.rows,), values)
 
 
+@functools.cache
 def grid_size(size: int) -> int:
     """``size`` rounded up to a coarse grid: exact up to 8, then in steps of a quarter of the power of two
     below it (10, 12, 14, 16, 20, 24, ...), so at most 25% more and 4 sizes per octave."""
