@@ -166,7 +166,8 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
         :meth:`_numpy_step` allows."""
         if th.is_grad_enabled() or not self._numpy_step(obs, episode_starts, lstm_states[0].shape[1]):
             return super().predict_values(obs, lstm_states, episode_starts)
-        arrays, starts, states = {key: value.numpy() for key, value in obs.items()}, episode_starts.numpy(), _as_arrays(lstm_states)
+        arrays = {key: value.numpy() for key, value in obs.items()}
+        starts, states = episode_starts.numpy(), _as_arrays(lstm_states)
         vf_features = self._features(arrays)[1]
         latent_pi = self._lstm_step(vf_features, states, starts, self.lstm_actor)[0] if self.shared_lstm else None
         latent_vf, _ = self._critic_latent(
