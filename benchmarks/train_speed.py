@@ -5,7 +5,8 @@ over whole rollouts (collection + update) after one warm-up rollout, with the en
 beforehand. Ours uses the FastSequenceBuffer callback, as zoo_configs/ppo_lstm.yml does, and its defaults
 (rollout steps and predict in numpy: ``IOMLstmPolicy.numpy_inference``). The models take
 turns, one rollout each per round, and each one's median over the rounds is reported: a shared machine's
-speed drifts by tens of percent within minutes, and turns expose every model to the same drift. For
+speed drifts by tens of percent within minutes, and turns expose every model to the same drift (9 rounds:
+stock RecurrentPPO's rounds alone spread by up to 2x, with the episode lengths of its rollouts). For
 scale, also PPO with IOMMultiInputPolicy (the same extractor without the LSTM), and the per-step inference
 latency of IOMLstmPolicy (batch 1, over whole episodes: median and best of several episodes).
 
@@ -79,7 +80,7 @@ def main() -> None:
     parser.add_argument("--n-steps", type=int, default=128)
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--n-epochs", type=int, default=4)
-    parser.add_argument("--rounds", type=int, default=5, help="timed rollouts per model, taken in turns")
+    parser.add_argument("--rounds", type=int, default=9, help="timed rollouts per model, taken in turns")
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--long-episodes", action="store_true", help="disable Done (see above)")
     args = parser.parse_args()
