@@ -36,6 +36,7 @@ from iomnav_sb3.policies.mean_memory import MeanMemory
 from iomnav_sb3.policies import ntma as ntma_module
 from iomnav_sb3.policies import sequences
 from iomnav_sb3.policies.actions import categorical_actions, categorical_log_prob_entropy
+from iomnav_sb3.policies.arrays import TorchOps
 from iomnav_sb3.policies.ntma import NTMA
 from iomnav_sb3.policies.sequences import BucketedObservations, LengthBuckets
 from iomnav_sb3.policies.target_embedding import TargetEmbedding
@@ -487,6 +488,23 @@ def test_categorical_helpers_match_sb3_distribution():
         assert th.equal(drawn, expected)
         th.testing.assert_close(drawn_log_prob, distribution.log_prob(expected))
     assert (drawn != drawn[0]).any()  # the draws vary
+
+
+@pytest.mark.parametrize("shape", [(6, 4, 3), (6, 4, 27), (9, 5), (2, 1)])
+@pytest.mark.parametrize("axis", [-1, 1])
+def test_torch_softmax_of_any_axis_length_matches_torch(shape, axis):
+    """Short axes take another memory layout (faster on CPU): same values and gradients."""
+    th.manual_seed(0)
+    inputs = th.randn(*shape, requires_grad=True)
+    weights = th.randn(shape)
+    ours_grad, reference_grad = (th.autograd.grad((f(inputs) * weights).sum(), inputs)[0] for f in (
+        lambda x: TorchOps.softmax(x, axis), lambda x: th.softmax(x, dim=axis)))
+    th.testing.assert_close(TorchOps.softmax(inputs, axis), th.softmax(inputs, dim=axis), rtol=0, atol=1e-7)
+    th.testing.assert_close(ours_grad, reference_grad, rtol=0, atol=1e-6)
+    ours_grad, reference_grad = (th.autograd.grad((f(inputs) * weights).sum(), inputs)[0] for f in (
+        TorchOps.log_softmax, lambda x: th.log_softmax(x, dim=-1)))
+    th.testing.assert_close(TorchOps.log_softmax(inputs), th.log_softmax(inputs, dim=-1), rtol=0, atol=1e-6)
+    th.testing.assert_close(ours_grad, reference_grad, rtol=0, atol=1e-6)
 
 
 @pytest.mark.parametrize("deterministic", [True, False])

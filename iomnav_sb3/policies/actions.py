@@ -34,6 +34,6 @@ def categorical_actions(logits: Array, deterministic: bool) -> tuple[Array, Arra
 def categorical_log_prob_entropy(logits: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
     """Log-probabilities of ``actions`` (B,) and entropies (B,) under ``logits`` (B, n): SB3's
     ``CategoricalDistribution.log_prob`` and ``entropy``, up to float rounding, in four operations."""
-    log_probs = th.log_softmax(logits, dim=-1)
+    log_probs = TorchOps.log_softmax(logits)
     entropy = -(log_probs.exp() * log_probs).sum(dim=-1)
     return TorchOps.take_last(log_probs, actions.long()), entropy

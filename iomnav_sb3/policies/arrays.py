@@ -10,6 +10,7 @@ through ``.data``); a view is made again when a parameter gets new storage (``pa
 
 from __future__ import annotations
 
+import functools
 import weakref
 from typing import TypeAlias
 
@@ -40,6 +41,9 @@ class TorchOps:
 
     @staticmethod
     def softmax(inputs: th.Tensor, axis: int = -1) -> th.Tensor:
+        """Softmax along ``axis``; along a short one on CPU, computed along the first axis (see ``_SHORT_AXIS``)."""
+        if _short_axis_on_cpu(inputs, axis):
+            return th.softmax(inputs.movedim(axis, 0), dim=0).movedim(0, axis)
         return th.softmax(inputs, dim=axis)
 
     @staticmethod
@@ -50,7 +54,9 @@ class TorchOps:
 
     @staticmethod
     def log_softmax(inputs: th.Tensor) -> th.Tensor:
-        """Log-softmax over the last axis."""
+        """Log-softmax over the last axis (along the first where it is short, as :meth:`softmax`)."""
+        if _short_axis_on_cpu(inputs, -1):
+            return th.log_softmax(inputs.movedim(-1, 0), dim=0).movedim(0, -1)
         return th.log_softmax(inputs, dim=-1)
 
     @staticmethod
@@ -60,8 +66,9 @@ class TorchOps:
 
     @staticmethod
     def exponential_like(like: th.Tensor) -> th.Tensor:
-        """Draws of Exp(1) in ``like``'s shape, from torch's generator."""
-        return th.empty_like(like).exponential_()
+        """Draws of Exp(1) in ``like``'s shape, from torch's generator (in row-major order, whatever
+        ``like``'s strides)."""
+        return th.empty(like.shape, dtype=like.dtype, device=like.device).exponential_()
 
     @staticmethod
     def amax(inputs: th.Tensor, axis: int) -> th.Tensor:
@@ -177,7 +184,7 @@ class NumpyOps:
         """One time step of ``lstm``: PyTorch's LSTM equations (gates i, f, g, o), layer by layer, with one
         tanh for all gates (sigmoid(x) = (tanh(x / 2) + 1) / 2)."""
         size, hidden, cell = lstm.hidden_size, [], []
-        scale = np.repeat(np.array([0.5, 0.5, 1.0, 0.5], np.float32), size)  # tanh(x / 2) for i, f, o; tanh(x) for g
+        scale = _gate_scale(size)
         for layer, weights in enumerate(lstm.all_weights):
             w_ih, w_hh, *biases = (NumpyOps.param(weight) for weight in weights)
             gates = (w_ih @ inputs.T + w_hh @ states[0][layer].T).T  # ~2x faster than inputs @ w_ih.T here
@@ -189,12 +196,29 @@ class NumpyOps:
             inputs = sigmoids[:, 3 * size:] * np.tanh(c)
             hidden.append(inputs)
             cell.append(c)
+        if len(hidden) == 1:  # a new axis: cheaper than stacking one array
+            return inputs, (hidden[0][None], cell[0][None])
         return inputs, (np.stack(hidden), np.stack(cell))
 
 
+@functools.cache
+def _gate_scale(size: int) -> np.ndarray:
+    """Factors of the LSTM gates before :meth:`NumpyOps.lstm_step`'s tanh: 1/2 for i, f, o (a sigmoid), 1 for g."""
+    return np.repeat(np.array([0.5, 0.5, 1.0, 0.5], np.float32), size)
+
+
 Ops: TypeAlias = type[TorchOps] | type[NumpyOps]
+# PyTorch's CPU softmax kernels vectorise along the reduced axis when it is the last one, and are several
+# times slower when it is shorter than a vector register (16 floats); along the first axis they vectorise
+# across the others. Measured here, forward + backward: (256, 4, 3) 137 -> 59 us, (1200, 5) 227 -> 81 us.
+_SHORT_AXIS = 16
 # id(parameter) -> (weak reference to it, its storage address, a numpy view of it); dropped with the parameter
 _VIEWS: dict[int, tuple[weakref.ref, int, np.ndarray]] = {}
+
+
+def _short_axis_on_cpu(inputs: th.Tensor, axis: int) -> bool:
+    """Whether a softmax of ``inputs`` along ``axis`` is faster computed along the first axis (see _SHORT_AXIS)."""
+    return inputs.shape[axis] < _SHORT_AXIS and inputs.ndim > 1 and inputs.device.type == "cpu"
 
 
 def array_ops(array: Array) -> Ops:
