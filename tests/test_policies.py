@@ -514,15 +514,34 @@ def test_categorical_draws_refuse_non_finite_logits(deterministic):
 
 
 def test_ntma_trimming_empty_rows_changes_nothing(batch, monkeypatch):
+    """A large batch computes only its samples with a filled row, up to the last row filled in any: the
+    same features, attention and gradients as the whole batch, on tensors and on arrays (in float64: the
+    float32 sums of the two differ by rounding)."""
     th.manual_seed(0)
-    ntma = NTMA(22).eval()
-    inputs = [batch[key].repeat(40, *([1] * (batch[key].dim() - 1))) for key in ("target_memory", "target_mask",
-                                                                                 "pose", "goal")]
+    ntma = NTMA(22, dropout=0.0).double().train()
+    inputs = [batch[key].repeat(40, *([1] * (batch[key].dim() - 1))).double() for key in (
+        "target_memory", "target_mask", "pose", "goal")]
     assert inputs[1].shape[0] * inputs[1].shape[1] > ntma_module._TRIM_ABOVE
-    assert not inputs[1][:, -1].any()  # trailing rows empty in every sample: trimming applies
-    trimmed = ntma(*inputs)
-    monkeypatch.setattr(ntma_module, "_TRIM_ABOVE", 10**9)
-    th.testing.assert_close(ntma(*inputs), trimmed)
+    assert not inputs[1][:, -1].any() and 0 < inputs[1].any(1).sum() < len(inputs[1])  # both trimmings apply
+    results = []
+    for trim_above in (ntma_module._TRIM_ABOVE, 10**9):
+        monkeypatch.setattr(ntma_module, "_TRIM_ABOVE", trim_above)
+        ntma.zero_grad()
+        features = ntma(*inputs)
+        (features * th.linspace(-1, 1, features.numel(), dtype=th.float64).reshape(features.shape)).sum().backward()
+        results.append([features, ntma.last_attention, *(p.grad.clone() for p in ntma.parameters())])
+        ntma.eval()
+        results[-1] += [th.from_numpy(ntma(*(x.numpy() for x in inputs))), ntma.last_attention]
+        ntma.train()
+    for trimmed, whole in zip(*results, strict=True):
+        th.testing.assert_close(trimmed, whole, rtol=1e-9, atol=1e-12)
+
+
+def test_ntma_trimming_an_empty_batch_keeps_zero_gradients(monkeypatch):
+    monkeypatch.setattr(ntma_module, "_TRIM_ABOVE", 0)
+    ntma = NTMA(22).train()
+    ntma(th.randn(8, 27, 9), th.zeros(8, 27), th.randn(8, 4), th.eye(22)[:8]).sum().backward()
+    assert all(p.grad is not None and (p.grad == 0).all() for p in ntma.parameters())  # as without trimming
 
 
 @pytest.mark.parametrize(

@@ -88,6 +88,16 @@ class TorchOps:
         return like.new_zeros(shape)
 
     @staticmethod
+    def flatnonzero(flags: th.Tensor) -> th.Tensor:
+        """Indices of the true entries of a 1-D ``flags``."""
+        return flags.nonzero()[:, 0]
+
+    @staticmethod
+    def put_rows(values: th.Tensor, indices: th.Tensor, size: int) -> th.Tensor:
+        """``values`` (n, ...) at rows ``indices`` of zeros of ``size`` rows."""
+        return values.new_zeros((size, *values.shape[1:])).index_copy(0, indices, values)
+
+    @staticmethod
     def lstm_step(inputs: th.Tensor, states: LstmStates, lstm: nn.LSTM) -> tuple[th.Tensor, LstmStates]:
         """One time step of ``lstm`` (inputs: (batch, input_size)) with ``th.lstm_cell``, layer by layer: the
         same result as calling ``lstm``, several times cheaper on CPU."""
@@ -178,6 +188,14 @@ class NumpyOps:
     @staticmethod
     def zeros(shape: tuple[int, ...], like: np.ndarray) -> np.ndarray:
         return np.zeros(shape, like.dtype)
+
+    flatnonzero = staticmethod(np.flatnonzero)
+
+    @staticmethod
+    def put_rows(values: np.ndarray, indices: np.ndarray, size: int) -> np.ndarray:
+        rows = np.zeros((size, *values.shape[1:]), values.dtype)
+        rows[indices] = values
+        return rows
 
     @staticmethod
     def lstm_step(inputs: np.ndarray, states: LstmStates, lstm: nn.LSTM) -> tuple[np.ndarray, LstmStates]:

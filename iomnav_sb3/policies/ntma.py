@@ -13,7 +13,7 @@ from iomnav_sb3.policies.layers import ReluMLP, dense
 from iomnav_sb3.policies.target_embedding import TargetEmbedding
 
 _MASKED_SCORE = 1e9  # subtracted from the scores of empty rows: finite, so an empty memory stays NaN-free
-_TRIM_ABOVE = 1024  # memory rows in a batch above which trailing empty rows are cut (it costs ~5 small ops)
+_TRIM_ABOVE = 1024  # memory rows in a batch above which empty samples and trailing empty rows are cut (~10 small ops)
 
 
 class NTMA(nn.Module):
@@ -52,21 +52,32 @@ class NTMA(nn.Module):
 
     def forward(self, memory: Array, mask: Array, pose: Array, goal: Array) -> Array:
         ops = array_ops(memory)
-        (batch, size), rows = mask.shape, mask.shape[1]
+        batch, size = mask.shape
         if (ops is NumpyOps or not th.is_grad_enabled()) and not mask.any():  # inference, empty memories: F_t = 0
             self._keep_attention(ops.zeros(mask.shape, mask), size)
             return ops.zeros((batch, self.out_dim), mask)
-        if batch * size > _TRIM_ABOVE:  # the rows after the last one filled in any sample need no work
-            rows = _rows_in_use(mask)
-            memory, mask = memory[:, :rows], mask[:, :rows]
+        if batch * size <= _TRIM_ABOVE:
+            features, weights = self._aggregate(memory, mask, pose, goal)
+            self._keep_attention(weights, size)
+            return features
+        # A large batch: only the samples with a filled row, and the rows up to the last one filled in any,
+        # need work (the others give zeros, and zero gradients).
+        filled = mask > 0
+        samples, rows = _samples_in_use(filled), _rows_in_use(filled)
+        features, weights = self._aggregate(memory[samples, :rows], mask[samples, :rows], pose[samples], goal[samples])
+        self._keep_attention(ops.put_rows(weights, samples, batch), size)
+        return ops.put_rows(features, samples, batch)
+
+    def _aggregate(self, memory: Array, mask: Array, pose: Array, goal: Array) -> tuple[Array, Array]:
+        """F_t and the mixed weight map (B, tau) for these memories."""
+        ops = array_ops(memory)
         t_hat = self.memory(memory, pose)  # (B, tau, dim); empty rows are weighted 0 below
         p_hat = self.query_net(ops.cat((self.semantic(goal), pose), -1))
         scores = self._query_in_memory_space(p_hat) @ t_hat.swapaxes(1, 2)  # (B, heads, tau)
         heads = self._dropout(ops.softmax(scores + ((mask - 1.0) * _MASKED_SCORE)[:, None, :], -1))  # mask: 0 or 1
         # cat(h_i) W^O: (B, tau), zero on empty rows (where a head is non-zero only if the memory is empty)
         weights = (heads * ops.param(self.head_mix).reshape(1, -1, 1)).sum(1) * mask
-        self._keep_attention(weights, size)
-        return dense(self.value, ops.weighted_sum(weights, t_hat))  # w V = (w T-hat) W^V
+        return dense(self.value, ops.weighted_sum(weights, t_hat)), weights  # w V = (w T-hat) W^V
 
     def _query_in_memory_space(self, p_hat: Array) -> Array:
         """Q_i W_i^K^T / sqrt(d_k) for every head: (B, heads, dim), by one product of P-hat with the
@@ -89,7 +100,14 @@ class NTMA(nn.Module):
         return heads * ((th.rand_like(heads) >= self.dropout) / (1.0 - self.dropout))  # one autograd node
 
 
-def _rows_in_use(mask: Array) -> int:
-    """1 + the index of the last row filled in any sample of ``mask`` (B, tau); at least 1."""
-    return int((mask > 0).any(0).cumsum(0).argmax()) + 1
+def _samples_in_use(filled: Array) -> Array:
+    """Indices of the samples with a filled row in ``filled`` (B, tau); sample 0 if none has one, so that
+    the parameters still get their (zero) gradients."""
+    ops = array_ops(filled)
+    samples = ops.flatnonzero(filled.any(1))
+    return samples if len(samples) else ops.arange(0, 1, filled)
 
+
+def _rows_in_use(filled: Array) -> int:
+    """1 + the index of the last row filled in any sample of ``filled`` (B, tau); at least 1."""
+    return int(filled.any(0).cumsum(0).argmax()) + 1
