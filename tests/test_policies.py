@@ -33,7 +33,7 @@ from iomnav_sb3.policies.geometry import iom_row_mask, relative_iom, relative_me
 from iomnav_sb3.policies.grid_map import GridMapEncoder
 from iomnav_sb3.policies.iom import IOMEncoder
 from iomnav_sb3.policies.mean_memory import MeanMemory
-from iomnav_sb3.policies import ntma as ntma_module
+from iomnav_sb3.policies import geometry
 from iomnav_sb3.policies import sequences
 from iomnav_sb3.policies.actions import categorical_actions, categorical_log_prob_entropy
 from iomnav_sb3.policies.arrays import TorchOps
@@ -521,11 +521,11 @@ def test_ntma_trimming_empty_rows_changes_nothing(batch, monkeypatch):
     ntma = NTMA(22, dropout=0.0).double().train()
     inputs = [batch[key].repeat(40, *([1] * (batch[key].dim() - 1))).double() for key in (
         "target_memory", "target_mask", "pose", "goal")]
-    assert inputs[1].shape[0] * inputs[1].shape[1] > ntma_module._TRIM_ABOVE
+    assert inputs[1].shape[0] * inputs[1].shape[1] > geometry.TRIM_ABOVE
     assert not inputs[1][:, -1].any() and 0 < inputs[1].any(1).sum() < len(inputs[1])  # both trimmings apply
     results = []
-    for trim_above in (ntma_module._TRIM_ABOVE, 10**9):
-        monkeypatch.setattr(ntma_module, "_TRIM_ABOVE", trim_above)
+    for trim_above in (geometry.TRIM_ABOVE, 10**9):
+        monkeypatch.setattr(geometry, "TRIM_ABOVE", trim_above)
         ntma.zero_grad()
         features = ntma(*inputs)
         (features * th.linspace(-1, 1, features.numel(), dtype=th.float64).reshape(features.shape)).sum().backward()
@@ -537,8 +537,27 @@ def test_ntma_trimming_empty_rows_changes_nothing(batch, monkeypatch):
         th.testing.assert_close(trimmed, whole, rtol=1e-9, atol=1e-12)
 
 
+def test_iom_trimming_empty_rows_changes_nothing(batch, monkeypatch):
+    """A large batch leaves out the IOM rows empty in every sample: the same features and gradients."""
+    th.manual_seed(0)
+    encoder = IOMEncoder(batch["iom"].shape[1]).double()
+    iom, pose = (batch[key].repeat(40, *([1] * (batch[key].dim() - 1))).double() for key in ("iom", "pose"))
+    mask = iom_row_mask(iom)
+    assert mask.numel() > geometry.TRIM_ABOVE and not mask[:, -1].any()  # trimming applies
+    results = []
+    for trim_above in (geometry.TRIM_ABOVE, 10**9):
+        monkeypatch.setattr(geometry, "TRIM_ABOVE", trim_above)
+        encoder.zero_grad()
+        features = encoder(iom, pose, mask)
+        (features * th.linspace(-1, 1, features.numel(), dtype=th.float64).reshape(features.shape)).sum().backward()
+        arrays = encoder(iom.numpy(), pose.numpy(), mask.numpy())
+        results.append([features, th.from_numpy(arrays), *(p.grad.clone() for p in encoder.parameters())])
+    for trimmed, whole in zip(*results, strict=True):
+        th.testing.assert_close(trimmed, whole, rtol=1e-9, atol=1e-12)
+
+
 def test_ntma_trimming_an_empty_batch_keeps_zero_gradients(monkeypatch):
-    monkeypatch.setattr(ntma_module, "_TRIM_ABOVE", 0)
+    monkeypatch.setattr(geometry, "TRIM_ABOVE", 0)
     ntma = NTMA(22).train()
     ntma(th.randn(8, 27, 9), th.zeros(8, 27), th.randn(8, 4), th.eye(22)[:8]).sum().backward()
     assert all(p.grad is not None and (p.grad == 0).all() for p in ntma.parameters())  # as without trimming

@@ -10,6 +10,10 @@ from iomnav_sb3.policies.arrays import Array, array_ops
 
 NUM_CODES = 8  # heading codes at the front of an IOM row
 RELATIVE_MEMORY_SIZE = 11  # bbox (4), confidence, dx, dz, sin/cos dyaw, sin/cos dpitch
+# Memory rows in a batch (samples x rows) above which the memory encoders leave out the rows empty in every
+# sample (and NTMA the samples with no filled row), which give zeros and zero gradients: finding them costs
+# ~10 small operations.
+TRIM_ABOVE = 1024
 
 
 def iom_row_mask(iom: Array) -> Array:
@@ -23,6 +27,11 @@ def iom_row_mask(iom: Array) -> Array:
     ops = array_ops(iom)
     rank = ops.arange(1, iom.shape[1] + 1, iom)
     return rank <= ops.clamp_min(ops.amax((iom != 0).any(-1) * rank, -1), 1)
+
+
+def rows_in_use(filled: Array) -> int:
+    """1 + the index of the last row filled in any sample of the boolean ``filled`` (B, rows); at least 1."""
+    return int(filled.any(0).cumsum(0).argmax()) + 1
 
 
 def relative_iom(iom: Array, pose: Array) -> Array:

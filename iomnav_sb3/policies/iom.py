@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from torch import nn
 
+from iomnav_sb3.policies import geometry
 from iomnav_sb3.policies.arrays import Array, array_ops
-from iomnav_sb3.policies.geometry import relative_iom
 from iomnav_sb3.policies.layers import dense
 
 
@@ -13,7 +13,8 @@ class IOMEncoder(nn.Module):
     """M_t from ``iom`` (B, e, 10) with positions made relative to the current pose.
 
     Empty rows (their contents must be finite) get zero weight in the row-mixing layer, which has no
-    bias, so they contribute nothing and an empty map gives exactly zeros.
+    bias, so they contribute nothing and an empty map gives exactly zeros; in a large batch the rows
+    empty in every sample are left out (see :data:`~iomnav_sb3.policies.geometry.TRIM_ABOVE`).
     """
 
     numpy_inference = True  # forward also takes numpy arrays
@@ -26,6 +27,9 @@ class IOMEncoder(nn.Module):
 
     def forward(self, iom: Array, pose: Array, mask: Array) -> Array:
         ops = array_ops(iom)
-        y1 = ops.relu(dense(self.row_layer, relative_iom(iom, pose)))  # (B, e, out_dim)
-        row_weights = ops.param(self.across_rows.weight) * mask  # (B, e): the mask folded into W
-        return ops.relu(ops.weighted_sum(row_weights, y1))
+        weight = ops.param(self.across_rows.weight)  # (1, e)
+        if mask.shape[0] * mask.shape[1] > geometry.TRIM_ABOVE:  # the rows empty in every sample need no work
+            rows = geometry.rows_in_use(mask)
+            iom, mask, weight = iom[:, :rows], mask[:, :rows], weight[:, :rows]
+        y1 = ops.relu(dense(self.row_layer, geometry.relative_iom(iom, pose)))  # (B, e, out_dim)
+        return ops.relu(ops.weighted_sum(weight * mask, y1))  # the mask folded into W

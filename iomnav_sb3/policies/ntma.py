@@ -8,12 +8,12 @@ import numpy as np
 import torch as th
 from torch import nn
 
+from iomnav_sb3.policies import geometry
 from iomnav_sb3.policies.arrays import Array, NumpyOps, array_ops
 from iomnav_sb3.policies.layers import ReluMLP, dense
 from iomnav_sb3.policies.target_embedding import TargetEmbedding
 
 _MASKED_SCORE = 1e9  # subtracted from the scores of empty rows: finite, so an empty memory stays NaN-free
-_TRIM_ABOVE = 1024  # memory rows in a batch above which empty samples and trailing empty rows are cut (~10 small ops)
 
 
 class NTMA(nn.Module):
@@ -56,14 +56,14 @@ class NTMA(nn.Module):
         if (ops is NumpyOps or not th.is_grad_enabled()) and not mask.any():  # inference, empty memories: F_t = 0
             self._keep_attention(ops.zeros(mask.shape, mask), size)
             return ops.zeros((batch, self.out_dim), mask)
-        if batch * size <= _TRIM_ABOVE:
+        if batch * size <= geometry.TRIM_ABOVE:
             features, weights = self._aggregate(memory, mask, pose, goal)
             self._keep_attention(weights, size)
             return features
         # A large batch: only the samples with a filled row, and the rows up to the last one filled in any,
         # need work (the others give zeros, and zero gradients).
         filled = mask > 0
-        samples, rows = _samples_in_use(filled), _rows_in_use(filled)
+        samples, rows = _samples_in_use(filled), geometry.rows_in_use(filled)
         features, weights = self._aggregate(memory[samples, :rows], mask[samples, :rows], pose[samples], goal[samples])
         self._keep_attention(ops.put_rows(weights, samples, batch), size)
         return ops.put_rows(features, samples, batch)
@@ -106,8 +106,3 @@ def _samples_in_use(filled: Array) -> Array:
     ops = array_ops(filled)
     samples = ops.flatnonzero(filled.any(1))
     return samples if len(samples) else ops.arange(0, 1, filled)
-
-
-def _rows_in_use(filled: Array) -> int:
-    """1 + the index of the last row filled in any sample of ``filled`` (B, tau); at least 1."""
-    return int(filled.any(0).cumsum(0).argmax()) + 1
