@@ -26,7 +26,9 @@ class NTMA(nn.Module):
     :attr:`last_attention` holds the last mixed map (B, tau), oldest row first.
 
     Computed in an equal, cheaper order: Q_i K_i^T = (Q_i W_i^K^T) T-hat^T maps each query into T-hat's
-    space instead of computing a key per memory row, and w V = (w T-hat) W^V.
+    space instead of computing a key per memory row, and w V = (w T-hat) W^V. In a large batch, only the
+    samples with a filled row are computed, up to the last row filled in any of them (see
+    :data:`~iomnav_sb3.policies.geometry.TRIM_ABOVE`).
     """
 
     numpy_inference = True  # forward also takes numpy arrays (evaluated as in eval mode: no dropout)
