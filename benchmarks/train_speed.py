@@ -4,9 +4,11 @@ Every model trains on the same env with the same n_envs / n_steps / batch_size /
 over whole rollouts (collection + update) after one warm-up rollout, with the env's scenes compiled
 beforehand. Ours uses the FastSequenceBuffer callback, as zoo_configs/ppo_lstm.yml does, and its defaults
 (rollout steps and predict in numpy: ``IOMLstmPolicy.numpy_inference``). The models take
-turns, one rollout each per round, and each one's median over the rounds is reported: a shared machine's
-speed drifts by tens of percent within minutes, and turns expose every model to the same drift (9 rounds:
-stock RecurrentPPO's rounds alone spread by up to 2x, with the episode lengths of its rollouts). For
+turns, one rollout each per round and thread count (the models are built once; the thread count is switched
+inside each round), and each one's median over the rounds is reported: a shared machine's speed drifts by
+tens of percent within minutes, and turns expose every model and thread count to the same drift (9 rounds:
+stock RecurrentPPO's rounds alone spread by up to 2x, with the episode lengths of its rollouts). The last
+line gives each model's speed with more threads over its speed with the first thread count. For
 scale, also PPO with IOMMultiInputPolicy (the same extractor without the LSTM), and the per-step inference
 latency of IOMLstmPolicy (batch 1, over whole episodes: median and best of several episodes).
 
@@ -95,25 +97,36 @@ def main() -> None:
     gym.make(args.env).unwrapped.load_scenes()  # compile every scene once (cached per process)
     setting = f"n_envs={args.n_envs} n_steps={args.n_steps} batch_size={args.batch_size} n_epochs={args.n_epochs}"
     print(f"{args.env}{' without Done' if wrapper else ''}: {setting}")
+    models = {}
+    for name, (algo, policy, _) in runs.items():
+        env = make_vec_env(args.env, n_envs=args.n_envs, seed=0, wrapper_class=wrapper)
+        models[name] = algo(policy, env, **hyper)
+    for threads in args.threads:  # a warm-up rollout per model and thread count
+        th.set_num_threads(threads)
+        for name, (_, _, callback) in runs.items():
+            rollout_seconds(models[name], callback)
+    seconds: dict[tuple[int, str], list[float]] = {(threads, name): [] for threads in args.threads for name in runs}
+    for _ in range(args.rounds):
+        for threads in args.threads:
+            th.set_num_threads(threads)
+            for name, (_, _, callback) in runs.items():
+                seconds[threads, name].append(rollout_seconds(models[name], callback))
+    steps = args.n_steps * args.n_envs
+    speeds = {key: steps / float(np.median(times)) for key, times in seconds.items()}
     for threads in args.threads:
         th.set_num_threads(threads)
-        models, seconds = {}, {name: [] for name in runs}
-        for name, (algo, policy, callback) in runs.items():
-            env = make_vec_env(args.env, n_envs=args.n_envs, seed=0, wrapper_class=wrapper)
-            models[name] = algo(policy, env, **hyper)
-            models[name].learn(args.n_steps * args.n_envs, callback=callback)  # warm-up rollout
-        for _ in range(args.rounds):
-            for name, (_, _, callback) in runs.items():
-                seconds[name].append(rollout_seconds(models[name], callback))
-        speed = {name: args.n_steps * args.n_envs / float(np.median(times)) for name, times in seconds.items()}
-        for name, steps in speed.items():
-            spread = args.n_steps * args.n_envs / max(seconds[name]), args.n_steps * args.n_envs / min(seconds[name])
-            print(f"[{threads} thread(s)] {name}: {steps:.1f} steps/s (rounds: {spread[0]:.0f}-{spread[1]:.0f})")
-        stock, ours, ppo, _ = speed.values()
+        for name in runs:
+            times = seconds[threads, name]
+            print(f"[{threads} thread(s)] {name}: {speeds[threads, name]:.1f} steps/s "
+                  f"(rounds: {steps / max(times):.0f}-{steps / min(times):.0f})")
+        stock, ours, ppo, _ = (speeds[threads, name] for name in runs)
         print(f"[{threads} thread(s)] ours / stock = {ours / stock:.1f}x, ours / PPO = {ours / ppo:.2f}x")
         median, best = inference_latency_ms(models["RecurrentPPO(IOMLstmPolicy)"], args.env)
         print(f"[{threads} thread(s)] IOMLstmPolicy inference (batch 1): {median:.3f} ms/step (best episode {best:.3f})")
-
+    for threads in args.threads[1:]:
+        gains = ", ".join(f"{name.split('(')[-1].rstrip(')')} {speeds[threads, name] / speeds[args.threads[0], name]:.2f}x"
+                          for name in runs)
+        print(f"[{threads} vs {args.threads[0]} thread(s)] speed ratio per model: {gains}")
 
 if __name__ == "__main__":
     main()
