@@ -1,7 +1,7 @@
 """Training speed on CPU: RecurrentPPO with IOMLstmPolicy against stock RecurrentPPO and feed-forward PPO.
 
 Every model trains on the same env with the same n_envs / n_steps / batch_size / n_epochs; each is timed
-over whole rollouts (collection + update) after one warm-up rollout, with the env's scenes compiled
+over whole rollouts (collection + update) after a warm-up rollout per thread count, with the env's scenes compiled
 beforehand. Ours uses the FastSequenceBuffer callback, as zoo_configs/ppo_lstm.yml does, and its defaults
 (rollout steps and predict in numpy: ``IOMLstmPolicy.numpy_inference``). The models take
 turns, one rollout each per round and thread count (the models are built once; the thread count is switched
@@ -127,6 +127,7 @@ def main() -> None:
         gains = ", ".join(f"{name.split('(')[-1].rstrip(')')} {speeds[threads, name] / speeds[args.threads[0], name]:.2f}x"
                           for name in runs)
         print(f"[{threads} vs {args.threads[0]} thread(s)] speed ratio per model: {gains}")
+
 
 if __name__ == "__main__":
     main()
