@@ -34,7 +34,7 @@ def _check_size(name: str, value: int) -> None:
 class ImplicitObstacleMap:
     """At most ``rows`` rows ``[z_0..z_7, x, z]``, one per visited position.
 
-    Rules (NOTES.md): a newly reached position adds a row of unknowns; after MoveAhead, a blocked move
+    Rules (docs/method.md): a newly reached position adds a row of unknowns; after MoveAhead, a blocked move
     marks the current heading of the current position impassable, a successful one marks the heading
     of the position just left passable. When a new row would exceed ``rows``, ``retention="nearest"``
     (the paper) drops the row farthest from the new position and ``"recent"`` (the reference code)
@@ -47,6 +47,7 @@ class ImplicitObstacleMap:
         self.rows = rows
         self.retention = retention
         self.table = np.zeros((rows, IOM_ROW_SIZE), dtype=np.float32)
+        self.mask = np.zeros(rows, dtype=np.float32)  # 1 for the filled rows (a prefix)
         self._keys: list[tuple[int, int]] = []
         self._index: dict[tuple[int, int], int] = {}
 
@@ -60,6 +61,7 @@ class ImplicitObstacleMap:
     def reset(self, x: float, z: float) -> None:
         """Forget everything and add the start position (coordinates relative to the episode start)."""
         self.table.fill(0.0)
+        self.mask.fill(0.0)
         self._keys.clear()
         self._index.clear()
         self.visit(x, z)
@@ -77,6 +79,7 @@ class ImplicitObstacleMap:
         self.table[slot, NUM_HEADINGS + 1] = z
         self._keys.append(key)
         self._index[key] = slot
+        self.mask[slot] = 1.0
 
     def _evict(self, x: float, z: float) -> None:
         if self.retention == "recent":
@@ -86,6 +89,7 @@ class ImplicitObstacleMap:
             slot = int(np.argmax(np.einsum("ij,ij->i", offsets, offsets)))
         self.table[slot:-1] = self.table[slot + 1:].copy()
         self.table[-1] = 0.0
+        self.mask[len(self._keys) - 1] = 0.0
         del self._keys[slot]
         self._index = {key: i for i, key in enumerate(self._keys)}
 

@@ -36,7 +36,7 @@ class ObjectNavEnv(gym.Env):
     Observation (a Dict of float32 Boxes): ``image`` features; ``objects`` (22 x [bbox/300, confidence,
     is-target]); ``iom`` (``iom_rows`` x [8 heading codes, x, z]); ``target_memory`` (``memory_size`` x
     D_t); ``target_mask``; ``pose`` (x, z from the episode start in metres, yaw, pitch in radians);
-    ``goal`` (one-hot target category).
+    ``iom_mask`` (1 for the filled IOM rows); ``goal`` (one-hot target category).
 
     Args:
         dataset: ``"ithor"`` or ``"robothor"``: which scene names ``split`` means.
@@ -115,6 +115,7 @@ class ObjectNavEnv(gym.Env):
             "image": _box(0.0, first.image_high, tuple(first.image_shape)),
             "objects": _box(0.0, 1.0, (NUM_CATEGORIES, 6)),
             "iom": _box(iom_low, iom_high, (iom_rows, IOM_ROW_SIZE)),
+            "iom_mask": _box(0.0, 1.0, (iom_rows,)),
             "target_memory": _box([0.0] * 5 + pose_low, [1.0] * 5 + pose_high, (memory_size, MEMORY_ROW_SIZE)),
             "target_mask": _box(0.0, 1.0, (memory_size,)),
             "pose": _box(pose_low, pose_high, (4,)),
@@ -192,6 +193,7 @@ class ObjectNavEnv(gym.Env):
         self._update_pose()
         self.iom.reset(0.0, 0.0)
         self.target_memory.reset()
+        self._remember_target()
         self._reset_counters()
         self.optimal_length = self.scene.optimal_length_from(self.state, self.target)
         self.trajectory = [self.state]
@@ -264,6 +266,7 @@ class ObjectNavEnv(gym.Env):
             else:
                 self._update_pose()
             self.trajectory.append(self.state)
+            self._remember_target()
         approached = self.scene.distance_to(self.state, self.target) < distance
         observation = self._observe()
         reward = self._reward_fn(StepOutcome(moved, collided, success, target_found, approached, escaped))
@@ -297,18 +300,22 @@ class ObjectNavEnv(gym.Env):
             "target": TARGET_CATEGORIES[self.target],
         }
 
-    def _observe(self) -> dict[str, np.ndarray]:
-        detection = self.scene.detection(self.state)
-        objects = np.empty((NUM_CATEGORIES, 6), dtype=np.float32)
-        objects[:, :5] = detection
-        objects[:, 5] = self._goal
-        target = detection[self.target]
+    def _remember_target(self) -> None:
+        """Store the current state's target detection D_t (with the pose) if confident enough."""
+        target = self.scene.detection(self.state)[self.target]
         if target[4] > self.target_memory.threshold:
             self.target_memory.add(np.concatenate([target, self._pose]))
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        """The observation of the current state; the memories are already updated (in ``reset``/``step``)."""
+        objects = np.empty((NUM_CATEGORIES, 6), dtype=np.float32)
+        objects[:, :5] = self.scene.detection(self.state)
+        objects[:, 5] = self._goal
         return {
             "image": np.array(self.scene.image_features(self.state), dtype=np.float32),
             "objects": objects,
             "iom": self.iom.table.copy(),
+            "iom_mask": self.iom.mask.copy(),
             "target_memory": self.target_memory.table.copy(),
             "target_mask": self.target_memory.mask.copy(),
             "pose": self._pose.copy(),

@@ -76,7 +76,8 @@ class AblationSettings:
         if not config.is_file():
             raise ValueError(f"Unknown ablation row {job.row!r}: no {config}; rows: {available_rows()}.")
         return TrainSettings(
-            run_dir=str(Path(self.out_dir) / "runs" / job.name), env_id=self.env_id, conf_file=str(config),
+            run_dir=str(Path(self.out_dir) / "runs" / job.name), env_id=self.env_id,
+            conf_file=str(config.relative_to(PACKAGE_CONFIGS)),  # found again from any checkout or install
             timesteps=self.timesteps, n_envs=self.n_envs, vec_env=self.vec_env, seed=job.seed, imitation=self.imitation,
             eval_freq=self.eval_freq, checkpoint_freq=self.eval_freq,
         )

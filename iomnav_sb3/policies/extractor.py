@@ -8,10 +8,9 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
 from iomnav_sb3.policies.arrays import Array, array_ops
-from iomnav_sb3.policies.geometry import iom_row_mask
 from iomnav_sb3.policies.grid_map import GridMapEncoder
 from iomnav_sb3.policies.image import ImageEncoder
-from iomnav_sb3.policies.iom import IOMEncoder
+from iomnav_sb3.policies.iom import EgocentricIOMEncoder, IOMEncoder
 from iomnav_sb3.policies.layers import dense
 from iomnav_sb3.policies.mean_memory import MeanMemory
 from iomnav_sb3.policies.ntma import NTMA
@@ -20,6 +19,7 @@ from iomnav_sb3.policies.tamsa import TAMSA
 
 OBSTACLE_MEMORIES = ("iom", "grid_map", "none")
 TARGET_AGGREGATIONS = ("ntma", "mean", "tamsa", "none")
+IOM_ENCODINGS = ("egocentric", "paper")
 
 
 def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
@@ -28,16 +28,20 @@ def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
 
 
 class IOMNavExtractor(BaseFeaturesExtractor):
-    """Features for the IOM observation Dict (keys image, objects, iom, target_memory, target_mask, pose, goal).
+    """Features for the IOM observation Dict (keys image, objects, iom, iom_mask, target_memory, target_mask,
+    pose, goal).
 
-    s_t = ReLU(cat(image embedding, weighted object embedding, M_t, F_t) W_a); a part set to ``"none"`` is
-    left out of the concatenation. Filled IOM rows are found by :func:`~iomnav_sb3.policies.geometry.iom_row_mask`
-    (row 0 and every row up to the last non-zero one); filled target-memory rows by ``target_mask``.
+    s_t = ReLU(cat(image embedding, weighted object embedding, M_t, F_t, heading) W_a); a part set to
+    ``"none"`` is left out of the concatenation. Filled rows come from ``iom_mask`` and ``target_mask``.
 
     :param observation_space: the env's Dict observation space; sizes are read from it.
     :param features_dim: size of s_t.
     :param obstacle_memory: ``"iom"`` (paper), ``"grid_map"`` (40x40 grid + CNN) or ``"none"``.
     :param target_aggregation: ``"ntma"`` (paper), ``"mean"`` (baseline), ``"tamsa"`` or ``"none"``.
+    :param iom_encoding: with ``obstacle_memory="iom"``: ``"egocentric"`` (ours: rows in the agent's frame,
+        order-free pooling, the current cell's codes) or ``"paper"`` (eqs. 4-5); see :mod:`~iomnav_sb3.policies.iom`.
+    :param heading_features: append sin and cos of the agent's yaw to the fused input (every variant alike:
+        without it, nothing but the IOM tells the network which way it faces).
     :param image_dim: size of the image embedding.
     :param object_dim: size of the weighted object embedding.
     """
@@ -48,17 +52,20 @@ class IOMNavExtractor(BaseFeaturesExtractor):
         features_dim: int = 128,
         obstacle_memory: str = "iom",
         target_aggregation: str = "ntma",
+        iom_encoding: str = "egocentric",
+        heading_features: bool = True,
         image_dim: int = 64,
         object_dim: int = 64,
     ) -> None:
         _check_choice("obstacle_memory", obstacle_memory, OBSTACLE_MEMORIES)
         _check_choice("target_aggregation", target_aggregation, TARGET_AGGREGATIONS)
+        _check_choice("iom_encoding", iom_encoding, IOM_ENCODINGS)
         super().__init__(observation_space, features_dim)
         num_categories = observation_space["goal"].shape[0]
         self.image = ImageEncoder(observation_space["image"].shape, image_dim)
         self.objects = ObjectAttention(num_categories, observation_space["objects"].shape[1], object_dim)
         self.obstacle_memory = {
-            "iom": lambda: IOMEncoder(*observation_space["iom"].shape),
+            "iom": lambda: EgocentricIOMEncoder() if iom_encoding == "egocentric" else IOMEncoder(*observation_space["iom"].shape),
             "grid_map": GridMapEncoder,
             "none": lambda: None,
         }[obstacle_memory]()
@@ -69,7 +76,8 @@ class IOMNavExtractor(BaseFeaturesExtractor):
             "none": lambda: None,
         }[target_aggregation]()
         parts = (self.image, self.objects, self.obstacle_memory, self.target_memory)
-        fused_dim = sum(part.out_dim for part in parts if part is not None)
+        self.heading_features = heading_features
+        fused_dim = sum(part.out_dim for part in parts if part is not None) + 2 * heading_features
         self.fuse = nn.Linear(fused_dim, features_dim)  # W_a
 
     @property
@@ -89,9 +97,10 @@ class IOMNavExtractor(BaseFeaturesExtractor):
         goal, pose = observations["goal"], observations["pose"]
         parts = [self.image(observations["image"]), self.objects(observations["objects"], goal)]
         if self.obstacle_memory is not None:
-            iom = observations["iom"]
-            parts.append(self.obstacle_memory(iom, pose, iom_row_mask(iom)))
+            parts.append(self.obstacle_memory(observations["iom"], observations["iom_mask"], pose))
         if self.target_memory is not None:
             parts.append(self.target_memory(observations["target_memory"], observations["target_mask"], pose, goal))
         ops = array_ops(goal)
+        if self.heading_features:
+            parts.extend((ops.sin(pose[:, 2:3]), ops.cos(pose[:, 2:3])))
         return ops.relu(dense(self.fuse, ops.cat(parts, -1)))

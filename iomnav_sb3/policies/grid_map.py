@@ -34,7 +34,7 @@ class GridMapEncoder(nn.Module):
             nn.ReLU(),
         )
 
-    def rasterise(self, iom: th.Tensor, pose: th.Tensor, mask: th.Tensor) -> th.Tensor:
+    def rasterise(self, iom: th.Tensor, mask: th.Tensor, pose: th.Tensor) -> th.Tensor:
         """Evidence counts (B, 2, size, size); row index is z (forward at yaw 0), column index is x."""
         rows = relative_iom(iom, pose) * mask.unsqueeze(-1)  # empty rows: zeros
         cells = th.round(rows[..., NUM_CODES:] / self.cell).unsqueeze(2) + self.steps + self.size // 2
@@ -48,5 +48,5 @@ class GridMapEncoder(nn.Module):
         grid.scatter_add_(2, index.unsqueeze(1).expand(-1, 2, -1), evidence.flatten(2))
         return grid.view(-1, 2, self.size, self.size)
 
-    def forward(self, iom: th.Tensor, pose: th.Tensor, mask: th.Tensor) -> th.Tensor:
-        return self.cnn(self.rasterise(iom, pose, mask))
+    def forward(self, iom: th.Tensor, mask: th.Tensor, pose: th.Tensor) -> th.Tensor:
+        return self.cnn(self.rasterise(iom, mask, pose))

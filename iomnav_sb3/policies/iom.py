@@ -1,23 +1,40 @@
-"""IOM encoder (paper eqs. 4-5): per-row Linear(10->32) + ReLU, then Linear(e->1) + ReLU across rows."""
+"""IOM encoders: M_t from the implicit obstacle map.
+
+Two encodings of the same observation (``iom`` rows ``[8 world-heading codes, x, z]``, ``iom_mask``,
+``pose``), chosen by :class:`~iomnav_sb3.policies.extractor.IOMNavExtractor`'s ``iom_encoding``:
+
+* :class:`EgocentricIOMEncoder` (``"egocentric"``, our default): every row in the agent's frame (codes
+  rotated so that code 0 is the current heading, positions as forward/lateral offsets), pooled by an
+  attention over the filled rows that does not depend on their order, and the current cell's rotated
+  codes given as they are, so "blocked ahead" is one input away.
+* :class:`IOMEncoder` (``"paper"``, eqs. 4-5 of the paper): world-frame codes, per-row Linear + ReLU,
+  then a Linear across the row *slots* + ReLU.
+"""
 
 from __future__ import annotations
 
+import math
+
+import torch as th
 from torch import nn
 
+from iomnav_sb3.constants import GRID_SIZE
 from iomnav_sb3.policies import geometry
-from iomnav_sb3.policies.arrays import Array, array_ops
-from iomnav_sb3.policies.layers import dense
+from iomnav_sb3.policies.geometry import NUM_CODES
+
+_MASKED_SCORE = 1e9  # subtracted from the scores of empty rows: finite, so an empty map stays NaN-free
 
 
 class IOMEncoder(nn.Module):
-    """M_t from ``iom`` (B, e, 10) with positions made relative to the current pose.
+    """The paper's M_t: per-row Linear(10 -> ``out_dim``) + ReLU on rows with positions relative to the
+    current position, then Linear(e -> 1, no bias) across rows + ReLU.
 
-    Empty rows (their contents must be finite) get zero weight in the row-mixing layer, which has no
-    bias, so they contribute nothing and an empty map gives exactly zeros; in a large batch the rows
-    empty in every sample are left out (see :data:`~iomnav_sb3.policies.geometry.TRIM_ABOVE`).
+    Empty rows (``mask`` 0) get zero weight across rows, so an empty map gives exactly zeros.
+
+    :param rows: e, rows of the IOM.
+    :param row_size: values per row.
+    :param out_dim: size of M_t.
     """
-
-    numpy_inference = True  # forward also takes numpy arrays
 
     def __init__(self, rows: int, row_size: int = 10, out_dim: int = 32) -> None:
         super().__init__()
@@ -25,11 +42,53 @@ class IOMEncoder(nn.Module):
         self.row_layer = nn.Linear(row_size, out_dim)
         self.across_rows = nn.Linear(rows, 1, bias=False)
 
-    def forward(self, iom: Array, pose: Array, mask: Array) -> Array:
-        ops = array_ops(iom)
-        weight = ops.param(self.across_rows.weight)  # (1, e)
-        if mask.shape[0] * mask.shape[1] > geometry.TRIM_ABOVE:  # the rows empty in every sample need no work
-            rows = geometry.rows_in_use(mask)
-            iom, mask, weight = iom[:, :rows], mask[:, :rows], weight[:, :rows]
-        y1 = ops.relu(dense(self.row_layer, geometry.relative_iom(iom, pose)))  # (B, e, out_dim)
-        return ops.relu(ops.weighted_sum(weight * mask, y1))  # the mask folded into W
+    def forward(self, iom: th.Tensor, mask: th.Tensor, pose: th.Tensor) -> th.Tensor:
+        rows = th.relu(self.row_layer(geometry.relative_iom(iom, pose)))  # (B, e, out_dim)
+        return th.relu(((self.across_rows.weight * mask)[..., None] * rows).sum(1))
+
+
+class EgocentricIOMEncoder(nn.Module):
+    """M_t = cat(attention-pooled row embedding (``embed_dim``), the current cell's rotated codes (8)).
+
+    Each filled row becomes [its 8 codes rotated to the agent's heading, forward and lateral offset of
+    its cell from the agent (m)], embedded by Linear + ReLU; a Linear score per row, softmax over the
+    filled rows, weights the embeddings (so rotating the world together with the agent, or reordering
+    the rows, leaves M_t unchanged). The current cell is the row within half a grid step of the agent;
+    its rotated codes (zeros if it has no row) come last: index 0 tells whether the heading ahead is
+    known to be blocked (-1) or passable (+1).
+
+    :param embed_dim: size of the pooled row embedding.
+    """
+
+    def __init__(self, embed_dim: int = 32) -> None:
+        super().__init__()
+        self.out_dim = embed_dim + NUM_CODES
+        self.row_layer = nn.Linear(NUM_CODES + 2, embed_dim)
+        self.score = nn.Linear(embed_dim, 1)
+
+    def forward(self, iom: th.Tensor, mask: th.Tensor, pose: th.Tensor) -> th.Tensor:
+        codes, offsets = egocentric_rows(iom, pose)
+        embedded = th.relu(self.row_layer(th.cat((codes, offsets), -1)))  # (B, e, embed_dim)
+        scores = self.score(embedded)[..., 0] + (mask - 1.0) * _MASKED_SCORE  # mask: 0 or 1
+        weights = th.softmax(scores, -1) * mask  # an empty map: zeros
+        pooled = (weights[..., None] * embedded).sum(1)
+        current = (mask * (offsets.abs().amax(-1) < GRID_SIZE / 2))[..., None]  # (B, e, 1): at most one row
+        return th.cat((pooled, (current * codes).sum(1)), -1)
+
+
+def egocentric_rows(iom: th.Tensor, pose: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+    """IOM rows in the agent's frame: codes (B, e, 8) rotated so that code k is the heading k steps of
+    45 degrees clockwise from the agent's, and (forward, lateral) offsets (B, e, 2) of each row's cell.
+
+    Heading k of a row is yaw k * 45 degrees (yaw 0 faces +z, yaw 90 faces +x), so the agent's heading
+    index is round(yaw / 45 degrees) and forward is (sin yaw, cos yaw) in (x, z).
+    """
+    yaw = pose[:, 2]
+    heading = th.round(yaw / (2 * math.pi / NUM_CODES)).long()
+    order = (heading[:, None] + th.arange(NUM_CODES, device=iom.device)) % NUM_CODES  # (B, 8)
+    codes = iom[..., :NUM_CODES].gather(-1, order[:, None, :].expand(-1, iom.shape[1], -1))
+    delta = iom[..., NUM_CODES:] - pose[:, None, :2]  # (B, e, 2): dx, dz
+    sin, cos = th.sin(yaw)[:, None], th.cos(yaw)[:, None]
+    forward = delta[..., 0] * sin + delta[..., 1] * cos
+    lateral = delta[..., 0] * cos - delta[..., 1] * sin  # positive to the agent's right
+    return codes, th.stack((forward, lateral), -1)

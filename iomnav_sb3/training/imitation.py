@@ -2,7 +2,9 @@
 
 Expert episodes follow the shortest-path action, except that with probability ``exploration`` a
 random motion action is taken instead, so the recurrent policy also sees states off the optimal
-path and learns to recover; every step is labelled with the optimal action from where the agent is.
+path, and that facing an obstacle the expert bumps into it (a blocked MoveAhead) with probability
+``bump``, so the data holds collisions, the IOM codes they write, and what to do after them. Every
+step is labelled with the optimal action from where the agent is (never the bump itself).
 The policy (features extractor, LSTM, actor) is then trained with cross-entropy over whole
 sequences, and the weights stay in the model handed to RecurrentPPO.
 """
@@ -19,7 +21,7 @@ from sb3_contrib.common.recurrent.policies import RecurrentActorCriticPolicy
 from sb3_contrib.common.recurrent.type_aliases import RNNStates
 from stable_baselines3.common.policies import ActorCriticPolicy
 
-from iomnav_sb3.constants import DONE, NUM_MOTION_ACTIONS
+from iomnav_sb3.constants import DONE, MOVE_AHEAD, NUM_MOTION_ACTIONS
 from iomnav_sb3.envs import ObjectNavEnv
 
 
@@ -30,6 +32,8 @@ class ImitationConfig:
     Attributes:
         episodes: expert episodes to collect.
         exploration: share of steps that take a random motion action instead of the expert's.
+        bump: probability of a blocked MoveAhead where the agent faces an obstacle (0: an expert that
+            never collides).
         epochs: passes over the collected episodes.
         batch_episodes: episodes per gradient step (padded to the longest).
         learning_rate: Adam learning rate.
@@ -38,6 +42,7 @@ class ImitationConfig:
 
     episodes: int = 3000
     exploration: float = 0.25
+    bump: float = 0.5
     epochs: int = 25
     batch_episodes: int = 32
     learning_rate: float = 1e-3
@@ -46,6 +51,8 @@ class ImitationConfig:
     def __post_init__(self) -> None:
         if not 0.0 <= self.exploration < 1.0:
             raise ValueError(f"exploration must be in [0, 1), got {self.exploration}.")
+        if not 0.0 <= self.bump < 1.0:
+            raise ValueError(f"bump must be in [0, 1), got {self.bump}.")
         for name in ("episodes", "epochs", "batch_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}.")
@@ -65,7 +72,13 @@ def collect_expert_episodes(env: ObjectNavEnv, config: ImitationConfig, progress
             label = env.optimal_action()
             observations.append(observation)
             labels.append(label)
-            action = int(rng.integers(NUM_MOTION_ACTIONS)) if rng.random() < config.exploration else label
+            blocked_ahead = env.scene.transition(env.state, MOVE_AHEAD) == env.state
+            if blocked_ahead and rng.random() < config.bump:
+                action = MOVE_AHEAD
+            elif rng.random() < config.exploration:
+                action = int(rng.integers(NUM_MOTION_ACTIONS))
+            else:
+                action = label
             observation, _, terminated, truncated, _ = env.step(action)
             if terminated or truncated:
                 break

@@ -140,7 +140,7 @@ def train(settings: TrainSettings, progress_bar: bool = True) -> BaseAlgorithm:
 
 
 def _imitation_phase(model: BaseAlgorithm, settings: TrainSettings, env_kwargs: dict[str, Any], run_dir: Path) -> None:
-    config = ImitationConfig(**settings.imitation)
+    config = ImitationConfig(**{"seed": settings.seed, **settings.imitation})  # each run seed its own expert data
     env = ObjectNavEnv(**env_kwargs)
     with tqdm(total=config.episodes, desc="expert episodes") as bar:
         episodes = collect_expert_episodes(env, config, progress=bar.update)
@@ -149,7 +149,7 @@ def _imitation_phase(model: BaseAlgorithm, settings: TrainSettings, env_kwargs: 
             bar.set_postfix(loss=f"{info['loss']:.3f}")
             bar.update(1)
         losses = pretrain(model.policy, episodes, config, progress=report)
-    held_out = collect_expert_episodes(env, ImitationConfig(**{**settings.imitation, "episodes": 100, "seed": config.seed + 1}))
+    held_out = collect_expert_episodes(env, ImitationConfig(**{**asdict(config), "episodes": 100, "seed": config.seed + 1}))
     accuracy = expert_accuracy(model.policy, held_out)
     print(f"Imitation: losses per epoch {[round(l, 3) for l in losses]}, accuracy on 100 held-out episodes {accuracy:.3f}")
     (run_dir / "imitation.json").write_text(json.dumps({"losses": losses, "held_out_accuracy": accuracy, "config": asdict(config)}, indent=1))
