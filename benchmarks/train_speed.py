@@ -1,9 +1,13 @@
 """Training speed on CPU: RecurrentPPO with IOMLstmPolicy against stock RecurrentPPO and feed-forward PPO.
 
+Two stock baselines: sb3-contrib's policy with *our architecture* (IOMNavExtractor, one 64-unit actor LSTM,
+feed-forward critic, the same fused Adam: only the passes differ, so ours / this is what our passes buy),
+and its *default* policy (MultiInputLstmPolicy: SB3's extractor, two 256-unit LSTMs; most of that ratio
+comes from the smaller architecture).
+
 Every model trains on the same env with the same n_envs / n_steps / batch_size / n_epochs; each is timed
 over whole rollouts (collection + update) after a warm-up rollout per thread count, with the env's scenes compiled
-beforehand. Ours uses the FastSequenceBuffer callback, as zoo_configs/ppo_lstm.yml does, and its defaults
-(rollout steps and predict in numpy: ``IOMLstmPolicy.numpy_inference``). The models take
+beforehand. Ours uses the FastSequenceBuffer callback, as zoo_configs/ppo_lstm.yml does. The models take
 turns, one rollout each per round and thread count (the models are built once; the thread count is switched
 inside each round), and each one's median over the rounds is reported: a shared machine's speed drifts by
 tens of percent within minutes, and turns expose every model and thread count to the same drift (9 rounds:
@@ -36,7 +40,11 @@ from stable_baselines3.common.env_util import make_vec_env
 
 import iomnav_sb3  # noqa: F401  (registers the envs)
 from iomnav_sb3.constants import DONE, ROTATE_RIGHT
-from iomnav_sb3.policies import FastSequenceBuffer, IOMLstmPolicy, IOMMultiInputPolicy
+from iomnav_sb3.policies import FastSequenceBuffer, IOMLstmPolicy, IOMMultiInputPolicy, IOMNavExtractor
+
+# sb3-contrib's policy built as IOMLstmPolicy's defaults build it
+OUR_ARCHITECTURE = dict(features_extractor_class=IOMNavExtractor, net_arch=dict(pi=[], vf=[64]), lstm_hidden_size=64,
+                        enable_critic_lstm=False, optimizer_kwargs=dict(fused=True))
 
 
 class NoDone(gym.ActionWrapper):
@@ -88,28 +96,29 @@ def main() -> None:
     args = parser.parse_args()
     wrapper = NoDone if args.long_episodes else None
     hyper = dict(n_steps=args.n_steps, batch_size=args.batch_size, n_epochs=args.n_epochs, seed=0, device="cpu")
-    runs = {
-        "stock RecurrentPPO(MultiInputLstmPolicy)": (RecurrentPPO, "MultiInputLstmPolicy", None),
-        "RecurrentPPO(IOMLstmPolicy)": (RecurrentPPO, IOMLstmPolicy, FastSequenceBuffer()),
-        "PPO(MultiInputPolicy)": (PPO, "MultiInputPolicy", None),
-        "PPO(IOMMultiInputPolicy)": (PPO, IOMMultiInputPolicy, None),  # same extractor, no LSTM
+    runs = {  # name: algorithm, policy, policy_kwargs, callback
+        "stock RecurrentPPO(MultiInputLstmPolicy, our architecture)": (RecurrentPPO, "MultiInputLstmPolicy", OUR_ARCHITECTURE, None),
+        "stock RecurrentPPO(MultiInputLstmPolicy, default)": (RecurrentPPO, "MultiInputLstmPolicy", None, None),
+        "RecurrentPPO(IOMLstmPolicy)": (RecurrentPPO, IOMLstmPolicy, None, FastSequenceBuffer()),
+        "PPO(MultiInputPolicy)": (PPO, "MultiInputPolicy", None, None),
+        "PPO(IOMMultiInputPolicy)": (PPO, IOMMultiInputPolicy, None, None),  # same extractor, no LSTM
     }
     gym.make(args.env).unwrapped.load_scenes()  # compile every scene once (cached per process)
     setting = f"n_envs={args.n_envs} n_steps={args.n_steps} batch_size={args.batch_size} n_epochs={args.n_epochs}"
     print(f"{args.env}{' without Done' if wrapper else ''}: {setting}")
     models = {}
-    for name, (algo, policy, _) in runs.items():
+    for name, (algo, policy, policy_kwargs, _) in runs.items():
         env = make_vec_env(args.env, n_envs=args.n_envs, seed=0, wrapper_class=wrapper)
-        models[name] = algo(policy, env, **hyper)
+        models[name] = algo(policy, env, policy_kwargs=policy_kwargs, **hyper)
     for threads in args.threads:  # a warm-up rollout per model and thread count
         th.set_num_threads(threads)
-        for name, (_, _, callback) in runs.items():
+        for name, (*_, callback) in runs.items():
             rollout_seconds(models[name], callback)
     seconds: dict[tuple[int, str], list[float]] = {(threads, name): [] for threads in args.threads for name in runs}
     for _ in range(args.rounds):
         for threads in args.threads:
             th.set_num_threads(threads)
-            for name, (_, _, callback) in runs.items():
+            for name, (*_, callback) in runs.items():
                 seconds[threads, name].append(rollout_seconds(models[name], callback))
     steps = args.n_steps * args.n_envs
     speeds = {key: steps / float(np.median(times)) for key, times in seconds.items()}
@@ -119,8 +128,9 @@ def main() -> None:
             times = seconds[threads, name]
             print(f"[{threads} thread(s)] {name}: {speeds[threads, name]:.1f} steps/s "
                   f"(rounds: {steps / max(times):.0f}-{steps / min(times):.0f})")
-        stock, ours, ppo, _ = (speeds[threads, name] for name in runs)
-        print(f"[{threads} thread(s)] ours / stock = {ours / stock:.1f}x, ours / PPO = {ours / ppo:.2f}x")
+        same, default, ours, ppo, _ = (speeds[threads, name] for name in runs)
+        print(f"[{threads} thread(s)] ours / stock at our architecture = {ours / same:.2f}x, "
+              f"ours / stock default = {ours / default:.1f}x, ours / PPO(MultiInputPolicy) = {ours / ppo:.2f}x")
         median, best = inference_latency_ms(models["RecurrentPPO(IOMLstmPolicy)"], args.env)
         print(f"[{threads} thread(s)] IOMLstmPolicy inference (batch 1): {median:.3f} ms/step (best episode {best:.3f})")
     for threads in args.threads[1:]:

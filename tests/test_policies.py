@@ -29,16 +29,16 @@ from iomnav_sb3.policies import (
     IOMNavExtractor,
     PaddedDictRolloutBuffer,
 )
-from iomnav_sb3.policies.geometry import iom_row_mask, relative_iom, relative_memory
-from iomnav_sb3.policies.grid_map import GridMapEncoder
-from iomnav_sb3.policies.iom import IOMEncoder
-from iomnav_sb3.policies.mean_memory import MeanMemory
-from iomnav_sb3.policies import geometry
+from iomnav_sb3.policies import ntma as ntma_module
 from iomnav_sb3.policies import sequences
 from iomnav_sb3.policies.actions import categorical_actions, categorical_log_prob_entropy
-from iomnav_sb3.policies.arrays import TorchOps
+from iomnav_sb3.policies.geometry import relative_iom, relative_memory
+from iomnav_sb3.policies.grid_map import GridMapEncoder
+from iomnav_sb3.policies.iom import EgocentricIOMEncoder, IOMEncoder
+from iomnav_sb3.policies.layers import log_softmax, softmax
+from iomnav_sb3.policies.mean_memory import MeanMemory
 from iomnav_sb3.policies.ntma import NTMA
-from iomnav_sb3.policies.sequences import BucketedObservations, LengthBuckets
+from iomnav_sb3.policies.sequences import LengthBuckets, SequenceBatch
 from iomnav_sb3.policies.target_embedding import TargetEmbedding
 
 ENV_ID = "ObjectNav-IOM-v0"
@@ -103,50 +103,99 @@ def test_image_of_any_shape_is_flattened(env):
     assert IOMNavExtractor(space, 16)(observations).shape == (2, 16)
 
 
-def test_iom_row_mask_keeps_row_zero_and_interior_zero_rows():
-    iom = th.zeros(3, 5, 10)
-    iom[1, 2, 9] = 0.25  # rows 0..2 filled, row 1 all zeros (the origin, revisited)
-    iom[2, 0, 0] = 1.0
-    assert iom_row_mask(iom).tolist() == [
-        [True, False, False, False, False],
-        [True, True, True, False, False],
-        [True, False, False, False, False],
-    ]
-
-
 def test_iom_empty_rows_contribute_nothing(batch):
     th.manual_seed(0)
-    iom, pose = batch["iom"], batch["pose"]
+    iom, mask, pose = batch["iom"], batch["iom_mask"], batch["pose"]
     encoder, wider = IOMEncoder(iom.shape[1]), IOMEncoder(iom.shape[1] + 3)
     wider.load_state_dict(encoder.state_dict() | {"across_rows.weight": th.cat(
         (encoder.across_rows.weight, th.randn(1, 3)), dim=1)})
-    padded = th.cat((iom, th.zeros(iom.shape[0], 3, iom.shape[2])), dim=1)
-    expected = encoder(iom, pose, iom_row_mask(iom))
-    th.testing.assert_close(wider(padded, pose, iom_row_mask(padded)), expected)
+    padded = th.cat((iom, th.randn(iom.shape[0], 3, iom.shape[2])), dim=1)  # empty rows hold garbage
+    padded_mask = th.cat((mask, th.zeros(mask.shape[0], 3)), dim=1)
+    expected = encoder(iom, mask, pose)
+    th.testing.assert_close(wider(padded, padded_mask, pose), expected)
     assert expected.abs().sum() > 0
-    assert (encoder(iom, pose, th.zeros_like(iom_row_mask(iom))) == 0).all()
+    assert (encoder(iom, th.zeros_like(mask), pose) == 0).all()
 
 
-@pytest.mark.parametrize("encoder_class", [IOMEncoder, GridMapEncoder])
+def test_egocentric_iom_ignores_empty_rows_and_row_order(batch):
+    th.manual_seed(0)
+    encoder = EgocentricIOMEncoder()
+    iom, mask, pose = batch["iom"], batch["iom_mask"], batch["pose"]
+    expected = encoder(iom, mask, pose)
+    order = th.randperm(iom.shape[1])
+    th.testing.assert_close(encoder(iom[:, order], mask[:, order], pose), expected, rtol=1e-5, atol=1e-6)
+    garbage = th.where(mask[..., None] > 0, iom, th.randn_like(iom))
+    th.testing.assert_close(encoder(garbage, mask, pose), expected)
+    assert (encoder(iom, th.zeros_like(mask), pose) == 0).all()
+    assert (mask.sum(1) > 1).any()  # some samples pool several rows
+
+
+def rotated_world(iom: th.Tensor, pose: th.Tensor, steps: int) -> tuple[th.Tensor, th.Tensor]:
+    """The same IOM and pose with the world turned ``steps`` x 45 degrees clockwise about the origin
+    (only whole multiples of 90 degrees keep the positions on the grid)."""
+    angle = steps * th.pi / 4
+    sin, cos = np.sin(angle), np.cos(angle)
+    def turn(xz: th.Tensor) -> th.Tensor:  # yaw measured from +z towards +x
+        return th.stack((xz[..., 0] * cos + xz[..., 1] * sin, -xz[..., 0] * sin + xz[..., 1] * cos), -1)
+    turned_iom = th.cat((iom[..., :8].roll(steps, dims=-1), turn(iom[..., 8:])), -1)
+    turned_pose = th.cat((turn(pose[:, :2]), (pose[:, 2:3] + angle) % (2 * th.pi), pose[:, 3:]), -1)
+    return turned_iom, turned_pose
+
+
+@pytest.mark.parametrize("steps", [2, 4, 6])
+def test_egocentric_iom_is_unchanged_by_turning_world_and_agent_together(batch, steps):
+    th.manual_seed(0)
+    encoder = EgocentricIOMEncoder()
+    iom, mask, pose = batch["iom"], batch["iom_mask"], batch["pose"]
+    turned_iom, turned_pose = rotated_world(iom, pose, steps)
+    th.testing.assert_close(encoder(turned_iom, mask, turned_pose), encoder(iom, mask, pose), rtol=1e-5, atol=1e-5)
+    paper = IOMEncoder(iom.shape[1])  # the paper's world-frame codes change with the world
+    assert not th.allclose(paper(turned_iom, mask, turned_pose), paper(iom, mask, pose))
+
+
+def test_egocentric_iom_tells_blocked_ahead_from_free_ahead():
+    """A scripted set: the agent at a cell whose code for its own heading is -1 (blocked) or +1 (free),
+    every heading, with other rows around: the current-cell part of M_t separates the two exactly, and a
+    rotation of the agent alone changes which code is ahead."""
+    iom, mask, pose, blocked = [], [], [], []
+    for heading in range(8):
+        for ahead in (-1.0, 1.0):
+            table = th.zeros(14, 10)
+            table[0, heading] = ahead  # the current cell, at the origin
+            table[0, (heading + 3) % 8] = -ahead  # another heading with the opposite code
+            table[1, 8:] = th.tensor([0.25, 0.0])
+            table[1, heading] = -ahead  # a neighbour cell with the opposite code ahead
+            iom.append(table)
+            mask.append(th.tensor([1.0, 1.0] + [0.0] * 12))
+            pose.append(th.tensor([0.0, 0.0, heading * th.pi / 4, 0.0]))
+            blocked.append(ahead < 0)
+    iom, mask, pose, blocked = th.stack(iom), th.stack(mask), th.stack(pose), th.tensor(blocked)
+    features = EgocentricIOMEncoder()(iom, mask, pose)
+    ahead_code = features[:, -8]  # the current cell's code 0: the heading the agent faces
+    assert (ahead_code[blocked] == -1).all() and (ahead_code[~blocked] == 1).all()
+    turned = pose.clone()
+    turned[:, 2] += th.pi / 4  # one RotateRight: now code 0 is the next heading, which is unknown
+    assert (EgocentricIOMEncoder()(iom, mask, turned)[:, -8] == 0).all()
+
+
+@pytest.mark.parametrize("encoder_class", [IOMEncoder, EgocentricIOMEncoder, GridMapEncoder])
 def test_obstacle_memory_is_translation_invariant(batch, encoder_class):
     th.manual_seed(0)
-    iom, pose = batch["iom"], batch["pose"]
-    mask = iom_row_mask(iom)
-    encoder = encoder_class(iom.shape[1]) if encoder_class is IOMEncoder else encoder_class()
+    iom, mask, pose = batch["iom"], batch["iom_mask"], batch["pose"]
+    encoder = {IOMEncoder: lambda: IOMEncoder(iom.shape[1])}.get(encoder_class, encoder_class)()
     offset = th.tensor([1.25, -0.75])
     moved_iom = iom.clone()
     moved_iom[..., 8:] += offset * mask.unsqueeze(-1)
     moved_pose = pose.clone()
     moved_pose[:, :2] += offset
-    assert th.equal(iom_row_mask(moved_iom), mask)
-    th.testing.assert_close(encoder(moved_iom, moved_pose, mask), encoder(iom, pose, mask))
+    th.testing.assert_close(encoder(moved_iom, mask, moved_pose), encoder(iom, mask, pose))
 
 
 def test_grid_map_marks_blocked_neighbour_cells():
     iom = th.zeros(1, 2, 10)
     iom[0, 0, 0] = -1.0  # heading 0 (+z) blocked at the start
     iom[0, 1, 2], iom[0, 1, 8] = 1.0, 0.25  # heading 2 (+x) passable at (0.25, 0)
-    grid = GridMapEncoder(size=8).rasterise(iom, th.tensor([[0.25, 0.0, 0.0, 0.0]]), iom_row_mask(iom))
+    grid = GridMapEncoder(size=8).rasterise(iom, th.ones(1, 2), th.tensor([[0.25, 0.0, 0.0, 0.0]]))
     free, blocked = th.nonzero(grid[0, 0]).tolist(), th.nonzero(grid[0, 1]).tolist()
     assert sorted(free) == [[4, 3], [4, 4], [4, 5]]  # (row z, column x): start, agent, east of the agent
     assert blocked == [[5, 3]]
@@ -280,8 +329,8 @@ def test_first_step_starts_run_one_lstm_call():
 
 # --------------------------------------------------------------------------- SB3 integration
 def minibatches(buffer: PaddedDictRolloutBuffer, batch_size: int, bucketed: bool) -> list:
-    """The buffer's minibatches for one seed, with padded or bucketed observations."""
-    buffer.bucketed_observations = bucketed
+    """The buffer's minibatches for one seed, with padded observations or sequence batches."""
+    buffer.sequence_batches = bucketed
     np.random.seed(0)
     return list(buffer.get(batch_size))
 
@@ -295,13 +344,13 @@ def test_training_batches_match_the_stock_policy(policy_kwargs, monkeypatch):
     model = RecurrentPPO(IOMLstmPolicy, make_vec_env(make_env, n_envs=2, seed=0), n_steps=64, batch_size=48,
                          policy_kwargs=policy_kwargs, seed=0, device="cpu")
     model.learn(128, callback=FastSequenceBuffer())
-    assert model.rollout_buffer.bucketed_observations
+    assert model.rollout_buffer.sequence_batches
     policy = model.policy
-    policy.features_extractor.target_memory.dropout = 0.0
+    policy.features_extractor.target_memory.dropout.p = 0.0
     policy.set_training_mode(True)
     padded_rows = buckets = 0
     for data, bucketed in zip(*(minibatches(model.rollout_buffer, 48, bucketed) for bucketed in (False, True))):
-        assert isinstance(bucketed.observations, BucketedObservations)
+        assert isinstance(bucketed.observations, SequenceBatch)
         mask, actions = data.mask > 0, data.actions.long().flatten()
         padded_rows += int((~mask).sum())
         buckets += len(bucketed.observations.buckets.buckets)
@@ -328,102 +377,57 @@ def test_bucketed_observations_are_the_real_rows_in_bucket_order():
         rows = bucketed.observations.buckets.rows
         assert sorted(rows.tolist()) == padded.mask.nonzero().flatten().tolist()
         for key, value in padded.observations.items():
-            assert th.equal(bucketed.observations[key], value[rows])
+            assert th.equal(bucketed.observations.observations[key], value[rows])
 
 
 ROLLOUT_POLICIES = [{}, dict(enable_critic_lstm=True, n_lstm_layers=2), dict(shared_lstm=True, enable_critic_lstm=False)]
 
 
+def stock_twin(policy: IOMLstmPolicy, **policy_kwargs) -> RecurrentMultiInputActorCriticPolicy:
+    """sb3-contrib's own policy with ``policy``'s architecture and weights (its stock passes throughout)."""
+    twin = RecurrentMultiInputActorCriticPolicy(
+        policy.observation_space, policy.action_space, lambda _: 1e-4, net_arch=dict(pi=[], vf=[64]),
+        features_extractor_class=IOMNavExtractor, lstm_hidden_size=64, **{"enable_critic_lstm": False, **policy_kwargs},
+    )
+    twin.load_state_dict(policy.state_dict())
+    return twin.eval()
+
+
 @pytest.mark.parametrize("policy_kwargs", ROLLOUT_POLICIES)
 def test_rollout_forward_matches_the_stock_policy(policy_kwargs):
-    """forward and predict_values (rollout collection, in numpy): the stock actions, values, log-probs and
+    """forward and predict_values (rollout collection): the stock policy's actions, values, log-probs and
     LSTM states."""
     model = RecurrentPPO(IOMLstmPolicy, make_vec_env(make_env, n_envs=3, seed=0), n_steps=16, batch_size=48,
                          policy_kwargs=policy_kwargs, seed=0, device="cpu")
     policy, env = model.policy.eval(), model.env
-    assert policy._numpy_capable
+    stock = stock_twin(policy, **policy_kwargs)
     obs, states = env.reset(), None
     starts = th.ones(3)
     for step in range(12):
         tensors = {key: th.as_tensor(value) for key, value in obs.items()}
         states = states or RNNStates(*(2 * [tuple(th.zeros(policy.lstm_actor.num_layers, 3, 64) for _ in range(2))]))
         outputs = []
-        for forward in (IOMLstmPolicy.forward, RecurrentMultiInputActorCriticPolicy.forward):
+        for each in (policy, stock):
             th.manual_seed(step)
             with th.no_grad():
-                outputs.append(forward(policy, tensors, states, starts, deterministic=step % 2 == 0))
+                outputs.append(each(tensors, states, starts, deterministic=step % 2 == 0))
         (actions, values, log_prob, new_states), (stock_actions, stock_values, stock_log_prob, stock_states) = outputs
         assert th.equal(actions, stock_actions)
         th.testing.assert_close(values, stock_values)
         th.testing.assert_close(log_prob, stock_log_prob)
-        for ours, stock in zip((*new_states.pi, *new_states.vf), (*stock_states.pi, *stock_states.vf), strict=True):
-            th.testing.assert_close(ours, stock)
+        for ours, expected in zip((*new_states.pi, *new_states.vf), (*stock_states.pi, *stock_states.vf), strict=True):
+            th.testing.assert_close(ours, expected)
         with th.no_grad():
-            values_only = [predict(policy, tensors, states.vf, starts) for predict in
-                           (IOMLstmPolicy.predict_values, RecurrentMultiInputActorCriticPolicy.predict_values)]
+            values_only = [each.predict_values(tensors, states.vf, starts) for each in (policy, stock)]
         th.testing.assert_close(*values_only)
         th.testing.assert_close(values_only[0], values)
         obs, _, dones, _ = env.step(actions.numpy())
         states, starts = new_states, th.as_tensor(dones, dtype=th.float32)
 
 
-@pytest.mark.parametrize(("obstacle_memory", "target_aggregation"), VARIANTS)
-def test_numpy_evaluation_matches_torch(env, batch, obstacle_memory, target_aggregation):
-    """The extractor on numpy arrays (eval mode): the torch features and NTMA weights, on real and all-zero
-    observations; the grid map and TAMSA (convolutions) take tensors only."""
-    th.manual_seed(0)
-    extractor = IOMNavExtractor(env.observation_space, obstacle_memory=obstacle_memory,
-                                target_aggregation=target_aggregation).eval()
-    assert extractor.numpy_inference == (obstacle_memory != "grid_map" and target_aggregation != "tamsa")
-    if not extractor.numpy_inference:
-        return
-    for observations in (batch, zeros_like(batch)):
-        arrays = {key: value.numpy() for key, value in observations.items()}
-        with th.no_grad():
-            expected, expected_attention = extractor(observations), extractor.attention
-        features = extractor(arrays)
-        assert isinstance(features, np.ndarray) and features.dtype == np.float32
-        np.testing.assert_allclose(features, expected.numpy(), rtol=1e-5, atol=1e-6)
-        if expected_attention is not None:
-            th.testing.assert_close(extractor.attention, expected_attention)
-
-
-def test_numpy_evaluation_sees_every_parameter_update(env):
-    """predict in numpy after an optimizer step, load_state_dict, a write through .data and a new storage
-    (.data = ...): the actions and states of the torch evaluation."""
-    model = RecurrentPPO(IOMLstmPolicy, make_env(), n_steps=32, batch_size=32, seed=0, device="cpu")
-    policy, (obs, _) = model.policy, env.reset(seed=3)
-    optimizer = th.optim.SGD(policy.parameters(), lr=1.0)
-    fuse = policy.features_extractor.fuse
-
-    def optimizer_step() -> None:
-        policy.zero_grad()
-        features = policy.features_extractor({key: th.as_tensor(value)[None] for key, value in obs.items()})
-        features.square().sum().backward()
-        optimizer.step()
-
-    updates = [
-        optimizer_step,
-        lambda: policy.load_state_dict({key: value * 0.5 for key, value in policy.state_dict().items()}),
-        lambda: fuse.weight.data.mul_(-1.0),
-        lambda: setattr(fuse.weight, "data", th.randn_like(fuse.weight)),
-    ]
-    for update in [lambda: None, *updates]:
-        update()
-        results = []
-        for numpy_inference in (True, False):
-            policy.numpy_inference = numpy_inference
-            results.append(policy.predict(obs, None, np.ones(1, dtype=bool), deterministic=True))
-        (actions, states), (expected_actions, expected_states) = results
-        assert np.array_equal(actions, expected_actions)
-        for ours, expected in zip(states, expected_states, strict=True):
-            np.testing.assert_allclose(ours, expected, rtol=1e-5, atol=1e-6)
-
-
-def test_policies_with_tensor_only_modules_evaluate_in_torch():
+def test_grid_map_policy_learns_and_predicts():
     model = RecurrentPPO(IOMLstmPolicy, make_env(), n_steps=32, batch_size=32, seed=0, device="cpu",
                          policy_kwargs=dict(features_extractor_kwargs=dict(obstacle_memory="grid_map")))
-    assert not model.policy._numpy_capable
     model.learn(32)
     action, state = model.predict(make_env().reset(seed=0)[0], deterministic=True)
     assert model.action_space.contains(int(action)) and state[0].shape == (1, 1, 64)
@@ -498,12 +502,12 @@ def test_torch_softmax_of_any_axis_length_matches_torch(shape, axis):
     inputs = th.randn(*shape, requires_grad=True)
     weights = th.randn(shape)
     ours_grad, reference_grad = (th.autograd.grad((f(inputs) * weights).sum(), inputs)[0] for f in (
-        lambda x: TorchOps.softmax(x, axis), lambda x: th.softmax(x, dim=axis)))
-    th.testing.assert_close(TorchOps.softmax(inputs, axis), th.softmax(inputs, dim=axis), rtol=0, atol=1e-7)
+        lambda x: softmax(x, axis), lambda x: th.softmax(x, dim=axis)))
+    th.testing.assert_close(softmax(inputs, axis), th.softmax(inputs, dim=axis), rtol=0, atol=1e-7)
     th.testing.assert_close(ours_grad, reference_grad, rtol=0, atol=1e-6)
     ours_grad, reference_grad = (th.autograd.grad((f(inputs) * weights).sum(), inputs)[0] for f in (
-        TorchOps.log_softmax, lambda x: th.log_softmax(x, dim=-1)))
-    th.testing.assert_close(TorchOps.log_softmax(inputs), th.log_softmax(inputs, dim=-1), rtol=0, atol=1e-6)
+        log_softmax, lambda x: th.log_softmax(x, dim=-1)))
+    th.testing.assert_close(log_softmax(inputs), th.log_softmax(inputs, dim=-1), rtol=0, atol=1e-6)
     th.testing.assert_close(ours_grad, reference_grad, rtol=0, atol=1e-6)
 
 
@@ -515,52 +519,39 @@ def test_categorical_draws_refuse_non_finite_logits(deterministic):
 
 def test_ntma_trimming_empty_rows_changes_nothing(batch, monkeypatch):
     """A large batch computes only its samples with a filled row, up to the last row filled in any: the
-    same features, attention and gradients as the whole batch, on tensors and on arrays (in float64: the
-    float32 sums of the two differ by rounding)."""
+    same features, attention and gradients as the whole batch (in float64: the float32 sums of the two
+    differ by rounding)."""
     th.manual_seed(0)
     ntma = NTMA(22, dropout=0.0).double().train()
     inputs = [batch[key].repeat(40, *([1] * (batch[key].dim() - 1))).double() for key in (
         "target_memory", "target_mask", "pose", "goal")]
-    assert inputs[1].shape[0] * inputs[1].shape[1] > geometry.TRIM_ABOVE
+    assert inputs[1].shape[0] * inputs[1].shape[1] > ntma_module.TRIM_ABOVE
     assert not inputs[1][:, -1].any() and 0 < inputs[1].any(1).sum() < len(inputs[1])  # both trimmings apply
     results = []
-    for trim_above in (geometry.TRIM_ABOVE, 10**9):
-        monkeypatch.setattr(geometry, "TRIM_ABOVE", trim_above)
+    for trim_above in (ntma_module.TRIM_ABOVE, 10**9):
+        monkeypatch.setattr(ntma_module, "TRIM_ABOVE", trim_above)
         ntma.zero_grad()
         features = ntma(*inputs)
         (features * th.linspace(-1, 1, features.numel(), dtype=th.float64).reshape(features.shape)).sum().backward()
         results.append([features, ntma.last_attention, *(p.grad.clone() for p in ntma.parameters())])
-        ntma.eval()
-        results[-1] += [th.from_numpy(ntma(*(x.numpy() for x in inputs))), ntma.last_attention]
-        ntma.train()
-    for trimmed, whole in zip(*results, strict=True):
-        th.testing.assert_close(trimmed, whole, rtol=1e-9, atol=1e-12)
-
-
-def test_iom_trimming_empty_rows_changes_nothing(batch, monkeypatch):
-    """A large batch leaves out the IOM rows empty in every sample: the same features and gradients."""
-    th.manual_seed(0)
-    encoder = IOMEncoder(batch["iom"].shape[1]).double()
-    iom, pose = (batch[key].repeat(40, *([1] * (batch[key].dim() - 1))).double() for key in ("iom", "pose"))
-    mask = iom_row_mask(iom)
-    assert mask.numel() > geometry.TRIM_ABOVE and not mask[:, -1].any()  # trimming applies
-    results = []
-    for trim_above in (geometry.TRIM_ABOVE, 10**9):
-        monkeypatch.setattr(geometry, "TRIM_ABOVE", trim_above)
-        encoder.zero_grad()
-        features = encoder(iom, pose, mask)
-        (features * th.linspace(-1, 1, features.numel(), dtype=th.float64).reshape(features.shape)).sum().backward()
-        arrays = encoder(iom.numpy(), pose.numpy(), mask.numpy())
-        results.append([features, th.from_numpy(arrays), *(p.grad.clone() for p in encoder.parameters())])
     for trimmed, whole in zip(*results, strict=True):
         th.testing.assert_close(trimmed, whole, rtol=1e-9, atol=1e-12)
 
 
 def test_ntma_trimming_an_empty_batch_keeps_zero_gradients(monkeypatch):
-    monkeypatch.setattr(geometry, "TRIM_ABOVE", 0)
+    monkeypatch.setattr(ntma_module, "TRIM_ABOVE", 0)
     ntma = NTMA(22).train()
     ntma(th.randn(8, 27, 9), th.zeros(8, 27), th.randn(8, 4), th.eye(22)[:8]).sum().backward()
     assert all(p.grad is not None and (p.grad == 0).all() for p in ntma.parameters())  # as without trimming
+
+
+def test_ntma_dropout_acts_in_training_only(batch):
+    """Training-mode outputs vary from call to call (dropout on the attention maps); eval-mode ones do not."""
+    th.manual_seed(0)
+    ntma = NTMA(22, dropout=0.5)
+    inputs = [batch[key] for key in ("target_memory", "target_mask", "pose", "goal")]
+    assert not th.equal(ntma.train()(*inputs), ntma(*inputs))
+    assert th.equal(ntma.eval()(*inputs), ntma(*inputs))
 
 
 @pytest.mark.parametrize(
@@ -642,7 +633,7 @@ def test_padded_buffer_gives_the_stock_minibatches():
     model.learn(120, callback=FastSequenceBuffer())
     buffer = model.rollout_buffer
     assert type(buffer) is PaddedDictRolloutBuffer
-    buffer.bucketed_observations = False  # the padded observations of the stock buffer
+    buffer.sequence_batches = False  # the padded observations of the stock buffer
     batches = []
     for buffer_class in (RecurrentDictRolloutBuffer, PaddedDictRolloutBuffer):
         buffer.__class__ = buffer_class
@@ -667,8 +658,15 @@ def test_padded_buffer_gives_the_stock_minibatches():
     ],
 )
 def test_fast_predict_matches_sb3(env, algo, policy, sb3_class):
-    """FastPredictMixin: the observation tensors, actions and states of SB3's own obs_to_tensor and predict."""
+    """FastPredictMixin (and IOMLstmPolicy's distribution-free step): the observation tensors, actions and
+    states of SB3's own obs_to_tensor and predict."""
     model = algo(policy, make_env(), n_steps=32, batch_size=32, seed=0, device="cpu")
+    if policy is IOMLstmPolicy:
+        stock = stock_twin(model.policy)
+    else:
+        stock = MultiInputActorCriticPolicy(model.observation_space, model.action_space, lambda _: 1e-4,
+                                            net_arch=dict(pi=[64], vf=[64]), features_extractor_class=IOMNavExtractor)
+        stock.load_state_dict(model.policy.state_dict())
     obs, _ = env.reset(seed=2)
     vectorized = {key: np.stack([value, value * 0.5]) for key, value in obs.items()}
     for observation in (obs, vectorized):
@@ -679,13 +677,13 @@ def test_fast_predict_matches_sb3(env, algo, policy, sb3_class):
         n_envs = tensors["goal"].shape[0]
         for deterministic in (True, False):
             results = []
-            for predict in (model.policy.predict, sb3_class.predict.__get__(model.policy)):
+            for predict in (model.policy.predict, stock.predict):
                 th.manual_seed(0)
                 _, state = predict(observation, None, np.ones(n_envs, dtype=bool), deterministic)
                 results.append(predict(observation, state, np.zeros(n_envs, dtype=bool), deterministic))  # carried
             (actions, states), (expected_actions, expected_states) = results
             assert np.array_equal(actions, expected_actions)
             assert (states is None) == (expected_states is None)
-            if states is not None:  # ours in numpy: equal up to float rounding
+            if states is not None:  # lstm_cell against the LSTM call: equal up to float rounding
                 for ours, expected_state in zip(states, expected_states, strict=True):
                     np.testing.assert_allclose(ours, expected_state, rtol=1e-5, atol=1e-6)

@@ -15,7 +15,7 @@ from sb3_contrib import RecurrentPPO
 import iomnav_sb3  # noqa: F401  (registers the envs)
 from iomnav_sb3.policies import IOMLstmPolicy
 from iomnav_sb3.policies.grid_map import GridMapEncoder
-from iomnav_sb3.policies.iom import IOMEncoder
+from iomnav_sb3.policies.iom import EgocentricIOMEncoder, IOMEncoder
 from iomnav_sb3.policies.mean_memory import MeanMemory
 from iomnav_sb3.policies.ntma import NTMA
 from iomnav_sb3.policies.tamsa import TAMSA
@@ -27,7 +27,7 @@ iomnav_configs = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(iomnav_configs)
 
 
-MODULES = {"iom": IOMEncoder, "grid_map": GridMapEncoder, "ntma": NTMA, "mean": MeanMemory, "tamsa": TAMSA,
+MODULES = {"iom": EgocentricIOMEncoder, "iom_paper": IOMEncoder, "grid_map": GridMapEncoder, "ntma": NTMA, "mean": MeanMemory, "tamsa": TAMSA,
            "none": type(None)}
 
 
@@ -67,7 +67,8 @@ def test_ablation_file_matches_its_row_and_builds(row):
     env = gym.make("ObjectNav-IOM-v0", scenes=["FloorPlan1"], **entry["env_kwargs"])
     model = RecurrentPPO(IOMLstmPolicy, env, n_steps=8, batch_size=8, policy_kwargs=eval(entry["policy_kwargs"]))
     extractor, variant = model.policy.features_extractor, iomnav_configs.ABLATIONS[row]
-    assert type(extractor.obstacle_memory) is MODULES[variant["obstacle_memory"]]
+    paper = variant.get("iom_encoding") == "paper"
+    assert type(extractor.obstacle_memory) is MODULES[variant["obstacle_memory"] + ("_paper" if paper else "")]
     assert type(extractor.target_memory) is MODULES[variant["target_aggregation"]]
     assert env.unwrapped.reward_name == variant["reward"]
 

@@ -31,7 +31,7 @@ PPO_SETTINGS: dict[str, Any] = dict(
 )
 
 # Table 2 rows and the module comparisons: extractor variant and reward for each.
-ABLATIONS: dict[str, dict[str, str]] = {
+ABLATIONS: dict[str, dict[str, str]] = {  # iom_encoding: the extractor's default ("egocentric") unless given
     "baseline": dict(obstacle_memory="none", target_aggregation="mean", reward="sparse"),
     "iom": dict(obstacle_memory="iom", target_aggregation="mean", reward="sparse"),
     "ntma": dict(obstacle_memory="none", target_aggregation="ntma", reward="sparse"),
@@ -40,21 +40,27 @@ ABLATIONS: dict[str, dict[str, str]] = {
     "iom_rm": dict(obstacle_memory="iom", target_aggregation="mean", reward="iom"),
     "ntma_rm": dict(obstacle_memory="none", target_aggregation="ntma", reward="iom"),
     "full": dict(obstacle_memory="iom", target_aggregation="ntma", reward="iom"),
+    # The rows with an IOM, with the paper's encoding of it (world-frame codes, pooled by row slot).
+    "iom_paper": dict(obstacle_memory="iom", target_aggregation="mean", reward="sparse", iom_encoding="paper"),
+    "full_paper": dict(obstacle_memory="iom", target_aggregation="ntma", reward="iom", iom_encoding="paper"),
     # Tables 3 and 4 swap one module of the baseline: the grid map for the IOM, TAMSA for NTMA.
     "grid_map": dict(obstacle_memory="grid_map", target_aggregation="mean", reward="sparse"),
     "tamsa": dict(obstacle_memory="none", target_aggregation="tamsa", reward="sparse"),
 }
 
 
-def recurrent(obstacle_memory: str = "iom", target_aggregation: str = "ntma", reward: str = "iom") -> dict[str, Any]:
+def recurrent(
+    obstacle_memory: str = "iom", target_aggregation: str = "ntma", reward: str = "iom", iom_encoding: str | None = None
+) -> dict[str, Any]:
     """RecurrentPPO (``--algo ppo_lstm``) hyperparameters for one extractor variant and reward."""
+    extractor = dict(obstacle_memory=obstacle_memory, target_aggregation=target_aggregation)
+    if iom_encoding is not None:
+        extractor["iom_encoding"] = iom_encoding
     return dict(
         PPO_SETTINGS,
         policy="iomnav_sb3.policies.IOMLstmPolicy",
         callback="iomnav_sb3.policies.FastSequenceBuffer",
-        policy_kwargs=dict(
-            features_extractor_kwargs=dict(obstacle_memory=obstacle_memory, target_aggregation=target_aggregation)
-        ),
+        policy_kwargs=dict(features_extractor_kwargs=extractor),
         env_kwargs=dict(reward=reward),
     )
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from iomnav_sb3.checks import check_choice
 from iomnav_sb3.constants import CONFIDENCE_THRESHOLD, GRID_SIZE, IOM_ROWS, MEMORY_SIZE, NUM_HEADINGS
 
 IOM_RETENTIONS = ("nearest", "recent")
@@ -20,10 +21,6 @@ IOM_ROW_SIZE = NUM_HEADINGS + 2  # 8 heading codes, then x, z
 MEMORY_ROW_SIZE = 9  # bbox x1, y1, x2, y2 (/300), confidence, x, z, yaw, pitch
 PASSABLE, IMPASSABLE = 1.0, -1.0
 
-
-def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
-    if value not in choices:
-        raise ValueError(f"Unknown {name} {value!r}; choose from {choices}.")
 
 
 def _check_size(name: str, value: int) -> None:
@@ -43,7 +40,7 @@ class ImplicitObstacleMap:
 
     def __init__(self, rows: int = IOM_ROWS, retention: str = "nearest") -> None:
         _check_size("iom_rows", rows)
-        _check_choice("iom_retention", retention, IOM_RETENTIONS)
+        check_choice("iom_retention", retention, IOM_RETENTIONS)
         self.rows = rows
         self.retention = retention
         self.table = np.zeros((rows, IOM_ROW_SIZE), dtype=np.float32)
@@ -109,6 +106,11 @@ class ImplicitObstacleMap:
         slot = self._index.get(self._key(x, z))
         return slot is not None and bool((self.table[slot, :NUM_HEADINGS] == IMPASSABLE).any())
 
+    def is_impassable(self, x: float, z: float, heading: int) -> bool:
+        """Whether the row of (x, z) marks world ``heading`` impassable."""
+        slot = self._index.get(self._key(x, z))
+        return slot is not None and bool(self.table[slot, heading] == IMPASSABLE)
+
     def codes(self, x: float, z: float) -> np.ndarray | None:
         """The 8 heading codes of (x, z), or None if the position has no row."""
         slot = self._index.get(self._key(x, z))
@@ -126,7 +128,7 @@ class TargetMemory:
         self, size: int = MEMORY_SIZE, eviction: str = "farthest", threshold: float = CONFIDENCE_THRESHOLD
     ) -> None:
         _check_size("memory_size", size)
-        _check_choice("memory_eviction", eviction, MEMORY_EVICTIONS)
+        check_choice("memory_eviction", eviction, MEMORY_EVICTIONS)
         if not 0.0 <= threshold < 1.0:
             raise ValueError(f"confidence_threshold must be in [0, 1), got {threshold!r}.")
         self.size = size

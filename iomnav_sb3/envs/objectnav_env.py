@@ -14,7 +14,7 @@ from iomnav_sb3.constants import (
 )
 from iomnav_sb3.envs.backends import SceneLoader, make_scene_loader
 from iomnav_sb3.envs.memories import IOM_ROW_SIZE, MEMORY_ROW_SIZE, ImplicitObstacleMap, TargetMemory
-from iomnav_sb3.envs.metrics import sae, spl
+from iomnav_sb3.envs.metrics import episode_ending, sae, spl
 from iomnav_sb3.envs.rewards import REWARDS, StepOutcome
 from iomnav_sb3.envs.scene_graph import Scene
 from iomnav_sb3.envs.scenes import APARTMENT, parse_scene, split_scenes
@@ -167,7 +167,9 @@ class ObjectNavEnv(gym.Env):
     def _reset_counters(self) -> None:
         self.steps = 0
         self.collisions = 0
+        self.repeat_collisions = 0  # collisions at a (cell, heading) the IOM already marked impassable
         self.move_aheads = 0
+        self.outcomes: list[str] = []  # per step: "moved", "collided" or "turned" (see metrics.episode_ending)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         """Start an episode; ``options`` may fix ``scene``, ``target`` (a category name) and ``start_state``."""
@@ -260,6 +262,7 @@ class ObjectNavEnv(gym.Env):
                 moved = self.state != previous
                 collided = not moved
                 escaped = moved and self.iom.has_impassable(x, z)
+                self.repeat_collisions += collided and self.iom.is_impassable(x, z, heading)
                 self._update_pose()
                 self.iom.record_move(x, z, heading, float(self._pose[0]), float(self._pose[1]), moved)
                 self.collisions += collided
@@ -267,6 +270,7 @@ class ObjectNavEnv(gym.Env):
                 self._update_pose()
             self.trajectory.append(self.state)
             self._remember_target()
+        self.outcomes.append("moved" if moved else "collided" if collided else "turned")
         approached = self.scene.distance_to(self.state, self.target) < distance
         observation = self._observe()
         reward = self._reward_fn(StepOutcome(moved, collided, success, target_found, approached, escaped))
@@ -274,7 +278,7 @@ class ObjectNavEnv(gym.Env):
         truncated = not terminated and self.steps >= self.max_episode_steps
         info: dict[str, Any] = {"is_success": success, "collided": collided}
         if terminated or truncated:
-            info["episode_metrics"] = self.episode_metrics(success)
+            info["episode_metrics"] = self.episode_metrics(success, truncated)
         return observation, reward, terminated, truncated, info
 
     @staticmethod
@@ -285,8 +289,8 @@ class ObjectNavEnv(gym.Env):
             return int(action)
         raise ValueError(f"Invalid action {action!r}: expected an integer in 0..{len(ACTIONS) - 1} ({', '.join(ACTIONS)}).")
 
-    def episode_metrics(self, success: bool) -> dict[str, Any]:
-        """Per-episode figures from which SR, SPL and SAE follow (see ``metrics.summarize``)."""
+    def episode_metrics(self, success: bool, truncated: bool = False) -> dict[str, Any]:
+        """Per-episode figures from which SR, SPL, SAE and the failure figures follow (see ``metrics.summarize``)."""
         return {
             "success": bool(success),
             "spl": spl(success, self.optimal_length, self.steps),
@@ -294,6 +298,8 @@ class ObjectNavEnv(gym.Env):
             "path_length": self.steps,
             "optimal_length": self.optimal_length,
             "collisions": self.collisions,
+            "repeat_collisions": self.repeat_collisions,
+            "ending": episode_ending(success, truncated, self.outcomes),
             "move_aheads": self.move_aheads,
             "room_type": self.scene.room_type,
             "scene": self.scene.name,

@@ -11,6 +11,7 @@ from typing import Protocol
 import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 
+from iomnav_sb3.constants import NUM_HEADINGS
 from iomnav_sb3.envs import ObjectNavEnv
 
 REFERENCE_AGENTS = ("random", "oracle")
@@ -44,13 +45,24 @@ class OracleAgent:
 
 
 class ModelAgent:
-    """A trained SB3 model (recurrent or not), deterministic by default."""
+    """A trained SB3 model (recurrent or not), deterministic by default.
 
-    def __init__(self, model: BaseAlgorithm, name: str = "model", deterministic: bool = True) -> None:
-        self.model, self.name, self.deterministic = model, name, deterministic
+    :param model: the model.
+    :param name: the name its reports carry.
+    :param deterministic: most likely actions (the paper's protocol) or sampled ones.
+    :param zero_iom_codes: show the model IOM rows with their heading codes zeroed (positions kept): with
+        its other inputs unchanged, what the model's results owe to what its IOM says.
+    """
+
+    def __init__(self, model: BaseAlgorithm, name: str = "model", deterministic: bool = True,
+                 zero_iom_codes: bool = False) -> None:
+        self.model, self.name, self.deterministic, self.zero_iom_codes = model, name, deterministic, zero_iom_codes
         self.state: tuple[np.ndarray, ...] | None = None
 
     def act(self, observations: dict[str, np.ndarray], episode_starts: np.ndarray, envs: list[ObjectNavEnv]) -> np.ndarray:
+        if self.zero_iom_codes:
+            observations = {**observations, "iom": observations["iom"].copy()}
+            observations["iom"][..., :NUM_HEADINGS] = 0.0
         actions, self.state = self.model.predict(observations, state=self.state, episode_start=episode_starts, deterministic=self.deterministic)
         return np.asarray(actions).reshape(len(envs))
 

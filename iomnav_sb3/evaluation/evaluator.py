@@ -10,11 +10,14 @@ from typing import Any
 import numpy as np
 
 from iomnav_sb3.envs import ObjectNavEnv
-from iomnav_sb3.envs.metrics import summarize
+from iomnav_sb3.envs.metrics import ENDINGS, summarize
 from iomnav_sb3.evaluation.agents import Agent
 from iomnav_sb3.evaluation.episodes import EPISODES_PER_ROOM_TYPE, EpisodeSpec, evaluation_episodes, protocol_env_kwargs
 
-METRIC_KEYS = ("sr", "spl", "sae", "sr_long", "spl_long", "sae_long", "collisions", "seconds_per_episode")
+METRIC_KEYS = (
+    "sr", "spl", "sae", "sr_long", "spl_long", "sae_long", "collisions", "seconds_per_episode", "repeat_collision_share",
+    *(f"ending_{ending}" for ending in ENDINGS),
+)
 
 
 def run_episodes(

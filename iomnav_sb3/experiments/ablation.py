@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from iomnav_sb3.evaluation import ModelAgent, evaluate, write_report
+from iomnav_sb3.evaluation.checks import run_checks
 from iomnav_sb3.evaluation.report import PERCENT_KEYS
 from iomnav_sb3.training.trainer import TrainSettings, env_kwargs_of, train
 from iomnav_sb3.training.zoo_config import PACKAGE_CONFIGS
@@ -100,8 +101,10 @@ def run_job(settings: AblationSettings, job: AblationJob, progress_bar: bool = F
         return finished
     train_settings = settings.job_settings(job)
     model = train(train_settings, progress_bar=progress_bar)
+    env_kwargs = env_kwargs_of(train_settings)
     report = evaluate(lambda: ModelAgent(model, job.name), settings.split, settings.per_room_type, settings.repeats,
-                      env_kwargs=env_kwargs_of(train_settings))
+                      env_kwargs=env_kwargs)
+    report["checks"] = run_checks(model, settings.split, settings.per_room_type, env_kwargs)
     run_dir = Path(train_settings.run_dir)
     write_report(report, job.name, run_dir)
     (run_dir / EVALUATION_FILE).write_text(json.dumps({k: v for k, v in report.items() if k != "runs"}, indent=1))
@@ -114,6 +117,34 @@ def run_ablation(settings: AblationSettings, rows: list[str], seeds: list[int], 
         print(f"== {job.name}")
         run_job(settings, job, progress_bar)
     return write_comparison(settings, rows, seeds)
+
+
+def _check_lines(settings: AblationSettings, rows: list[str], seeds: list[int]) -> list[str]:
+    """The failure figures and the checks per row (mean over seeds; see :mod:`iomnav_sb3.evaluation.checks`)."""
+    lines = [
+        "\nHow episodes fail, and the checks (one run each on the first episode list): mean over seeds. Repeat = share of "
+        "collisions at a (cell, heading) the IOM already marked blocked; timeouts: stuck pushing into obstacles "
+        "(no successful move, collisions in the last 20 steps), spinning (no move tried), wandering; % of episodes.\n",
+        "| row | repeat collisions % | timeouts: collision loop / spinning / wandering % | wrong Done % "
+        "| sampled: SR / collisions | IOM codes zeroed: SR / collisions |",
+        "|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        reports = [r for r in (job_result(settings, AblationJob(row, s)) for s in seeds) if r is not None and "checks" in r]
+        if not reports:
+            continue
+
+        def mean(key: str, source: str | None = None) -> float:
+            return float(np.mean([(r["checks"][source] if source else r["mean"])[key] for r in reports]))
+
+        timeouts = " / ".join(f"{100 * mean(f'ending_timeout_{kind}'):.1f}" for kind in ("collision_loop", "spinning", "wandering"))
+        sampled = f"{100 * mean('sr', 'sampled'):.2f} / {mean('collisions', 'sampled'):.2f}"
+        zeroed = "—"
+        if all("iom_zeroed" in r["checks"] for r in reports):
+            zeroed = f"{100 * mean('sr', 'iom_zeroed'):.2f} / {mean('collisions', 'iom_zeroed'):.2f}"
+        lines.append(f"| {row} | {100 * mean('repeat_collision_share'):.1f} | {timeouts} | {100 * mean('ending_wrong_done'):.1f} "
+                     f"| {sampled} | {zeroed} |")
+    return lines
 
 
 def write_comparison(settings: AblationSettings, rows: list[str], seeds: list[int]) -> str:
@@ -132,13 +163,14 @@ def write_comparison(settings: AblationSettings, rows: list[str], seeds: list[in
             continue
         figures = {k: [r["mean"][k] for r in reports] for k in PERCENT_KEYS + ("collisions",)}
         table[row] = {k: {"mean": float(np.mean(v)), "std": float(np.std(v))} for k, v in figures.items()}
-        paper = PAPER_RESULTS.get(row)
+        paper = PAPER_RESULTS.get(row.removesuffix("_paper"))  # the paper reports its own encoding
         cells = []
         for i, key in enumerate(PERCENT_KEYS):
             cell = f"{100 * np.mean(figures[key]):.2f} ± {100 * np.std(figures[key]):.2f}"
             cells.append(cell + (f" [{paper[i]:.2f}]" if paper else ""))
         cells.append(f"{np.mean(figures['collisions']):.2f} ± {np.std(figures['collisions']):.2f}")
         lines.append(f"| {row} | {len(reports)} | " + " | ".join(cells) + " |")
+    lines += _check_lines(settings, rows, seeds)
     out = Path(settings.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     text = "\n".join(lines) + "\n"

@@ -1,39 +1,36 @@
-"""Categorical actions without distribution objects: what SB3's CategoricalDistribution computes, op for op,
-on torch tensors or numpy arrays (see :mod:`iomnav_sb3.policies.arrays`)."""
+"""Categorical actions from logits without distribution objects: what SB3's ``CategoricalDistribution``
+computes (the same draws for the same random state), in a few tensor operations."""
 
 from __future__ import annotations
 
-import math
-
 import torch as th
 
-from iomnav_sb3.policies.arrays import Array, TorchOps, array_ops
+from iomnav_sb3.policies.layers import log_softmax, softmax
 
 
-def draw_categorical(logits: Array, deterministic: bool) -> Array:
-    """Actions (B,) for action ``logits`` (B, n), as SB3's ``CategoricalDistribution.get_actions`` draws
-    them: the most likely action, or ``multinomial``'s draw of one sample per row, argmax(p / q) with
-    q ~ Exp(1) from torch's generator, made here without its checks of the probabilities (several
-    reductions, most of the cost at rollout batch sizes), so the same random state gives the same actions.
-    Logits with a NaN or an infinity raise a ValueError, as ``multinomial`` would."""
-    if not math.isfinite(float(logits.sum())):  # one reduction: cheaper than isfinite(logits).all()
+def draw_categorical(logits: th.Tensor, deterministic: bool) -> th.Tensor:
+    """Actions (B,) for ``logits`` (B, n): the most likely action, or ``multinomial``'s one-sample draw,
+    argmax(p / q) with q ~ Exp(1), made here without its checks of the probabilities (most of the cost at
+    rollout batch sizes), so the same random state gives the same actions. Non-finite logits raise."""
+    if not th.isfinite(logits.sum()):  # one reduction: cheaper than isfinite(logits).all()
         raise ValueError("The action logits hold NaN or infinite values: the policy's parameters have diverged.")
     if deterministic:
         return logits.argmax(-1)
-    ops = array_ops(logits)
-    probabilities = ops.softmax(logits, -1)
-    return (probabilities / ops.exponential_like(probabilities)).argmax(-1)
+    probabilities = softmax(logits, -1)
+    # Exp(1) draws in row-major order, as multinomial's (empty_like would keep the softmax's transposed strides)
+    draws = th.empty(probabilities.shape, dtype=probabilities.dtype, device=probabilities.device).exponential_()
+    return (probabilities / draws).argmax(-1)
 
 
-def categorical_actions(logits: Array, deterministic: bool) -> tuple[Array, Array]:
+def categorical_actions(logits: th.Tensor, deterministic: bool) -> tuple[th.Tensor, th.Tensor]:
     """Actions (B,) drawn by :func:`draw_categorical` and their log-probabilities (B,)."""
-    ops, actions = array_ops(logits), draw_categorical(logits, deterministic)
-    return actions, ops.take_last(ops.log_softmax(logits), actions)
+    actions = draw_categorical(logits, deterministic)
+    return actions, log_softmax(logits).gather(-1, actions[:, None])[:, 0]
 
 
 def categorical_log_prob_entropy(logits: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-    """Log-probabilities of ``actions`` (B,) and entropies (B,) under ``logits`` (B, n): SB3's
-    ``CategoricalDistribution.log_prob`` and ``entropy``, up to float rounding, in four operations."""
-    log_probs = TorchOps.log_softmax(logits)
+    """Log-probabilities of ``actions`` (B,) and entropies (B,) under ``logits`` (B, n), as SB3's
+    ``CategoricalDistribution.log_prob`` and ``entropy`` (up to float rounding)."""
+    log_probs = log_softmax(logits)
     entropy = -(log_probs.exp() * log_probs).sum(dim=-1)
-    return TorchOps.take_last(log_probs, actions.long()), entropy
+    return log_probs.gather(-1, actions.long()[:, None])[:, 0], entropy

@@ -1,12 +1,16 @@
 """Faster minibatches for RecurrentPPO: sequences padded by one gather per array, not one tensor per sequence.
 
-RecurrentPPO builds its rollout buffer itself, so :class:`FastSequenceBuffer` (a callback, usable as
-``callback: iomnav_sb3.policies.FastSequenceBuffer`` in an rl_zoo3 config) switches the model's
-:class:`RecurrentDictRolloutBuffer` to :class:`PaddedDictRolloutBuffer` when training starts, and, for a
-policy that takes them (``IOMLstmPolicy``), has it yield the observations of the real rows only.
+RecurrentPPO builds its rollout buffer itself and takes no buffer class, so :class:`FastSequenceBuffer`
+(a callback, usable as ``callback: iomnav_sb3.policies.FastSequenceBuffer`` in an rl_zoo3 config)
+replaces the model's :class:`RecurrentDictRolloutBuffer` by a :class:`PaddedDictRolloutBuffer` of the
+same size when training starts. For :class:`~iomnav_sb3.policies.recurrent.IOMLstmPolicy` the buffer
+yields its observations as a :class:`~iomnav_sb3.policies.sequences.SequenceBatch` (the real rows
+only, grouped for the LSTM), the one type that policy's fast training pass takes.
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -15,7 +19,8 @@ from sb3_contrib.common.recurrent.type_aliases import RecurrentDictRolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecNormalize
 
-from iomnav_sb3.policies.sequences import BucketedObservations, LengthBuckets
+from iomnav_sb3.policies.recurrent import IOMLstmPolicy
+from iomnav_sb3.policies.sequences import LengthBuckets, SequenceBatch
 
 
 class PaddedDictRolloutBuffer(RecurrentDictRolloutBuffer):
@@ -23,13 +28,28 @@ class PaddedDictRolloutBuffer(RecurrentDictRolloutBuffer):
     to the longest), each array gathered by one ``index_select`` from a tensor copy of the rollout made
     once (with a zero row after it, which padding cells point at).
 
-    With ``bucketed_observations`` set, the observations come as :class:`BucketedObservations`: the
-    real rows only, in the order of their :class:`LengthBuckets` (the other fields stay padded, as
-    RecurrentPPO's losses expect).
+    With ``sequence_batches``, the observations come as a :class:`SequenceBatch`: the real rows only, in
+    the order of their :class:`LengthBuckets` (the other fields stay padded, as RecurrentPPO's losses
+    expect).
+
+    :param sequence_batches: yield observations as :class:`SequenceBatch` (for a policy that takes them).
+    Other parameters: as :class:`RecurrentDictRolloutBuffer`.
     """
 
     _FIELDS = ("actions", "values", "log_probs", "advantages", "returns", "episode_starts")
-    bucketed_observations = False
+
+    def __init__(self, *args: Any, sequence_batches: bool = False, **kwargs: Any) -> None:
+        self.sequence_batches = sequence_batches
+        super().__init__(*args, **kwargs)
+
+    @classmethod
+    def like(cls, buffer: RecurrentDictRolloutBuffer, sequence_batches: bool) -> PaddedDictRolloutBuffer:
+        """A buffer of ``buffer``'s sizes, spaces, device and GAE settings."""
+        return cls(
+            buffer.buffer_size, buffer.observation_space, buffer.action_space, buffer.hidden_state_shape,
+            buffer.device, gae_lambda=buffer.gae_lambda, gamma=buffer.gamma, n_envs=buffer.n_envs,
+            sequence_batches=sequence_batches,
+        )
 
     def reset(self) -> None:
         super().reset()
@@ -37,7 +57,7 @@ class PaddedDictRolloutBuffer(RecurrentDictRolloutBuffer):
 
     def _padded_sources(self) -> dict[str, th.Tensor]:
         """Observation keys and per-step fields as (steps + 1, ...) float32 tensors, the last row zero."""
-        if getattr(self, "_sources", None) is None:
+        if self._sources is None:
             arrays = {**{f"obs/{key}": obs for key, obs in self.observations.items()},
                       **{name: getattr(self, name) for name in self._FIELDS}}
             self._sources = {
@@ -81,27 +101,27 @@ class PaddedDictRolloutBuffer(RecurrentDictRolloutBuffer):
 
     def _observations(
         self, sources: dict[str, th.Tensor], index: th.Tensor, valid: np.ndarray, episode_starts: th.Tensor
-    ) -> dict[str, th.Tensor] | BucketedObservations:
+    ) -> dict[str, th.Tensor] | SequenceBatch:
         """The observations (from ``sources``) at the padded cells ``index`` (n_seq * max_length,), or, with
-        ``bucketed_observations``, those of the real cells (``valid``: (n_seq, max_length)) in bucket order."""
-        buckets = LengthBuckets.of(
-            th.from_numpy(valid.ravel()).to(self.device), episode_starts, len(valid)
-        ) if self.bucketed_observations else None
-        if buckets is not None:
-            index = index.index_select(0, buckets.rows)
-        observations = {key: sources[f"obs/{key}"].index_select(0, index) for key in self.observations}
-        return observations if buckets is None else BucketedObservations(observations, buckets)
+        ``sequence_batches``, those of the real cells (``valid``: (n_seq, max_length)) in bucket order."""
+        if not self.sequence_batches:
+            return {key: sources[f"obs/{key}"].index_select(0, index) for key in self.observations}
+        # Sequences are cut at episode starts, so each is one episode from its first row: buckets exist.
+        buckets = LengthBuckets.of(th.from_numpy(valid.ravel()).to(self.device), episode_starts, len(valid))
+        index = index.index_select(0, buckets.rows)
+        return SequenceBatch({key: sources[f"obs/{key}"].index_select(0, index) for key in self.observations}, buckets)
 
 
 class FastSequenceBuffer(BaseCallback):
-    """Switch a RecurrentPPO model's Dict rollout buffer to :class:`PaddedDictRolloutBuffer`, yielding
-    :class:`BucketedObservations` if the policy's ``accepts_bucketed_observations`` is true."""
+    """Give a RecurrentPPO model with a Dict observation space a :class:`PaddedDictRolloutBuffer` when
+    training starts (yielding :class:`SequenceBatch` observations to an ``IOMLstmPolicy``)."""
 
     def _on_training_start(self) -> None:
         buffer = self.model.rollout_buffer
-        if type(buffer) is RecurrentDictRolloutBuffer:
-            buffer.__class__ = PaddedDictRolloutBuffer
-            buffer.bucketed_observations = getattr(self.model.policy, "accepts_bucketed_observations", False)
+        if type(buffer) is RecurrentDictRolloutBuffer:  # not a buffer of the user's own class
+            self.model.rollout_buffer = PaddedDictRolloutBuffer.like(
+                buffer, sequence_batches=isinstance(self.model.policy, IOMLstmPolicy)
+            )
 
     def _on_step(self) -> bool:
         return True

@@ -7,11 +7,10 @@ from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
-from iomnav_sb3.policies.arrays import Array, array_ops
+from iomnav_sb3.checks import check_choice
 from iomnav_sb3.policies.grid_map import GridMapEncoder
 from iomnav_sb3.policies.image import ImageEncoder
 from iomnav_sb3.policies.iom import EgocentricIOMEncoder, IOMEncoder
-from iomnav_sb3.policies.layers import dense
 from iomnav_sb3.policies.mean_memory import MeanMemory
 from iomnav_sb3.policies.ntma import NTMA
 from iomnav_sb3.policies.objects import ObjectAttention
@@ -21,10 +20,6 @@ OBSTACLE_MEMORIES = ("iom", "grid_map", "none")
 TARGET_AGGREGATIONS = ("ntma", "mean", "tamsa", "none")
 IOM_ENCODINGS = ("egocentric", "paper")
 
-
-def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
-    if value not in choices:
-        raise ValueError(f"Unknown {name} {value!r}; choose from {choices}.")
 
 
 class IOMNavExtractor(BaseFeaturesExtractor):
@@ -57,9 +52,9 @@ class IOMNavExtractor(BaseFeaturesExtractor):
         image_dim: int = 64,
         object_dim: int = 64,
     ) -> None:
-        _check_choice("obstacle_memory", obstacle_memory, OBSTACLE_MEMORIES)
-        _check_choice("target_aggregation", target_aggregation, TARGET_AGGREGATIONS)
-        _check_choice("iom_encoding", iom_encoding, IOM_ENCODINGS)
+        check_choice("obstacle_memory", obstacle_memory, OBSTACLE_MEMORIES)
+        check_choice("target_aggregation", target_aggregation, TARGET_AGGREGATIONS)
+        check_choice("iom_encoding", iom_encoding, IOM_ENCODINGS)
         super().__init__(observation_space, features_dim)
         num_categories = observation_space["goal"].shape[0]
         self.image = ImageEncoder(observation_space["image"].shape, image_dim)
@@ -81,26 +76,27 @@ class IOMNavExtractor(BaseFeaturesExtractor):
         self.fuse = nn.Linear(fused_dim, features_dim)  # W_a
 
     @property
-    def numpy_inference(self) -> bool:
-        """Whether every part takes numpy arrays too (:mod:`~iomnav_sb3.policies.arrays`): the default
-        parts do, the grid map and TAMSA (convolutions) do not."""
-        parts = (self.image, self.objects, self.obstacle_memory, self.target_memory)
-        return all(getattr(part, "numpy_inference", False) for part in parts if part is not None)
-
-    @property
     def attention(self) -> th.Tensor | None:
         """NTMA's last weight map over the target-memory rows (B, tau), or None for other aggregations."""
         return self.target_memory.last_attention if isinstance(self.target_memory, NTMA) else None
 
-    def forward(self, observations: dict[str, Array]) -> Array:
-        """s_t for a Dict of tensors, or of float32 arrays where :attr:`numpy_inference` holds (eval mode)."""
+    def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:
         goal, pose = observations["goal"], observations["pose"]
         parts = [self.image(observations["image"]), self.objects(observations["objects"], goal)]
         if self.obstacle_memory is not None:
             parts.append(self.obstacle_memory(observations["iom"], observations["iom_mask"], pose))
         if self.target_memory is not None:
             parts.append(self.target_memory(observations["target_memory"], observations["target_mask"], pose, goal))
-        ops = array_ops(goal)
         if self.heading_features:
-            parts.extend((ops.sin(pose[:, 2:3]), ops.cos(pose[:, 2:3])))
-        return ops.relu(dense(self.fuse, ops.cat(parts, -1)))
+            parts.extend((th.sin(pose[:, 2:3]), th.cos(pose[:, 2:3])))
+        features = th.relu(self.fuse(th.cat(parts, -1)))
+        if not th.isfinite(features.sum()):  # one reduction on the way; the search only on the error path
+            raise ValueError(_non_finite_message(observations))
+        return features
+
+
+def _non_finite_message(observations: dict[str, th.Tensor]) -> str:
+    keys = [key for key, value in observations.items() if not th.isfinite(value).all()]
+    if keys:
+        return f"Observation key(s) {keys} hold NaN or infinite values; check the env or the data it reads."
+    return "The features are NaN or infinite for finite observations: the policy's parameters have diverged."

@@ -2,20 +2,17 @@
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.preprocessing import is_image_space, maybe_transpose
-from stable_baselines3.common.utils import is_vectorized_observation
+from stable_baselines3.common.preprocessing import is_image_space
 
 
 class FastPredictMixin:
     """For an SB3 policy (listed before it in the bases): ``predict`` in ``torch.inference_mode``, a Dict
-    observation turned into tensors without SB3's deep copy of it (each array is copied once) and with
-    ``torch.from_numpy``, several times cheaper than ``torch.as_tensor`` for small arrays, and a cheap
-    ``device``.
+    of Box observations turned into tensors without SB3's deep copy of it (each array is copied once, by
+    ``torch.from_numpy`` of a copy: several times cheaper than ``torch.as_tensor`` for small arrays), and a
+    cheap ``device``. Other observations (images, which SB3 may transpose; other spaces) take SB3's conversion.
     """
 
     observation_space: spaces.Space
@@ -27,36 +24,28 @@ class FastPredictMixin:
         head = self._modules.get("action_net")  # type: ignore[attr-defined]
         return head.weight.device if head is not None else super().device  # type: ignore[misc]
 
-    def obs_to_arrays(self, observation: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], bool]:
-        """A Dict observation as arrays of shape (n_envs, *space.shape) (views where possible), and whether
-        it was vectorized."""
-        arrays, vectorized = {}, False
-        for key, obs in observation.items():
-            space, image, box = self._observation_layouts[key]
-            array = maybe_transpose(obs, space) if image else np.asarray(obs)
-            if box and array.shape[1:] == space.shape:  # one per env: SB3's answer for a Box, without its cost
-                vectorized = True
-            elif not box or array.shape != space.shape:
-                vectorized = is_vectorized_observation(array, space) or vectorized  # SB3's answer, or its error
-            arrays[key] = array.reshape((-1, *space.shape))
-        return arrays, vectorized
-
-    @functools.cached_property
-    def _observation_layouts(self) -> dict[str, tuple[spaces.Space, bool, bool]]:
-        """Each Dict key's space, whether it is an image space (SB3 transposes those) and whether a Box."""
-        return {
-            key: (space, is_image_space(space), isinstance(space, spaces.Box))
-            for key, space in self.observation_space.spaces.items()  # type: ignore[attr-defined]
-        }
-
     def obs_to_tensor(
         self, observation: np.ndarray | dict[str, np.ndarray]
     ) -> tuple[th.Tensor | dict[str, th.Tensor], bool]:
-        if not isinstance(observation, dict):
+        spaces_by_key = getattr(self.observation_space, "spaces", {})
+        if not isinstance(observation, dict) or not all(
+            isinstance(space, spaces.Box) and not is_image_space(space) for space in spaces_by_key.values()
+        ):
             return super().obs_to_tensor(observation)  # type: ignore[misc]
-        arrays, vectorized = self.obs_to_arrays(observation)
-        device = self.device
-        return {key: th.from_numpy(np.array(array)).to(device) for key, array in arrays.items()}, vectorized
+        tensors, vectorized = {}, False
+        for key, obs in observation.items():
+            space = spaces_by_key[key]
+            array = np.asarray(obs)
+            if array.shape == space.shape:
+                array = array[None]
+            elif array.shape[1:] == space.shape:
+                vectorized = True
+            else:
+                raise ValueError(
+                    f"Observation key {key!r} has shape {array.shape}; expected {space.shape} or (n_envs, *{space.shape})."
+                )
+            tensors[key] = th.from_numpy(np.array(array, dtype=space.dtype)).to(self.device)
+        return tensors, vectorized
 
     def predict(
         self,

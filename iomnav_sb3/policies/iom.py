@@ -21,6 +21,7 @@ from torch import nn
 from iomnav_sb3.constants import GRID_SIZE
 from iomnav_sb3.policies import geometry
 from iomnav_sb3.policies.geometry import NUM_CODES
+from iomnav_sb3.policies.layers import softmax
 
 _MASKED_SCORE = 1e9  # subtracted from the scores of empty rows: finite, so an empty map stays NaN-free
 
@@ -70,7 +71,7 @@ class EgocentricIOMEncoder(nn.Module):
         codes, offsets = egocentric_rows(iom, pose)
         embedded = th.relu(self.row_layer(th.cat((codes, offsets), -1)))  # (B, e, embed_dim)
         scores = self.score(embedded)[..., 0] + (mask - 1.0) * _MASKED_SCORE  # mask: 0 or 1
-        weights = th.softmax(scores, -1) * mask  # an empty map: zeros
+        weights = softmax(scores, -1) * mask  # an empty map: zeros
         pooled = (weights[..., None] * embedded).sum(1)
         current = (mask * (offsets.abs().amax(-1) < GRID_SIZE / 2))[..., None]  # (B, e, 1): at most one row
         return th.cat((pooled, (current * codes).sum(1)), -1)

@@ -1,40 +1,49 @@
-"""Layers evaluated without ``nn.Module`` call overhead (~5 us a call: much of a batch-1 forward pass), on
-torch tensors or numpy arrays (see :mod:`iomnav_sb3.policies.arrays`)."""
+"""Small layers and kernels shared by the policy modules."""
 
 from __future__ import annotations
 
+import torch as th
 from torch import nn
 
-from iomnav_sb3.policies.arrays import Array, array_ops
+# PyTorch's CPU softmax kernels vectorise along the reduced axis when it is the last one, and are several
+# times slower when it is shorter than a vector register (16 floats); along the first axis they vectorise
+# across the others. Measured here, forward + backward: (256, 4, 3) 137 -> 59 us, (1200, 5) 227 -> 81 us.
+_SHORT_AXIS = 16
 
 
-def dense(layer: nn.Linear, inputs: Array) -> Array:
-    """``layer(inputs)`` without the module call."""
-    return array_ops(inputs).linear(inputs, layer)
+def softmax(inputs: th.Tensor, dim: int = -1) -> th.Tensor:
+    """``th.softmax(inputs, dim)``; along a short axis on CPU, computed along the first axis (same values)."""
+    if _short_axis_on_cpu(inputs, dim):
+        return th.softmax(inputs.movedim(dim, 0), dim=0).movedim(0, dim)
+    return th.softmax(inputs, dim=dim)
 
 
-def supports_arrays(net: nn.Sequential) -> bool:
-    """Whether :func:`sequential` evaluates every layer of ``net`` itself (so also on numpy arrays)."""
-    return all(type(layer) in (nn.Linear, nn.ReLU, nn.Tanh) for layer in net)
+def log_softmax(inputs: th.Tensor) -> th.Tensor:
+    """``th.log_softmax(inputs, -1)``, along the first axis where the last is short (as :func:`softmax`)."""
+    if _short_axis_on_cpu(inputs, -1):
+        return th.log_softmax(inputs.movedim(-1, 0), dim=0).movedim(0, -1)
+    return th.log_softmax(inputs, dim=-1)
 
 
-def sequential(net: nn.Sequential, inputs: Array) -> Array:
-    """``net(inputs)`` with its Linear, ReLU and Tanh layers evaluated without module calls (others are called)."""
-    ops = array_ops(inputs)
-    activations = {nn.ReLU: ops.relu, nn.Tanh: ops.tanh}
-    for layer in net:
-        inputs = dense(layer, inputs) if type(layer) is nn.Linear else activations.get(type(layer), layer)(inputs)
-    return inputs
+def _short_axis_on_cpu(inputs: th.Tensor, dim: int) -> bool:
+    return inputs.shape[dim] < _SHORT_AXIS and inputs.ndim > 1 and inputs.device.type == "cpu"
+
+
+def lstm_step(inputs: th.Tensor, states: tuple[th.Tensor, th.Tensor], lstm: nn.LSTM) -> tuple[th.Tensor, tuple[th.Tensor, th.Tensor]]:
+    """One time step of ``lstm`` (inputs: (batch, input_size)) with ``th.lstm_cell``, layer by layer: the
+    same result as calling ``lstm`` on a length-1 sequence, several times cheaper on CPU (no projections,
+    no dropout)."""
+    hidden, cell = [], []
+    for layer, weights in enumerate(lstm.all_weights):
+        h, c = th.lstm_cell(inputs, (states[0][layer], states[1][layer]), *weights)
+        hidden.append(h)
+        cell.append(c)
+        inputs = h
+    return inputs, (th.stack(hidden), th.stack(cell))
 
 
 class ReluMLP(nn.Sequential):
-    """Linear, ReLU, Linear, ReLU: an ``nn.Sequential`` (its parameters keep their names), evaluated
-    with :func:`dense`."""
+    """Linear, ReLU, Linear, ReLU."""
 
     def __init__(self, in_dim: int, hidden_dim: int, out_dim: int) -> None:
         super().__init__(nn.Linear(in_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, out_dim), nn.ReLU())
-
-    def forward(self, inputs: Array) -> Array:
-        first, _, second, _ = self._modules.values()
-        relu = array_ops(inputs).relu
-        return relu(dense(second, relu(dense(first, inputs))))  # type: ignore[arg-type]

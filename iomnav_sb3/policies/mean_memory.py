@@ -2,21 +2,22 @@
 
 from __future__ import annotations
 
+import torch as th
 from torch import nn
 
-from iomnav_sb3.policies.arrays import Array, array_ops
 from iomnav_sb3.policies.target_embedding import TargetEmbedding
 
 
 class MeanMemory(nn.Module):
-    """Mean of T-hat over the filled rows; an empty memory gives zeros."""
+    """Mean of T-hat over the filled rows; an empty memory gives zeros.
 
-    numpy_inference = True  # forward also takes numpy arrays
+    :param dim: size of T-hat and of the output.
+    """
 
     def __init__(self, dim: int = 32) -> None:
         super().__init__()
         self.out_dim = dim
         self.memory = TargetEmbedding(dim)
 
-    def forward(self, memory: Array, mask: Array, pose: Array, goal: Array) -> Array:
-        return self.memory(memory, pose, mask).sum(1) / array_ops(mask).clamp_min(mask.sum(1)[:, None], 1.0)
+    def forward(self, memory: th.Tensor, mask: th.Tensor, pose: th.Tensor, goal: th.Tensor) -> th.Tensor:
+        return self.memory(memory, pose, mask).sum(1) / mask.sum(1, keepdim=True).clamp(min=1.0)

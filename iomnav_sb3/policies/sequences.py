@@ -107,14 +107,27 @@ def grid_size(size: int) -> int:
     return -(-size // step) * step
 
 
-class BucketedObservations(dict):
-    """A padded minibatch's observations as its real rows only, in the bucket order of ``buckets``: what
-    :class:`~iomnav_sb3.policies.buffer.PaddedDictRolloutBuffer` yields to a policy that takes them
-    (``accepts_bucketed_observations``), which then needs no gather of its own."""
+@dataclass(frozen=True)
+class SequenceBatch:
+    """The real rows of a padded batch of sequences (RecurrentPPO's minibatches, imitation batches),
+    in the bucket order of ``buckets``: what :meth:`IOMLstmPolicy.evaluate_actions
+    <iomnav_sb3.policies.recurrent.IOMLstmPolicy.evaluate_actions>` takes for its fast pass.
 
-    def __init__(self, observations: dict[str, th.Tensor], buckets: LengthBuckets) -> None:
-        super().__init__(observations)
-        self.buckets = buckets
+    :param observations: each key's real rows, in bucket order.
+    :param buckets: the grouping, and where the rows go back in the padded batch.
+    """
+
+    observations: dict[str, th.Tensor]
+    buckets: LengthBuckets
+
+    @classmethod
+    def of_padded(cls, observations: dict[str, th.Tensor], mask: th.Tensor, n_seq: int) -> SequenceBatch:
+        """The batch of padded ``observations`` (n_seq * max_length rows, sequence-major) whose real rows
+        are ``mask`` (a prefix of each sequence, each sequence one episode from its first row on)."""
+        buckets = LengthBuckets.of(mask.bool(), mask.new_zeros(mask.shape), n_seq)
+        if buckets is None:
+            raise ValueError("The mask must mark a prefix of each sequence (padding only at the end).")
+        return cls({key: value.index_select(0, buckets.rows) for key, value in observations.items()}, buckets)
 
 
 def _bucket_starts(lengths: np.ndarray) -> list[int]:

@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
+import torch as th
 from torch import nn
 
-from iomnav_sb3.policies.arrays import Array, array_ops
 from iomnav_sb3.policies.geometry import RELATIVE_MEMORY_SIZE, relative_memory
-from iomnav_sb3.policies.layers import dense
 
 
 class TargetEmbedding(nn.Module):
@@ -14,6 +13,9 @@ class TargetEmbedding(nn.Module):
 
     Every row is computed (cheaper on CPU than gathering the filled rows, which needs a data-dependent
     shape); with a 0/1 ``mask`` the empty rows (their contents must be finite) are then zeroed.
+
+    :param out_dim: size of a row's embedding.
+    :param hidden_dim: size of the hidden layer.
     """
 
     def __init__(self, out_dim: int = 32, hidden_dim: int = 16) -> None:
@@ -21,7 +23,6 @@ class TargetEmbedding(nn.Module):
         self.hidden = nn.Linear(RELATIVE_MEMORY_SIZE, hidden_dim)
         self.out = nn.Linear(hidden_dim, out_dim)
 
-    def forward(self, memory: Array, pose: Array, mask: Array | None = None) -> Array:
-        relu = array_ops(memory).relu
-        rows = relu(dense(self.out, relu(dense(self.hidden, relative_memory(memory, pose[:, None])))))
+    def forward(self, memory: th.Tensor, pose: th.Tensor, mask: th.Tensor | None = None) -> th.Tensor:
+        rows = th.relu(self.out(th.relu(self.hidden(relative_memory(memory, pose[:, None])))))
         return rows if mask is None else rows * mask[..., None]

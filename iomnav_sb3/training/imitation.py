@@ -23,6 +23,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 
 from iomnav_sb3.constants import DONE, MOVE_AHEAD, NUM_MOTION_ACTIONS
 from iomnav_sb3.envs import ObjectNavEnv
+from iomnav_sb3.policies import IOMLstmPolicy, SequenceBatch
 
 
 @dataclass(frozen=True)
@@ -106,7 +107,10 @@ def _padded_batch(episodes: list[Episode], device: th.device) -> tuple[dict[str,
     return observations, th.as_tensor(labels.reshape(-1), device=device), th.as_tensor(mask.reshape(-1), device=device)
 
 
-def _log_likelihood(policy: ActorCriticPolicy, observations: dict[str, th.Tensor], labels: th.Tensor, n_seq: int) -> th.Tensor:
+def _log_likelihood(
+    policy: ActorCriticPolicy, observations: dict[str, th.Tensor], labels: th.Tensor, mask: th.Tensor, n_seq: int
+) -> th.Tensor:
+    """Log-probabilities of ``labels`` for a padded batch of ``n_seq`` whole episodes (real rows: ``mask``)."""
     if isinstance(policy, RecurrentActorCriticPolicy):
         def zeros(lstm: th.nn.LSTM) -> tuple[th.Tensor, th.Tensor]:
             hidden = th.zeros(lstm.num_layers, n_seq, lstm.hidden_size, device=policy.device)
@@ -115,6 +119,8 @@ def _log_likelihood(policy: ActorCriticPolicy, observations: dict[str, th.Tensor
         states = RNNStates(zeros(policy.lstm_actor), zeros(policy.lstm_critic if policy.lstm_critic is not None else policy.lstm_actor))
         starts = th.zeros(labels.shape[0], device=policy.device).view(n_seq, -1)
         starts[:, 0] = 1.0
+        if isinstance(policy, IOMLstmPolicy):  # its fast pass: the real rows only
+            observations = SequenceBatch.of_padded(observations, mask, n_seq)
         _, log_prob, _ = policy.evaluate_actions(observations, labels, states, starts.view(-1))
         return log_prob
     _, log_prob, _ = policy.evaluate_actions(observations, labels)
@@ -134,7 +140,7 @@ def pretrain(policy: ActorCriticPolicy, episodes: list[Episode], config: Imitati
         for start in range(0, len(order), config.batch_episodes):
             batch = [episodes[i] for i in order[start:start + config.batch_episodes]]
             observations, labels, mask = _padded_batch(batch, policy.device)
-            log_prob = _log_likelihood(policy, observations, labels, len(batch))
+            log_prob = _log_likelihood(policy, observations, labels, mask, len(batch))
             loss = -(log_prob * mask).sum() / mask.sum()
             optimizer.zero_grad()
             loss.backward()
@@ -155,6 +161,6 @@ def expert_accuracy(policy: ActorCriticPolicy, episodes: list[Episode]) -> float
     with th.no_grad():
         correct = []
         for action in range(DONE + 1):
-            correct.append(_log_likelihood(policy, observations, th.full_like(labels, action), len(episodes)))
+            correct.append(_log_likelihood(policy, observations, th.full_like(labels, action), mask, len(episodes)))
         predicted = th.stack(correct).argmax(dim=0)
     return float(((predicted == labels).float() * mask).sum() / mask.sum())
