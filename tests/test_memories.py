@@ -72,6 +72,16 @@ def test_full_target_memory_eviction(eviction, kept_x):
     assert memory.mask.tolist() == [1.0, 1.0, 1.0]
 
 
+def test_farthest_eviction_compares_yaw_on_the_circle():
+    memory = TargetMemory(size=2, eviction="farthest")
+    yaws = np.radians([315.0, 90.0, 0.0])  # from 0 degrees: 315 is 45 away, 90 is 90 away
+    for yaw in yaws:
+        entry = _entry(0.9)
+        entry[7] = yaw
+        memory.add(entry)
+    np.testing.assert_allclose(memory.table[:, 7], yaws[[0, 2]], rtol=1e-6)
+
+
 @pytest.mark.parametrize("kwargs", [dict(rows=0), dict(rows=2.5), dict(retention="oldest")])
 def test_iom_rejects_bad_settings(kwargs):
     with pytest.raises(ValueError):

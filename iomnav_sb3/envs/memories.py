@@ -18,6 +18,7 @@ IOM_RETENTIONS = ("nearest", "recent")
 MEMORY_EVICTIONS = ("farthest", "fifo")
 IOM_ROW_SIZE = NUM_HEADINGS + 2  # 8 heading codes, then x, z
 MEMORY_ROW_SIZE = 9  # bbox x1, y1, x2, y2 (/300), confidence, x, z, yaw, pitch
+ANGLE_COLUMNS = slice(7, 9)  # yaw, pitch (radians): compared on the circle
 PASSABLE, IMPASSABLE = 1.0, -1.0
 
 
@@ -114,8 +115,9 @@ class ImplicitObstacleMap:
 class TargetMemory:
     """At most ``size`` target detections D_t (9 values each) whose confidence exceeds ``threshold``.
 
-    When full, ``eviction="farthest"`` (the paper) drops the stored entry farthest (Euclidean, over
-    all 9 values) from the new D_t; ``"fifo"`` (the reference code) drops the oldest.
+    When full, ``eviction="farthest"`` (the paper) drops the stored entry farthest from the new D_t
+    (Euclidean over all 9 values, yaw and pitch differences taken on the circle, so 315 and 0 degrees
+    are 45 apart); ``"fifo"`` (the reference code) drops the oldest.
     """
 
     def __init__(
@@ -149,6 +151,7 @@ class TargetMemory:
                 slot = 0
             else:
                 offsets = self.table - entry
+                offsets[:, ANGLE_COLUMNS] = (offsets[:, ANGLE_COLUMNS] + np.pi) % (2 * np.pi) - np.pi
                 slot = int(np.argmax(np.einsum("ij,ij->i", offsets, offsets)))
             self.table[slot:-1] = self.table[slot + 1:].copy()
             self.count -= 1
