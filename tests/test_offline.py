@@ -209,7 +209,7 @@ def test_older_per_category_detection_file_gives_the_same_detections(scene_copy)
     with h5py.File(scene_copy / "det_feature_categories.hdf5", "w") as file:
         for state, key in enumerate(keys):  # 22 rows of 512 feature, score, label, bbox (pixels)
             rows = np.zeros((22, 518), dtype=np.float32)
-            rows[:, 512], rows[:, 513] = procedural.detections[state, :, 4], np.arange(22)
+            rows[:, 512], rows[:, 513] = procedural.detections[state, :, 4], np.arange(1, 23)  # 1-based labels
             rows[:, 514:518] = procedural.detections[state, :, :4] * 300
             file.create_dataset(key, data=rows)
     (scene_copy / DETR_FILE).unlink()

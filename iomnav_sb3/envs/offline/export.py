@@ -6,8 +6,9 @@ the live backend uses it too. :func:`export_scene` does so for an embedded proce
 Image features become ResNet18-shaped 512 x 7 x 7 maps by a fixed embedding: a vector of D <= 512
 values fills channels 0..D-1 at all 49 cells (zeros after), so the offline backend's pooled image
 (``image="pooled"``) starts with the original vector; a vector of 25088 values is the flattened map
-itself. Detections become DETR rows: one row per detected category (score, label = category index,
-bbox in 300 x 300 pixels, zero query feature), the other rows score 0 and label 22 ("no object").
+itself. Detections become DETR rows in the offline data's convention: one row per detected category
+(score, label = category index + 1, bbox in 300 x 300 pixels, zero query feature), the other rows
+score 0 and label 23 (padding, "no object").
 Objects get AI2-THOR ids ``Type|x|y|z`` from their centres.
 """
 
@@ -30,6 +31,7 @@ from iomnav_sb3.envs.offline.format import (
     GRID_FILE,
     NO_OBJECT_LABEL,
     OPTIMAL_ACTION_FILE,
+    REFERENCE_LABEL_BASE,
     RESNET_FILE,
     RESNET_SHAPE,
     VISIBLE_MAP_FILE,
@@ -65,7 +67,7 @@ def detr_rows(detection: np.ndarray) -> np.ndarray:
     rows[:, DETR_LAYOUT.label + 2] = NO_OBJECT_LABEL  # second-best label
     detected = np.flatnonzero(detection[:, 4] > 0)
     rows[: len(detected), DETR_LAYOUT.score] = detection[detected, 4]
-    rows[: len(detected), DETR_LAYOUT.label] = detected
+    rows[: len(detected), DETR_LAYOUT.label] = detected + REFERENCE_LABEL_BASE
     rows[: len(detected), DETR_LAYOUT.bbox] = detection[detected, :4] * IMAGE_SIZE
     return rows
 

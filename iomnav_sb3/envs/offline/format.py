@@ -1,21 +1,24 @@
 """The on-disk format of the offline AI2-THOR data (``AI2Thor_offline_data_2.0.2``), one folder per scene.
 
-Shared by the reader (:mod:`.loader`), the writers (:mod:`.export`, :mod:`iomnav_sb3.envs.thor.crawl`)
-and the tests: file names, state keys and the pose arithmetic between them, object ids, detection
-row layouts and the networkx node-link round trip.
+Shared by the reader (:mod:`.loader`, :mod:`.tables`), the writers (:mod:`.export`,
+:mod:`iomnav_sb3.envs.thor.crawl`) and the tests: file names, state keys and the pose arithmetic
+between them, object ids, detection row layouts and label convention, the networkx node-link round
+trip, and the error every reading problem raises.
 """
 
 from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import networkx as nx
 import numpy as np
 
 from iomnav_sb3.constants import (
-    GRID_SIZE, HEADING_STEPS, HORIZON_STEP, LOOK_DOWN, LOOK_UP, MOVE_AHEAD, ROTATE_LEFT, ROTATE_RIGHT, ROTATION_STEP,
+    GRID_SIZE, HEADING_STEPS, HORIZON_STEP, LOOK_DOWN, LOOK_UP, MOVE_AHEAD, NUM_CATEGORIES, ROTATE_LEFT, ROTATE_RIGHT,
+    ROTATION_STEP,
 )
 
 GRAPH_FILE = "graph.json"
@@ -32,14 +35,29 @@ DETR_ROWS = 100
 _KEY = re.compile(r"(-?\d+\.\d+)\|(-?\d+\.\d+)\|(-?\d+)\|(-?\d+)")
 
 
+class OfflineDataError(ValueError):
+    """A scene folder of the offline data is missing a file or holds something malformed."""
+
+    def __init__(self, scene: str, file: str | Path, problem: str):
+        super().__init__(f"Offline scene {scene}: {Path(file).name} ({file}): {problem}")
+
+
 @dataclass(frozen=True)
 class DetectionLayout:
-    """Columns of one detection row: query feature, score, label and bbox (pixels, 300 x 300 frame)."""
+    """Columns of one detection row: query feature, score, label and bbox (pixels, 300 x 300 frame).
+
+    The reader reads only the columns from ``score`` to the end of ``bbox`` (:attr:`read`).
+    """
 
     width: int
     score: int
     label: int
     bbox: slice
+
+    @property
+    def read(self) -> slice:
+        """The columns the reader needs: score up to the end of the bbox."""
+        return slice(self.score, self.bbox.stop)
 
 
 #: Row layouts by row width: DETR (``detr_features_22cls.hdf5``, 100 x 264: 256 feature, score, label,
@@ -50,7 +68,22 @@ DETECTION_LAYOUTS = {
     518: DetectionLayout(518, score=512, label=513, bbox=slice(514, 518)),
 }
 DETR_LAYOUT = DETECTION_LAYOUTS[264]
-NO_OBJECT_LABEL = 22  # DETR's "no object" class; any label outside 0..21 is ignored
+#: Label conventions, by the label of the first category (AlarmClock): 1, the lineage's files (a row
+#: labelled L belongs to category L - 1 of TARGET_CATEGORIES, 23 pads); 0, folders written by
+#: iomnav-sb3 before it followed them (label = category index, 22 pads). Either way, labels outside
+#: the 22 categories are ignored.
+LABEL_BASES = (1, 0)
+REFERENCE_LABEL_BASE = 1
+NO_OBJECT_LABEL = NUM_CATEGORIES + REFERENCE_LABEL_BASE  # 23, the padding rows' label
+
+
+def check_label_base(label_base: int) -> None:
+    """``ValueError`` unless ``label_base`` is one of :data:`LABEL_BASES`."""
+    if label_base not in LABEL_BASES or isinstance(label_base, bool):
+        raise ValueError(
+            f"label_base={label_base!r}: choose 1 (the offline data's convention, label L = category L - 1) "
+            "or 0 (folders exported by iomnav-sb3 before it followed that convention, label = category index)."
+        )
 
 
 def _coordinate(value: float) -> str:

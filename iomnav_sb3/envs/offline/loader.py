@@ -5,18 +5,19 @@
   maps to itself.
 * Image: the ResNet18 map of each state, average-pooled to 512 values (``image="pooled"``, default)
   or flattened to 25088 (``image="map"``), read from the HDF5 file when the state is first observed.
-* Detections: per category, the highest-scoring detector row whose label is the category's index
-  in :data:`TARGET_CATEGORIES` (labels outside 0..21, e.g. DETR's "no object" 22, and rows with
-  score 0 are ignored); bbox divided by 300, then the score. DETR's second score/label is unused.
-  Also read when the state is first observed.
+* Detections: per category, the highest-scoring detector row labelled with the category's index in
+  :data:`TARGET_CATEGORIES` plus ``label_base`` (1: the offline data's 1-based labels, 23 pads;
+  other labels and rows with score 0 are ignored); bbox clipped to the 300 x 300 frame and divided
+  by 300, then the score. DETR's second score/label and query features are unused. Also read when
+  the state is first observed.
 * Visibility: ``visible_object_map_1.5.json`` (object id -> state keys), or the older ``metadata.json``
   (state key -> object metadata with ``objectId`` and ``visible``).
 * Target distance: horizontal (x, z) distance to the nearest instance, positions parsed from the
   object ids ``Type|x|y|z``.
 
 Every problem with a folder raises :class:`OfflineDataError` naming the scene, the file and what is
-wrong; a dataset that is present but unreadable (e.g. truncated data) raises ``OSError`` naming them
-when its state is first observed.
+wrong; so do non-finite or out-of-bound values, naming the state, when it is first observed. A
+dataset that is present but unreadable (e.g. truncated data) raises ``OSError`` naming them then.
 """
 
 from __future__ import annotations
@@ -38,24 +39,25 @@ from iomnav_sb3.envs.offline.format import (
     OLD_DETECTION_FILE,
     OLD_METADATA_FILE,
     RESNET_FILE,
+    REFERENCE_LABEL_BASE,
     RESNET_SHAPE,
     VISIBLE_MAP_FILE,
+    OfflineDataError,
+    check_label_base,
     graph_from_json,
     grid_key,
     next_pose,
     parse_object_id,
     parse_state_key,
 )
-from iomnav_sb3.envs.offline.tables import RESNET_FEATURE_HIGH, DetectionTable, ResNetFeatureTable, image_shape
+from iomnav_sb3.envs.offline.tables import (
+    MAP_CACHE_MIB, RESNET_FEATURE_HIGH, DetectionTable, MapCache, ResNetFeatureTable, image_shape,
+)
 from iomnav_sb3.envs.scene_graph import SceneGraph
 from iomnav_sb3.envs.scenes import parse_scene
 
 
-class OfflineDataError(ValueError):
-    """A scene folder of the offline data is missing a file or holds something malformed."""
-
-    def __init__(self, scene: str, file: str | Path, problem: str):
-        super().__init__(f"Offline scene {scene}: {Path(file).name} ({file}): {problem}")
+__all__ = ["OfflineDataError", "load_offline_scene", "make_offline_loader"]
 
 
 def _require(scene: str, folder: Path, *names: str) -> Path:
@@ -70,12 +72,14 @@ def _read_json(scene: str, path: Path) -> Any:
         return json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
         raise OfflineDataError(scene, path, f"not readable JSON: {error}") from error
+    except RecursionError as error:
+        raise OfflineDataError(scene, path, "not readable JSON: nested too deeply to parse (a damaged file?)") from error
 
 
 def _open_hdf5(scene: str, path: Path) -> h5py.File:
     try:
         return h5py.File(path, "r")
-    except OSError as error:
+    except (OSError, RuntimeError) as error:
         raise OfflineDataError(scene, path, f"not a readable HDF5 file (truncated or corrupt?): {error}") from error
 
 
@@ -101,11 +105,14 @@ def _transitions(graph: Any, keys: list[str], poses: np.ndarray) -> np.ndarray:
 def _check_file(scene: str, path: Path, keys: list[str], shape: tuple[int, ...] | None) -> None:
     """Every graph state has a dataset; the first has ``shape`` (others are checked when read)."""
     with _open_hdf5(scene, path) as file:
-        stored = set(file.keys())
+        try:
+            stored = set(file.keys())
+            actual = file[keys[0]].shape if keys[0] in stored else None
+        except (OSError, RuntimeError, KeyError, ValueError) as error:  # h5py's errors for damaged metadata
+            raise OfflineDataError(scene, path, f"not a readable HDF5 file (damaged metadata?): {error}") from error
         missing = [key for key in keys if key not in stored]
         if missing:
             raise OfflineDataError(scene, path, f"{len(missing)} state(s) of {GRAPH_FILE} are missing, e.g. {missing[0]!r}")
-        actual = file[keys[0]].shape
         if shape is not None and actual != shape:
             raise OfflineDataError(scene, path, f"state {keys[0]!r} has shape {actual}, expected {shape}")
         if shape is None and (len(actual) != 2 or actual[1] not in DETECTION_LAYOUTS):
@@ -153,11 +160,21 @@ def _visibility(scene: str, folder: Path, keys: list[str], poses: np.ndarray) ->
     return visible, distance
 
 
-def load_offline_scene(folder: str | Path, image: str = "pooled") -> SceneGraph:
-    """Read the scene stored in ``folder`` (named after the scene, e.g. ``.../FloorPlan1``)."""
+def load_offline_scene(
+    folder: str | Path, image: str = "pooled", label_base: int = REFERENCE_LABEL_BASE, map_cache: MapCache | None = None
+) -> SceneGraph:
+    """Read the scene stored in ``folder`` (named after the scene, e.g. ``.../FloorPlan1``).
+
+    :param folder: the scene's folder
+    :param image: ``"pooled"`` (512 values) or ``"map"`` (the flattened 512 x 7 x 7 map)
+    :param label_base: the detection label of the first category: 1 for the offline data, 0 for
+        folders exported by iomnav-sb3 before it wrote 1-based labels
+    :param map_cache: where ``map`` mode keeps full maps (a cache of its own when None)
+    """
     folder = Path(folder)
     scene = folder.name
     shape = image_shape(image)
+    check_label_base(label_base)
     try:
         room_type = parse_scene(scene).room_type
     except ValueError as error:
@@ -183,26 +200,37 @@ def load_offline_scene(folder: str | Path, image: str = "pooled") -> SceneGraph:
         room_type=room_type,
         poses=poses,
         next_state=_transitions(graph, keys, poses),
-        image=ResNetFeatureTable(scene, resnet_path, keys, image),
+        image=ResNetFeatureTable(scene, resnet_path, keys, image, map_cache),
         image_shape=shape,
         image_high=RESNET_FEATURE_HIGH,
-        detections=DetectionTable(scene, detection_path, keys),
+        detections=DetectionTable(scene, detection_path, keys, label_base),
         visible=visible,
         target_distance=target_distance,
     )
 
 
 @functools.lru_cache(maxsize=None)
-def _cached_scene(root: Path, image: str, name: str) -> SceneGraph:
-    return load_offline_scene(root / name, image)
+def _cached_scene(root: Path, image: str, label_base: int, map_cache: MapCache, name: str) -> SceneGraph:
+    return load_offline_scene(root / name, image, label_base, map_cache)
 
 
-def make_offline_loader(data_dir: str | Path | None = None, image: str = "pooled") -> Callable[[str], SceneGraph]:
-    """Scene name -> scene read (once per process) from ``data_dir/<name>``; picklable."""
+def make_offline_loader(
+    data_dir: str | Path | None = None, image: str = "pooled", label_base: int = REFERENCE_LABEL_BASE,
+    map_cache_mib: float = MAP_CACHE_MIB,
+) -> Callable[[str], SceneGraph]:
+    """Scene name -> scene read (once per process) from ``data_dir/<name>``; picklable.
+
+    :param data_dir: the folder holding one folder per scene (``AI2Thor_offline_data_2.0.2``)
+    :param image: ``"pooled"`` or ``"map"`` (see :func:`load_offline_scene`)
+    :param label_base: the detection label of the first category (see :func:`load_offline_scene`)
+    :param map_cache_mib: memory for full maps (``image="map"``) shared by the loader's scenes, per
+        process; the least recently used are read again from the file beyond it
+    """
     if data_dir is None:
         raise ValueError("The offline backend needs data_dir=<path to AI2Thor_offline_data_2.0.2> (one folder per scene).")
     root = Path(data_dir).expanduser().resolve()
     if not root.is_dir():
         raise FileNotFoundError(f"Offline data directory {root} does not exist.")
-    image_shape(image)  # reject an unknown mode before any scene is read
-    return functools.partial(_cached_scene, root, image)
+    image_shape(image)  # reject bad options before any scene is read
+    check_label_base(label_base)
+    return functools.partial(_cached_scene, root, image, label_base, MapCache(map_cache_mib))

@@ -1,25 +1,34 @@
 """Lazy per-state tables read from the HDF5 files: ResNet18 image features and detections.
 
 Each table opens its file on first use in each process (h5py handles must not cross a fork) and
-caches what it returns per state: 2 KiB for a pooled image, 440 bytes for a detection table (a
-full 25088-value map is read from disk every time).
+reads a state's dataset through h5py's low-level interface, straight into a NumPy array: the whole
+512 x 7 x 7 map for images, only the score, label and bbox columns for detections. What it returns
+is checked (finite, within the observation's bounds) and kept: 2 KiB per state for a pooled image,
+440 bytes for a detection table, and full 25088-value maps up to a :class:`MapCache` budget.
 """
 
 from __future__ import annotations
 
 import os
+from collections import OrderedDict
 from pathlib import Path
 
 import h5py
 import numpy as np
+from h5py import h5d, h5s
 
 from iomnav_sb3.constants import IMAGE_SIZE, NUM_CATEGORIES
-from iomnav_sb3.envs.offline.format import DETECTION_LAYOUTS, RESNET_SHAPE
+from iomnav_sb3.envs.offline.format import (
+    DETECTION_LAYOUTS, REFERENCE_LABEL_BASE, RESNET_SHAPE, OfflineDataError, check_label_base,
+)
 
 IMAGE_MODES = ("pooled", "map")
 # Upper bound declared for ResNet18 features: its activations are non-negative and, for ImageNet
 # weights, stay far below this (an infinite bound would trip gymnasium's checker).
 RESNET_FEATURE_HIGH = 1000.0
+MAP_CACHE_MIB = 256.0  # default memory for full maps, per loader and process
+_CELLS = RESNET_SHAPE[1] * RESNET_SHAPE[2]
+_LAYOUT_READ = {layout.read.stop - layout.read.start: layout for layout in DETECTION_LAYOUTS.values()}  # by columns read
 
 
 def image_shape(mode: str) -> tuple[int, ...]:
@@ -29,49 +38,104 @@ def image_shape(mode: str) -> tuple[int, ...]:
     return (RESNET_SHAPE[0],) if mode == "pooled" else (int(np.prod(RESNET_SHAPE)),)
 
 
-def best_per_category(rows: np.ndarray, width: int) -> np.ndarray:
-    """(22, 5) table from detector rows: per category the highest-scoring row labelled with its index
-    (labels outside 0..21 and scores <= 0 ignored), bbox / 300 then the score; zeros elsewhere."""
-    layout = DETECTION_LAYOUTS[width]
-    score, label = rows[:, layout.score], rows[:, layout.label]
-    valid = np.flatnonzero((score > 0) & (label >= 0) & (label < NUM_CATEGORIES) & (label == np.round(label)))
-    order = valid[np.argsort(score[valid], kind="stable")]  # ascending: a repeated category keeps its best row
+def best_per_category(score: np.ndarray, label: np.ndarray, bbox: np.ndarray, label_base: int = REFERENCE_LABEL_BASE) -> np.ndarray:
+    """(22, 5) table from detector rows: per category its highest-scoring row (the first of equal
+    scores), bbox clipped to the 300 x 300 frame and divided by 300, then the score; zeros elsewhere.
+
+    :param score: (R,) confidences; rows scoring 0 are ignored
+    :param label: (R,) labels; row ``r`` belongs to category ``label[r] - label_base`` of
+        :data:`~iomnav_sb3.constants.TARGET_CATEGORIES`, labels outside the 22 categories are ignored
+    :param bbox: (R, 4) x1, y1, x2, y2 in pixels
+    :param label_base: the label of the first category (1 in the offline data, see :data:`.format.LABEL_BASES`)
+    """
+    category = label - label_base
+    valid = np.flatnonzero((score > 0) & (category >= 0) & (category < NUM_CATEGORIES) & (category == np.round(category)))
+    order = valid[np.lexsort((-score[valid], category[valid]))]  # by category, best first
+    best = order[np.diff(category[order], prepend=-1) != 0]
     table = np.zeros((NUM_CATEGORIES, 5), dtype=np.float32)
-    table[label[order].astype(int), :4] = rows[order, layout.bbox] / IMAGE_SIZE
-    table[label[order].astype(int), 4] = score[order]
+    rows = category[best].astype(np.intp)
+    table[rows, :4] = np.clip(bbox[best], 0.0, IMAGE_SIZE) / IMAGE_SIZE
+    table[rows, 4] = score[best]
     return table
 
 
+class MapCache:
+    """Full ResNet maps kept in memory, the least recently used dropped beyond ``mib`` MiB.
+
+    One cache serves every scene of a loader; it pickles empty (each process fills its own).
+
+    :param mib: memory budget in MiB (0 keeps no map: every read goes to the file)
+    """
+
+    def __init__(self, mib: float = MAP_CACHE_MIB):
+        if not isinstance(mib, (int, float)) or isinstance(mib, bool) or not 0 <= mib < float("inf"):
+            raise ValueError(f"map_cache_mib must be a non-negative number of MiB, got {mib!r}.")
+        self.budget = int(mib * 2**20)
+        self.used = 0
+        self._maps: OrderedDict[tuple[str, int], np.ndarray] = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self._maps)
+
+    def get(self, key: tuple[str, int]) -> np.ndarray | None:
+        value = self._maps.get(key)
+        if value is not None:
+            self._maps.move_to_end(key)
+        return value
+
+    def __setitem__(self, key: tuple[str, int], value: np.ndarray) -> None:
+        if value.nbytes > self.budget:
+            return
+        self._maps[key] = value
+        self.used += value.nbytes
+        while self.used > self.budget:
+            self.used -= self._maps.popitem(last=False)[1].nbytes
+
+    def __getstate__(self) -> dict:
+        return {"budget": self.budget, "used": 0, "_maps": OrderedDict()}
+
+
 class _StateTable:
-    """``table[state]`` read from the dataset named by the state's key, converted and cached."""
+    """``table[state]`` read from the dataset named by the state's key, converted, checked and kept."""
 
-    cache = True
-
-    def __init__(self, scene: str, path: Path, keys: list[str]):
+    def __init__(self, scene: str, path: Path, keys: list[str], cache: MapCache | None = None):
         self.scene, self.path, self.keys = scene, path, keys
+        self._names = [key.encode() for key in keys]
         self._file: h5py.File | None = None
         self._pid = -1
-        self._cache: dict[int, np.ndarray] = {}
+        self._cache: dict[tuple[str, int], np.ndarray] | MapCache = {} if cache is None else cache
+        self._tag = str(path)
 
     def __len__(self) -> int:
         return len(self.keys)
 
-    def _convert(self, dataset: h5py.Dataset) -> np.ndarray:
+    def _read(self, dataset: h5d.DatasetID, key: str) -> np.ndarray:
+        """The raw values needed from the dataset of the state ``key``."""
         raise NotImplementedError
 
+    def _convert(self, raw: np.ndarray, key: str) -> np.ndarray:
+        """The state's value from ``_read``'s, or :class:`OfflineDataError` naming the state ``key``."""
+        raise NotImplementedError
+
+    def _error(self, key: str, problem: str) -> OfflineDataError:
+        return OfflineDataError(self.scene, self.path, f"state {key!r} {problem}")
+
     def __getitem__(self, state: int) -> np.ndarray:
-        cached = self._cache.get(state)
-        if cached is not None:
-            return cached
+        value = self._cache.get((self._tag, state))
+        if value is not None:
+            return value
         if self._file is None or self._pid != os.getpid():
             self._file, self._pid = h5py.File(self.path, "r"), os.getpid()
         key = self.keys[state]
         try:
-            value = self._convert(self._file[key])
-        except (OSError, KeyError, ValueError) as error:
+            raw = self._read(h5d.open(self._file.id, self._names[state]), key)
+        except OfflineDataError:
+            raise
+        except (OSError, KeyError, RuntimeError, ValueError) as error:  # what h5py raises for damaged data
             raise OSError(f"Offline scene {self.scene}: {self.path.name} ({self.path}): cannot read state {key!r}: {error}") from error
-        if self.cache:
-            self._cache[state] = value
+        value = self._convert(raw, key)
+        value.flags.writeable = False  # shared by every later read
+        self._cache[(self._tag, state)] = value
         return value
 
     def __getstate__(self) -> dict:
@@ -79,32 +143,71 @@ class _StateTable:
 
 
 class ResNetFeatureTable(_StateTable):
-    """The ResNet18 map of a state, average-pooled to 512 (``pooled``) or flattened to 25088 (``map``)."""
+    """The ResNet18 map of a state, average-pooled to 512 (``pooled``) or flattened to 25088 (``map``).
 
-    def __init__(self, scene: str, path: Path, keys: list[str], mode: str = "pooled"):
-        super().__init__(scene, path, keys)
+    :param mode: ``"pooled"`` or ``"map"``
+    :param map_cache: where full maps are kept (``map`` mode; a cache of :data:`MAP_CACHE_MIB` when None)
+    """
+
+    def __init__(self, scene: str, path: Path, keys: list[str], mode: str = "pooled", map_cache: MapCache | None = None):
         self.mode, self.shape = mode, image_shape(mode)
-        self.cache = mode == "pooled"
+        if mode == "map" and map_cache is None:
+            map_cache = MapCache()
+        super().__init__(scene, path, keys, map_cache if mode == "map" else None)
+        self._buffer = np.empty(RESNET_SHAPE, dtype=np.float32)  # pooled mode reads into it
 
-    def _convert(self, dataset: h5py.Dataset) -> np.ndarray:
+    def _read(self, dataset: h5d.DatasetID, key: str) -> np.ndarray:
         if dataset.shape != RESNET_SHAPE:
-            raise ValueError(f"shape {dataset.shape}, expected {RESNET_SHAPE}")
-        feature_map = np.asarray(dataset[()], dtype=np.float32)
-        return feature_map.mean(axis=(1, 2)) if self.mode == "pooled" else feature_map.reshape(self.shape)
+            raise self._error(key, f"has shape {dataset.shape}, expected {RESNET_SHAPE}")
+        feature_map = self._buffer if self.mode == "pooled" else np.empty(RESNET_SHAPE, dtype=np.float32)
+        dataset.read(h5s.ALL, h5s.ALL, feature_map)
+        return feature_map
+
+    def _convert(self, raw: np.ndarray, key: str) -> np.ndarray:
+        if self.mode == "pooled":
+            value = np.add.reduce(raw.reshape(RESNET_SHAPE[0], _CELLS), axis=1) / np.float32(_CELLS)
+        else:
+            value = raw.reshape(self.shape)
+        low, high = value.min(), value.max()  # NaN anywhere in the map makes both NaN
+        if not (0.0 <= low and high <= RESNET_FEATURE_HIGH):
+            problem = "non-finite values (NaN or infinity)" if not np.isfinite([low, high]).all() else f"values in [{low:g}, {high:g}]"
+            raise self._error(key, f"holds {problem}; ResNet18 features are finite and within [0, {RESNET_FEATURE_HIGH:g}]: "
+                                   "the file is damaged or holds other features (extract them again)")
+        return value
 
 
 class DetectionTable(_StateTable):
-    """The (22, 5) best detection per category of a state (:func:`best_per_category`)."""
+    """The (22, 5) best detection per category of a state (:func:`best_per_category`).
 
-    def __init__(self, scene: str, path: Path, keys: list[str]):
+    Only the score, label and bbox columns are read (the query features are not used); a score
+    outside [0, 1] or a non-finite value among them is an error, a bbox beyond the frame is clipped.
+
+    :param label_base: the label of the first category (see :data:`.format.LABEL_BASES`)
+    """
+
+    def __init__(self, scene: str, path: Path, keys: list[str], label_base: int = REFERENCE_LABEL_BASE):
+        check_label_base(label_base)
         super().__init__(scene, path, keys)
+        self.label_base = label_base
         self.shape = (len(keys), NUM_CATEGORIES, 5)
 
-    def _convert(self, dataset: h5py.Dataset) -> np.ndarray:
-        width = dataset.shape[-1] if dataset.ndim == 2 else None
-        if width not in DETECTION_LAYOUTS:
-            raise ValueError(f"shape {dataset.shape}, expected (rows, w) with w in {sorted(DETECTION_LAYOUTS)}")
-        layout = DETECTION_LAYOUTS[width]
-        rows = np.zeros((dataset.shape[0], width), dtype=np.float32)
-        rows[:, layout.score : layout.bbox.stop] = dataset[:, layout.score : layout.bbox.stop]
-        return best_per_category(rows, width)
+    def _read(self, dataset: h5d.DatasetID, key: str) -> np.ndarray:
+        shape = dataset.shape
+        layout = DETECTION_LAYOUTS.get(shape[-1]) if len(shape) == 2 else None
+        if layout is None:
+            raise self._error(key, f"has shape {shape}, expected (rows, w) with w in {sorted(DETECTION_LAYOUTS)}")
+        rows = np.empty((shape[0], layout.read.stop - layout.read.start), dtype=np.float32)
+        selection = dataset.get_space()
+        selection.select_hyperslab((0, layout.read.start), rows.shape)
+        dataset.read(h5s.create_simple(rows.shape), selection, rows)
+        return rows
+
+    def _convert(self, raw: np.ndarray, key: str) -> np.ndarray:
+        if not np.isfinite(raw).all():
+            raise self._error(key, "holds non-finite scores, labels or boxes (NaN or infinity): the file is damaged (extract the detections again)")
+        layout = _LAYOUT_READ[raw.shape[1]]
+        score = raw[:, 0]
+        if not (0.0 <= score.min() and score.max() <= 1.0):
+            raise self._error(key, f"holds scores in [{score.min():g}, {score.max():g}]; detection confidences are within [0, 1]")
+        bbox = slice(layout.bbox.start - layout.score, layout.bbox.stop - layout.score)
+        return best_per_category(score, raw[:, layout.label - layout.score], raw[:, bbox], self.label_base)
