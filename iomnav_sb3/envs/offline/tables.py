@@ -19,7 +19,7 @@ from h5py import h5d, h5s
 
 from iomnav_sb3.constants import IMAGE_SIZE, NUM_CATEGORIES
 from iomnav_sb3.envs.offline.format import (
-    DETECTION_LAYOUTS, REFERENCE_LABEL_BASE, RESNET_SHAPE, OfflineDataError, check_label_base,
+    DETECTION_LAYOUTS, LABEL_BASES, REFERENCE_LABEL_BASE, RESNET_SHAPE, OfflineDataError, check_label_base,
 )
 
 IMAGE_MODES = ("pooled", "map")
@@ -27,8 +27,13 @@ IMAGE_MODES = ("pooled", "map")
 # weights, stay far below this (an infinite bound would trip gymnasium's checker).
 RESNET_FEATURE_HIGH = 1000.0
 MAP_CACHE_MIB = 256.0  # default memory for full maps, per loader and process
-_CELLS = RESNET_SHAPE[1] * RESNET_SHAPE[2]
-_LAYOUT_READ = {layout.read.stop - layout.read.start: layout for layout in DETECTION_LAYOUTS.values()}  # by columns read
+_POOL = np.full(RESNET_SHAPE[1] * RESNET_SHAPE[2], 1.0 / (RESNET_SHAPE[1] * RESNET_SHAPE[2]), dtype=np.float32)  # 7 x 7 mean
+_CATEGORY_LABELS = {base: np.arange(base, base + NUM_CATEGORIES, dtype=np.float32)[:, None] for base in LABEL_BASES}  # (22, 1)
+#: by the number of columns read (score to bbox end): the label column and the bbox columns among them
+_READ_COLUMNS = {
+    layout.read.stop - layout.read.start: (layout.label - layout.score, slice(layout.bbox.start - layout.score, layout.bbox.stop - layout.score))
+    for layout in DETECTION_LAYOUTS.values()
+}
 
 
 def image_shape(mode: str) -> tuple[int, ...]:
@@ -42,20 +47,18 @@ def best_per_category(score: np.ndarray, label: np.ndarray, bbox: np.ndarray, la
     """(22, 5) table from detector rows: per category its highest-scoring row (the first of equal
     scores), bbox clipped to the 300 x 300 frame and divided by 300, then the score; zeros elsewhere.
 
-    :param score: (R,) confidences; rows scoring 0 are ignored
+    :param score: (R,) confidences, non-negative; rows scoring 0 are ignored
     :param label: (R,) labels; row ``r`` belongs to category ``label[r] - label_base`` of
         :data:`~iomnav_sb3.constants.TARGET_CATEGORIES`, labels outside the 22 categories are ignored
     :param bbox: (R, 4) x1, y1, x2, y2 in pixels
     :param label_base: the label of the first category (1 in the offline data, see :data:`.format.LABEL_BASES`)
     """
-    category = label - label_base
-    valid = np.flatnonzero((score > 0) & (category >= 0) & (category < NUM_CATEGORIES) & (category == np.round(category)))
-    order = valid[np.lexsort((-score[valid], category[valid]))]  # by category, best first
-    best = order[np.diff(category[order], prepend=-1) != 0]
-    table = np.zeros((NUM_CATEGORIES, 5), dtype=np.float32)
-    rows = category[best].astype(np.intp)
-    table[rows, :4] = np.clip(bbox[best], 0.0, IMAGE_SIZE) / IMAGE_SIZE
-    table[rows, 4] = score[best]
+    scores = (label == _CATEGORY_LABELS[label_base]) * score  # (22, R): a row's score under its category
+    best = scores.argmax(axis=1)
+    confidence = scores.max(axis=1)
+    table = np.empty((NUM_CATEGORIES, 5), dtype=np.float32)
+    table[:, 4] = confidence
+    np.multiply(np.clip(bbox[best], 0.0, IMAGE_SIZE), ((confidence > 0) / IMAGE_SIZE)[:, None], out=table[:, :4])
     return table
 
 
@@ -165,7 +168,7 @@ class ResNetFeatureTable(_StateTable):
 
     def _convert(self, raw: np.ndarray, key: str) -> np.ndarray:
         if self.mode == "pooled":
-            value = np.add.reduce(raw.reshape(RESNET_SHAPE[0], _CELLS), axis=1) / np.float32(_CELLS)
+            value = raw.reshape(RESNET_SHAPE[0], -1) @ _POOL
         else:
             value = raw.reshape(self.shape)
         low, high = value.min(), value.max()  # NaN anywhere in the map makes both NaN
@@ -190,14 +193,21 @@ class DetectionTable(_StateTable):
         super().__init__(scene, path, keys)
         self.label_base = label_base
         self.shape = (len(keys), NUM_CATEGORIES, 5)
+        self._whole_rows: bool | None = None
 
     def _read(self, dataset: h5d.DatasetID, key: str) -> np.ndarray:
         shape = dataset.shape
-        layout = DETECTION_LAYOUTS.get(shape[-1]) if len(shape) == 2 else None
+        layout = DETECTION_LAYOUTS.get(shape[-1]) if len(shape) == 2 and shape[0] > 0 else None
         if layout is None:
-            raise self._error(key, f"has shape {shape}, expected (rows, w) with w in {sorted(DETECTION_LAYOUTS)}")
+            raise self._error(key, f"has shape {shape}, expected (rows, w) with rows > 0 and w in {sorted(DETECTION_LAYOUTS)}")
+        if self._whole_rows is None:  # decided once per file, from its first dataset
+            self._whole_rows = dataset.get_create_plist().get_layout() != h5d.CHUNKED
+        if self._whole_rows:  # one contiguous read beats a strided one
+            rows = np.empty(shape, dtype=np.float32)
+            dataset.read(h5s.ALL, h5s.ALL, rows)
+            return rows[:, layout.read]
         rows = np.empty((shape[0], layout.read.stop - layout.read.start), dtype=np.float32)
-        selection = dataset.get_space()
+        selection = dataset.get_space()  # chunked: only the chunks holding these columns are decompressed
         selection.select_hyperslab((0, layout.read.start), rows.shape)
         dataset.read(h5s.create_simple(rows.shape), selection, rows)
         return rows
@@ -205,9 +215,8 @@ class DetectionTable(_StateTable):
     def _convert(self, raw: np.ndarray, key: str) -> np.ndarray:
         if not np.isfinite(raw).all():
             raise self._error(key, "holds non-finite scores, labels or boxes (NaN or infinity): the file is damaged (extract the detections again)")
-        layout = _LAYOUT_READ[raw.shape[1]]
+        label, bbox = _READ_COLUMNS[raw.shape[1]]
         score = raw[:, 0]
         if not (0.0 <= score.min() and score.max() <= 1.0):
             raise self._error(key, f"holds scores in [{score.min():g}, {score.max():g}]; detection confidences are within [0, 1]")
-        bbox = slice(layout.bbox.start - layout.score, layout.bbox.stop - layout.score)
-        return best_per_category(score, raw[:, layout.label - layout.score], raw[:, bbox], self.label_base)
+        return best_per_category(score, raw[:, label], raw[:, bbox], self.label_base)
