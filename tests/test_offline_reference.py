@@ -4,6 +4,7 @@ the exporter): 1-based DETR labels with 23 as padding, damaged and non-finite co
 from __future__ import annotations
 
 import json
+import pickle
 from pathlib import Path
 
 import gymnasium as gym
@@ -190,6 +191,8 @@ def test_full_maps_are_kept_within_the_cache_budget(folder):
     assert len(cache) == 5 and cache.used <= cache.budget
     assert not np.shares_memory(scene.image_features(0), first)  # the least recently used went first
     np.testing.assert_array_equal(scene.image_features(0), first)
-    assert len(MapCache(0)) == 0
+    assert len(pickle.loads(pickle.dumps(cache))) == 0 and pickle.loads(pickle.dumps(cache)).budget == cache.budget
+    uncached = make_offline_loader(folder.parent, image="map", map_cache_mib=0)(SCENE)
+    assert not np.shares_memory(uncached.image_features(0), uncached.image_features(0))
     with pytest.raises(ValueError, match="map_cache_mib"):
-        MapCache(-1)
+        make_offline_loader(folder.parent, image="map", map_cache_mib=-1)
