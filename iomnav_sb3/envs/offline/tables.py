@@ -9,6 +9,7 @@ is checked (finite, within the observation's bounds) and kept: 2 KiB per state f
 
 from __future__ import annotations
 
+import numbers
 import os
 from collections import OrderedDict
 from pathlib import Path
@@ -71,7 +72,7 @@ class MapCache:
     """
 
     def __init__(self, mib: float = MAP_CACHE_MIB):
-        if not isinstance(mib, (int, float)) or isinstance(mib, bool) or not 0 <= mib < float("inf"):
+        if not isinstance(mib, numbers.Real) or isinstance(mib, bool) or not 0 <= mib < float("inf"):
             raise ValueError(f"map_cache_mib must be a non-negative number of MiB, got {mib!r}.")
         self.budget = int(mib * 2**20)
         self.used = 0
@@ -157,12 +158,11 @@ class ResNetFeatureTable(_StateTable):
         if mode == "map" and map_cache is None:
             map_cache = MapCache()
         super().__init__(scene, path, keys, map_cache if mode == "map" else None)
-        self._buffer = np.empty(RESNET_SHAPE, dtype=np.float32)  # pooled mode reads into it
 
     def _read(self, dataset: h5d.DatasetID, key: str) -> np.ndarray:
         if dataset.shape != RESNET_SHAPE:
             raise self._error(key, f"has shape {dataset.shape}, expected {RESNET_SHAPE}")
-        feature_map = self._buffer if self.mode == "pooled" else np.empty(RESNET_SHAPE, dtype=np.float32)
+        feature_map = np.empty(RESNET_SHAPE, dtype=np.float32)
         dataset.read(h5s.ALL, h5s.ALL, feature_map)
         return feature_map
 
