@@ -27,7 +27,7 @@ IMAGE_MODES = ("pooled", "map")
 # Upper bound declared for ResNet18 features: its activations are non-negative and, for ImageNet
 # weights, stay far below this (an infinite bound would trip gymnasium's checker).
 RESNET_FEATURE_HIGH = 1000.0
-MAP_CACHE_MIB = 256.0  # default memory for full maps, per loader and process
+MAP_CACHE_MIB = 1024.0  # default memory for full maps, per loader and process (about 10,700 maps)
 _POOL = np.full(RESNET_SHAPE[1] * RESNET_SHAPE[2], 1.0 / (RESNET_SHAPE[1] * RESNET_SHAPE[2]), dtype=np.float32)  # 7 x 7 mean
 _CATEGORY_LABELS = {base: np.arange(base, base + NUM_CATEGORIES, dtype=np.float32)[:, None] for base in LABEL_BASES}  # (22, 1)
 #: by the number of columns read (score to bbox end): the label column and the bbox columns among them
