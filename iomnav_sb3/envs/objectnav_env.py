@@ -83,6 +83,9 @@ class ObjectNavEnv(gym.Env):
             raise ValueError(f"Unknown render_mode {render_mode!r}; choose from {self.metadata['render_modes']} or None.")
         if max_steps is not None and (not isinstance(max_steps, (int, np.integer)) or max_steps < 1):
             raise ValueError(f"max_steps must be a positive integer or None, got {max_steps!r}.")
+        for name, values in (("room_types", room_types), ("targets", targets)):
+            if values is not None and (isinstance(values, str) or len(values) == 0):
+                raise ValueError(f"{name} must be a non-empty list, or None for all, got {values!r}.")
         if callable(backend) and scenes is None:
             raise ValueError("A callable backend needs an explicit scenes=[...] list.")
         if scenes is not None:
@@ -127,6 +130,7 @@ class ObjectNavEnv(gym.Env):
         self._origin = np.zeros(2, dtype=np.float32)
         self._pose = np.zeros(4, dtype=np.float32)
         self.trajectory: list[int] = []
+        self._ended = False
         self._reset_counters()
 
     # ----------------------------------------------------------------------------- episodes
@@ -195,6 +199,7 @@ class ObjectNavEnv(gym.Env):
         self._reset_counters()
         self.optimal_length = self.scene.optimal_length_from(self.state, self.target)
         self.trajectory = [self.state]
+        self._ended = False
         observation = self._observe()
         return observation, {"is_success": False, "collided": False, "scene": self.scene.name,
                              "target": TARGET_CATEGORIES[self.target]}
@@ -241,6 +246,8 @@ class ObjectNavEnv(gym.Env):
     def step(self, action: Any) -> tuple[dict[str, np.ndarray], SupportsFloat, bool, bool, dict[str, Any]]:
         if not self.trajectory:
             raise RuntimeError("Call reset() before step().")
+        if self._ended:
+            raise RuntimeError("The episode has ended (terminated or truncated): call reset() before step().")
         action = self._checked_action(action)
         self.steps += 1
         target_found = self.target_memory.count > 0
@@ -272,6 +279,7 @@ class ObjectNavEnv(gym.Env):
         info: dict[str, Any] = {"is_success": success, "collided": collided}
         if terminated or truncated:
             info["episode_metrics"] = self.episode_metrics(success)
+            self._ended = True
         return observation, reward, terminated, truncated, info
 
     @staticmethod

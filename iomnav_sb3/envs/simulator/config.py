@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from iomnav_sb3.constants import DEFAULT_HORIZONS, VISIBILITY_DISTANCE
 from iomnav_sb3.envs.options import checked_horizons, from_options
 
@@ -43,8 +45,10 @@ class SimulatorConfig:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}.")
-        if self.image_rays < 1:
-            raise ValueError(f"image_rays must be at least 1, got {self.image_rays!r}.")
+        if isinstance(self.image_rays, bool) or not isinstance(self.image_rays, (int, np.integer)) or self.image_rays < 1:
+            raise ValueError(f"image_rays must be a whole number of at least 1, got {self.image_rays!r}.")
+        if not self.confidence_noise >= 0.0:
+            raise ValueError(f"confidence_noise is a standard deviation and must be >= 0, got {self.confidence_noise!r}.")
         for name in ("miss_rate", "false_positive_rate"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be a probability in [0, 1], got {getattr(self, name)!r}.")
