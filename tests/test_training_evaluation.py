@@ -12,7 +12,7 @@ from iomnav_sb3.constants import DONE
 from iomnav_sb3.envs import ObjectNavEnv
 from iomnav_sb3.evaluation import evaluate, evaluation_episodes, reference_agent, run_episodes
 from iomnav_sb3.training import trainer
-from iomnav_sb3.training.callbacks import latest_checkpoint
+from iomnav_sb3.training.callbacks import checkpoints_newest_first
 from iomnav_sb3.training.imitation import ImitationConfig, collect_expert_episodes, expert_accuracy, pretrain
 from iomnav_sb3.training.trainer import TrainSettings, train
 
@@ -82,8 +82,8 @@ def test_training_resumes_from_checkpoint_after_interrupt(tmp_path, monkeypatch)
     monkeypatch.setattr(trainer, "CallbackList", lambda callbacks: original([*callbacks, StopAt()]))
     with pytest.raises(KeyboardInterrupt):
         train(settings, progress_bar=False)
-    saved = latest_checkpoint(tmp_path / "run" / "checkpoints")
-    assert saved is not None and int(saved.stem.split("_")[1]) >= 150
+    saved = checkpoints_newest_first(tmp_path / "run" / "checkpoints")[0]
+    assert int(saved.stem.split("_")[1]) >= 150
     monkeypatch.setattr(trainer, "CallbackList", original)
     model = train(settings, progress_bar=False)
     done = int(saved.stem.split("_")[1])

@@ -25,6 +25,7 @@ from iomnav_sb3.envs import ObjectNavEnv  # noqa: E402
 from iomnav_sb3.evaluation import REFERENCE_AGENTS, ModelAgent, evaluation_episodes, reference_agent  # noqa: E402
 from iomnav_sb3.evaluation.agents import Agent  # noqa: E402
 from iomnav_sb3.evaluation.episodes import protocol_env_kwargs  # noqa: E402
+from iomnav_sb3.training.callbacks import read_evaluations  # noqa: E402
 
 
 def _agent(model: str) -> tuple[Agent, dict]:
@@ -125,7 +126,7 @@ def plot_curves(args: argparse.Namespace) -> list[Path]:
         log = Path(run) / "evaluations.jsonl"
         if not log.exists():
             raise ValueError(f"{run} has no evaluations.jsonl (train with --eval-freq to log evaluations).")
-        points = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+        points = read_evaluations(log)
         steps = [p["timesteps"] for p in points]
         for axis, key in zip(axes, ("sr", "spl", "collisions")):
             axis.plot(steps, [p[key] for p in points], marker="o", label=Path(run).name)

@@ -3,19 +3,48 @@
 from __future__ import annotations
 
 import json
+import warnings
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from stable_baselines3.common.callbacks import BaseCallback
 
 from iomnav_sb3.evaluation import ModelAgent, evaluation_episodes, run_episodes
 from iomnav_sb3.envs.metrics import summarize
+from iomnav_sb3.files import atomic_path, write_text_atomic
+
+T = TypeVar("T")
 
 CHECKPOINT_PREFIX = "model_"
 
 
+def read_evaluations(path: Path) -> list[dict[str, Any]]:
+    """The records of an ``evaluations.jsonl`` log, without a last line that a crash cut short
+    (older logs were appended to); ``ValueError`` naming the file and line for any other bad line.
+
+    :param path: the log file.
+    """
+    lines = path.read_text().splitlines()
+    records = []
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError as error:
+            if number == len(lines):
+                break
+            raise ValueError(f"{path} line {number} is not a JSON record ({error}); fix or delete that line.") from None
+    return records
+
+
 class ProtocolEvalCallback(BaseCallback):
-    """Every ``eval_freq`` steps, play a fixed val episode list and log SR, SPL, SAE, collisions."""
+    """Every ``eval_freq`` steps, play a fixed val episode list and log SR, SPL, SAE, collisions.
+
+    With ``log_path``, a resumed run keeps the log's evaluations up to its checkpoint (those after
+    it are done again, not twice) and first does the evaluation that an interruption cut short.
+    """
 
     def __init__(self, eval_freq: int, env_kwargs: dict[str, Any], per_room_type: int = 10,
                  split: str = "val", log_path: Path | None = None) -> None:
@@ -24,16 +53,33 @@ class ProtocolEvalCallback(BaseCallback):
         self.env_kwargs = env_kwargs
         self.episodes = evaluation_episodes(split, per_room_type=per_room_type, seed=0, env_kwargs=env_kwargs)
         self.log_path = log_path
+        self._records: list[dict[str, Any]] = []
         self._last = 0
 
     def _init_callback(self) -> None:
-        self._last = self.model.num_timesteps
+        if self.log_path is None:
+            self._last = self.model.num_timesteps
+            return
+        logged = read_evaluations(self.log_path) if self.log_path.exists() else []
+        self._records = [record for record in logged if record["timesteps"] <= self.model.num_timesteps]
+        if self._records != logged:
+            self._write_log()
+        self._last = self._records[-1]["timesteps"] if self._records else 0
+
+    def _on_training_start(self) -> None:
+        self._evaluate_if_due()
 
     def _on_step(self) -> bool:
+        self._evaluate_if_due()
+        return True
+
+    def _evaluate_if_due(self) -> None:
         if self.num_timesteps - self._last >= self.eval_freq:
             self._last = self.num_timesteps
             self.evaluate()
-        return True
+
+    def _write_log(self) -> None:
+        write_text_atomic(self.log_path, "".join(json.dumps(record) + "\n" for record in self._records))
 
     def evaluate(self) -> dict[str, float]:
         results = run_episodes(ModelAgent(self.model), self.episodes, self.env_kwargs)
@@ -42,8 +88,8 @@ class ProtocolEvalCallback(BaseCallback):
             self.logger.record(f"eval/{key}", summary[key])
         self.logger.dump(self.num_timesteps)
         if self.log_path is not None:
-            with self.log_path.open("a") as log:
-                log.write(json.dumps({"timesteps": self.num_timesteps, **summary}) + "\n")
+            self._records.append({"timesteps": self.num_timesteps, **summary})
+            self._write_log()
         return summary
 
 
@@ -70,9 +116,7 @@ def save_checkpoint(model: Any, directory: Path, keep: int = 3) -> Path:
     """Write the model at its current step count, atomically, and prune older checkpoints."""
     directory.mkdir(parents=True, exist_ok=True)
     path = directory / f"{CHECKPOINT_PREFIX}{model.num_timesteps}.zip"
-    partial = path.with_suffix(".partial.zip")
-    model.save(partial)
-    partial.replace(path)
+    save_model(model, path)
     for old in sorted(directory.glob(f"{CHECKPOINT_PREFIX}*[0-9].zip"), key=_steps)[:-keep]:
         old.unlink()
     return path
@@ -82,7 +126,40 @@ def _steps(path: Path) -> int:
     return int(path.stem[len(CHECKPOINT_PREFIX):])
 
 
-def latest_checkpoint(directory: Path) -> Path | None:
-    """The checkpoint with the most steps, or None."""
-    checkpoints = sorted(directory.glob(f"{CHECKPOINT_PREFIX}*[0-9].zip"), key=_steps)
-    return checkpoints[-1] if checkpoints else None
+def save_model(model: Any, path: Path) -> None:
+    """``model.save(path)`` through a temporary file: a crash leaves the previous file or none.
+
+    :param model: an SB3 model.
+    :param path: the ``.zip`` to write.
+    """
+    with atomic_path(path) as partial:
+        model.save(partial)
+
+
+def checkpoints_newest_first(directory: Path) -> list[Path]:
+    """The checkpoints in ``directory``, most steps first.
+
+    :param directory: a run's ``checkpoints`` folder.
+    """
+    return sorted(directory.glob(f"{CHECKPOINT_PREFIX}*[0-9].zip"), key=_steps, reverse=True)
+
+
+def load_first_valid(paths: list[Path], load: Callable[[Path], T], what: str) -> tuple[T, Path]:
+    """The first of ``paths`` that ``load`` can read, and its path; a ``RuntimeWarning`` names each
+    damaged one passed over, and ``ValueError`` lists them all when none can be read.
+
+    :param paths: model files, the preferred first.
+    :param load: reads one (e.g. ``RecurrentPPO.load``).
+    :param what: what is loaded, for the message.
+    """
+    errors = []
+    for path in paths:
+        try:
+            loaded = load(path)
+        except Exception as error:  # whatever a damaged zip raises: BadZipFile, EOFError, "No data found", ...
+            errors.append(f"{path} ({type(error).__name__}: {error})")
+            continue
+        for skipped in errors:
+            warnings.warn(f"Skipped {skipped}; loaded {path} instead.", RuntimeWarning, stacklevel=2)
+        return loaded, path
+    raise ValueError(f"Could not load {what}: " + "; ".join(errors) + ".")

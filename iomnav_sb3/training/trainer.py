@@ -4,6 +4,7 @@ with SubprocVecEnv across cores, val-split evaluation in TensorBoard, checkpoint
 from __future__ import annotations
 
 import json
+import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -19,7 +20,11 @@ from tqdm import tqdm
 
 from iomnav_sb3 import ENV_IDS
 from iomnav_sb3.envs import ObjectNavEnv
-from iomnav_sb3.training.callbacks import CheckpointEveryCallback, ProtocolEvalCallback, latest_checkpoint, save_checkpoint
+from iomnav_sb3.envs.options import from_options
+from iomnav_sb3.files import write_text_atomic
+from iomnav_sb3.training.callbacks import (
+    CheckpointEveryCallback, ProtocolEvalCallback, checkpoints_newest_first, load_first_valid, save_checkpoint, save_model,
+)
 from iomnav_sb3.training.imitation import ImitationConfig, collect_expert_episodes, expert_accuracy, pretrain
 from iomnav_sb3.training.zoo_config import load_zoo_config
 
@@ -66,22 +71,43 @@ def env_kwargs_of(settings: TrainSettings) -> dict[str, Any]:
     return {**ENV_IDS[settings.env_id], **config.env_kwargs, **settings.env_overrides}
 
 
+def read_settings(run_dir: Path) -> TrainSettings | None:
+    """The settings stored in ``<run_dir>/run.json``, or None when there is none; ``ValueError``
+    naming the file when it is cut short, edited, or written by a version with other fields.
+
+    :param run_dir: a run folder.
+    """
+    path = run_dir / RUN_FILE
+    if not path.exists():
+        return None
+    try:
+        stored = json.loads(path.read_text())
+        if not isinstance(stored, dict):
+            raise TypeError(f"expected a JSON object, got {type(stored).__name__}")
+        return from_options(TrainSettings, stored, f"{path} field")
+    except (json.JSONDecodeError, TypeError) as error:
+        raise ValueError(f"{path} is damaged ({error}); restore it, or delete it to train this folder with the settings "
+                         "given now.") from None
+
+
 def _check_resumable(run_dir: Path, settings: TrainSettings) -> None:
-    stored = run_dir / RUN_FILE
-    if stored.exists():
-        previous = json.loads(stored.read_text())
-        previous.pop("timesteps", None)
-        current = asdict(settings)
-        current.pop("timesteps", None)
-        if previous != current:
-            raise ValueError(f"{run_dir} holds a run with other settings ({stored}); choose another --out or the same settings to resume.")
+    previous = read_settings(run_dir)
+    if previous is None:
+        return
+    stored, current = asdict(previous), json.loads(settings.to_json())
+    stored.pop("timesteps")
+    current.pop("timesteps")
+    if stored != current:
+        raise ValueError(f"{run_dir} holds a run with other settings ({run_dir / RUN_FILE}); choose another --out or the same settings to resume.")
 
 
 def train(settings: TrainSettings, progress_bar: bool = True) -> BaseAlgorithm:
     """Run (or resume) a training run; returns the trained model, saved as ``<run_dir>/model.zip``.
 
-    Resuming: a run folder with checkpoints continues from the latest one; the imitation phase is
-    skipped once ``imitation.zip`` exists. Ctrl-C saves a checkpoint before stopping.
+    Resuming: a run folder with checkpoints continues from the newest one that loads; the imitation
+    phase is skipped once ``imitation.zip`` exists. Ctrl-C saves a checkpoint before stopping (during
+    imitation it keeps nothing of it). Every file is written through a temporary file, so a crash
+    never leaves one half written.
     """
     if settings.algo not in ALGOS:
         raise ValueError(f"Unknown algo {settings.algo!r}; choose from {sorted(ALGOS)}.")
@@ -90,8 +116,7 @@ def train(settings: TrainSettings, progress_bar: bool = True) -> BaseAlgorithm:
     th.set_num_threads(settings.torch_threads)
     run_dir = Path(settings.run_dir)
     _check_resumable(run_dir, settings)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / RUN_FILE).write_text(settings.to_json())
+    write_text_atomic(run_dir / RUN_FILE, settings.to_json())
     config = load_zoo_config(settings.conf_file, settings.env_id)
     env_kwargs = env_kwargs_of(settings)
     n_envs = settings.n_envs or config.n_envs
@@ -103,10 +128,13 @@ def train(settings: TrainSettings, progress_bar: bool = True) -> BaseAlgorithm:
     )
     algo = ALGOS[settings.algo]
     checkpoints = run_dir / "checkpoints"
-    resume_from = latest_checkpoint(checkpoints)
+    saved = checkpoints_newest_first(checkpoints)
     try:
-        if resume_from is not None:
-            model = algo.load(resume_from, env=vec_env, device="cpu", tensorboard_log=str(run_dir / "tensorboard"))
+        if saved:
+            model, resume_from = load_first_valid(
+                saved, lambda path: algo.load(path, env=vec_env, device="cpu", tensorboard_log=str(run_dir / "tensorboard")),
+                f"a checkpoint of {run_dir} to resume from (delete the damaged ones, or choose another --out)",
+            )
             print(f"Resuming from {resume_from} ({model.num_timesteps} steps done)")
         else:
             policy_kwargs = {**config.algo_kwargs.get("policy_kwargs", {}), **settings.policy_overrides}
@@ -128,11 +156,11 @@ def train(settings: TrainSettings, progress_bar: bool = True) -> BaseAlgorithm:
         try:
             if remaining:
                 model.learn(remaining, callback=callbacks, reset_num_timesteps=False, progress_bar=progress_bar, tb_log_name="run")
+            save_model(model, run_dir / FINAL_MODEL)
         except KeyboardInterrupt:
             path = save_checkpoint(model, checkpoints)
             print(f"\nInterrupted: saved {path}; run the same command again to resume.")
             raise
-        model.save(run_dir / FINAL_MODEL)
         save_checkpoint(model, checkpoints)
         return model
     finally:
@@ -140,6 +168,15 @@ def train(settings: TrainSettings, progress_bar: bool = True) -> BaseAlgorithm:
 
 
 def _imitation_phase(model: BaseAlgorithm, settings: TrainSettings, env_kwargs: dict[str, Any], run_dir: Path) -> None:
+    try:
+        _imitate(model, settings, env_kwargs, run_dir)
+    except KeyboardInterrupt:
+        print(f"\nInterrupted during imitation pre-training: nothing of it is kept ({IMITATION_CHECKPOINT} is written when "
+              "it ends); run the same command again to start it over.", file=sys.stderr)
+        raise
+
+
+def _imitate(model: BaseAlgorithm, settings: TrainSettings, env_kwargs: dict[str, Any], run_dir: Path) -> None:
     config = ImitationConfig(**settings.imitation)
     env = ObjectNavEnv(**env_kwargs)
     with tqdm(total=config.episodes, desc="expert episodes") as bar:
@@ -152,29 +189,34 @@ def _imitation_phase(model: BaseAlgorithm, settings: TrainSettings, env_kwargs: 
     held_out = collect_expert_episodes(env, ImitationConfig(**{**settings.imitation, "episodes": 100, "seed": config.seed + 1}))
     accuracy = expert_accuracy(model.policy, held_out)
     print(f"Imitation: losses per epoch {[round(l, 3) for l in losses]}, accuracy on 100 held-out episodes {accuracy:.3f}")
-    (run_dir / "imitation.json").write_text(json.dumps({"losses": losses, "held_out_accuracy": accuracy, "config": asdict(config)}, indent=1))
-    model.save(run_dir / IMITATION_CHECKPOINT)
+    write_text_atomic(run_dir / "imitation.json", json.dumps({"losses": losses, "held_out_accuracy": accuracy, "config": asdict(config)}, indent=1))
+    save_model(model, run_dir / IMITATION_CHECKPOINT)
 
 
 def load_run_model(path: str | Path) -> tuple[BaseAlgorithm, dict[str, Any], str]:
-    """Load a model (a run folder or a .zip inside one); returns (model, env kwargs, env id)."""
+    """Load a model: a ``.zip``, or a run folder's newest one that loads (``model.zip``, then the
+    checkpoints, most steps first). Loading unpickles code stored in the file: load only models you trust.
+
+    :param path: a run folder or a model ``.zip`` (its folder's ``run.json`` gives algo and env).
+    :return: (model, env kwargs, env id).
+    """
     path = Path(path)
     run_dir = path if path.is_dir() else path.parent
     if path.is_dir():
-        path = run_dir / FINAL_MODEL if (run_dir / FINAL_MODEL).exists() else latest_checkpoint(run_dir / "checkpoints")
-        if path is None:
+        final = [run_dir / FINAL_MODEL] if (run_dir / FINAL_MODEL).exists() else []
+        candidates = final + checkpoints_newest_first(run_dir / "checkpoints")
+        if not candidates:
             raise ValueError(f"{run_dir} holds no {FINAL_MODEL} and no checkpoint.")
-    if not path.exists():
+    elif path.exists():
+        candidates = [path]
+    else:
         raise ValueError(f"No model at {path}.")
-    settings_file = run_dir / RUN_FILE
-    if settings_file.exists():
-        settings = TrainSettings(**json.loads(settings_file.read_text()))
+    settings = read_settings(run_dir)
+    if settings is not None:
         algo, env_kwargs, env_id = settings.algo, env_kwargs_of(settings), settings.env_id
     else:
         algo, env_id = "ppo_lstm", "ObjectNav-IOM-v0"
         env_kwargs = dict(ENV_IDS[env_id])
-    try:
-        model = ALGOS[algo].load(path, device="cpu")
-    except Exception as error:  # a PPO zip loaded as RecurrentPPO, or a corrupt file
-        raise ValueError(f"Could not load {path} as {ALGOS[algo].__name__}: {error}") from error
+    model, _ = load_first_valid(candidates, lambda candidate: ALGOS[algo].load(candidate, device="cpu"),
+                                f"a {ALGOS[algo].__name__} model (a damaged file, or a model of another algo)")
     return model, env_kwargs, env_id
