@@ -11,6 +11,7 @@ from typing import Any
 import yaml
 
 from iomnav_sb3.evaluation.episodes import EPISODES_PER_ROOM_TYPE
+from iomnav_sb3.files import plain_name
 from iomnav_sb3.training.imitation import ImitationConfig
 
 
@@ -117,6 +118,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         name = args.name or (path.parent.name if path.suffix == ".zip" else path.name)
         env_kwargs = {**model_env_kwargs, **env_kwargs}
         factory = lambda: ModelAgent(model, name)  # noqa: E731
+    plain_name(name, "The report name (--name)")  # before the evaluation, not after it
     rooms = 1 if env_kwargs.get("dataset") == "robothor" else 4
     with _progress(args.episodes * rooms * args.repeats, f"evaluating {name}") as bar:
         report = evaluate(factory, args.split, args.episodes, args.repeats, seed=args.seed, env_kwargs=env_kwargs, progress=bar.update)

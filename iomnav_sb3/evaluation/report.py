@@ -6,6 +6,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from iomnav_sb3.files import plain_name, write_text_atomic
+
 PERCENT_KEYS = ("sr", "spl", "sae", "sr_long", "spl_long", "sae_long")
 HEADERS = ("SR", "SPL", "SAE", "SR L>=5", "SPL L>=5", "SAE L>=5", "collisions/ep", "s/ep")
 
@@ -36,12 +38,17 @@ def markdown_table(reports: dict[str, dict[str, Any]], per_room_type: bool = Tru
 
 
 def write_report(report: dict[str, Any], name: str, out_dir: str | Path) -> tuple[Path, Path]:
-    """Write ``<name>.json`` (everything, episodes included) and ``<name>.md`` into ``out_dir``."""
+    """Write ``<name>.json`` (everything, episodes included) and ``<name>.md`` into ``out_dir``.
+
+    :param report: an evaluation report.
+    :param name: the method's name, a plain file name (``ValueError`` otherwise: it stays in ``out_dir``).
+    :param out_dir: the folder to write to.
+    """
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    plain_name(name, "The report name (--name)")
     json_path, md_path = out / f"{name}.json", out / f"{name}.md"
-    json_path.write_text(json.dumps(report, indent=1))
+    write_text_atomic(json_path, json.dumps(report, indent=1))
     header = (f"{report['split']} split ({report['dataset']}), {report['per_room_type']} episodes per room type, "
               f"{report['repeats']} runs (mean ± std)\n\n")
-    md_path.write_text(header + markdown_table({name: report}))
+    write_text_atomic(md_path, header + markdown_table({name: report}))
     return json_path, md_path

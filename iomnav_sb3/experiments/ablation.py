@@ -18,6 +18,7 @@ import numpy as np
 
 from iomnav_sb3.evaluation import ModelAgent, evaluate, write_report
 from iomnav_sb3.evaluation.report import PERCENT_KEYS
+from iomnav_sb3.files import write_text_atomic
 from iomnav_sb3.training.trainer import TrainSettings, env_kwargs_of, train
 from iomnav_sb3.training.zoo_config import PACKAGE_CONFIGS
 
@@ -72,9 +73,14 @@ class AblationSettings:
     eval_freq: int = 50_000
 
     def job_settings(self, job: AblationJob) -> TrainSettings:
+        """The training run of ``job``; ``ValueError`` unless its row is one of :func:`available_rows`
+        (a name read from a shared study cannot point at another file or folder).
+
+        :param job: the (row, seed) to train.
+        """
+        if job.row not in available_rows():
+            raise ValueError(f"Unknown ablation row {job.row!r}; rows (the files in {ABLATION_DIR}): {available_rows()}.")
         config = ABLATION_DIR / f"{job.row}.yml"
-        if not config.is_file():
-            raise ValueError(f"Unknown ablation row {job.row!r}: no {config}; rows: {available_rows()}.")
         return TrainSettings(
             run_dir=str(Path(self.out_dir) / "runs" / job.name), env_id=self.env_id, conf_file=str(config),
             timesteps=self.timesteps, n_envs=self.n_envs, vec_env=self.vec_env, seed=job.seed, imitation=self.imitation,
@@ -103,7 +109,7 @@ def run_job(settings: AblationSettings, job: AblationJob, progress_bar: bool = F
                       env_kwargs=env_kwargs_of(train_settings))
     run_dir = Path(train_settings.run_dir)
     write_report(report, job.name, run_dir)
-    (run_dir / EVALUATION_FILE).write_text(json.dumps({k: v for k, v in report.items() if k != "runs"}, indent=1))
+    write_text_atomic(run_dir / EVALUATION_FILE, json.dumps({k: v for k, v in report.items() if k != "runs"}, indent=1))
     return report
 
 
@@ -139,8 +145,7 @@ def write_comparison(settings: AblationSettings, rows: list[str], seeds: list[in
         cells.append(f"{np.mean(figures['collisions']):.2f} ± {np.std(figures['collisions']):.2f}")
         lines.append(f"| {row} | {len(reports)} | " + " | ".join(cells) + " |")
     out = Path(settings.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     text = "\n".join(lines) + "\n"
-    (out / "comparison.md").write_text(text)
-    (out / "comparison.json").write_text(json.dumps(table, indent=1))
+    write_text_atomic(out / "comparison.md", text)
+    write_text_atomic(out / "comparison.json", json.dumps(table, indent=1))
     return text

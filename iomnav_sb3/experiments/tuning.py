@@ -38,12 +38,14 @@ from iomnav_sb3.evaluation import ModelAgent, evaluate
 from iomnav_sb3.experiments.ablation import (
     EVALUATION_FILE, AblationJob, AblationSettings, job_result, jobs_for, run_job, write_comparison,
 )
+from iomnav_sb3.files import plain_name, write_text_atomic
 from iomnav_sb3.training.trainer import TrainSettings, env_kwargs_of, train
 from iomnav_sb3.training.zoo_config import load_zoo_config
 
 CONNECT_TIMEOUT_S = 10
 METRICS = ("sr", "spl")
 TRIAL_CONFIG = "config.yml"
+RUN_FOLDER_ATTR = "run_folder"
 NO_TRAINER_EVAL = 2**62  # trials evaluate themselves (and report to Optuna), not through the trainer's callback
 LIVE = (TrialState.WAITING, TrialState.RUNNING, TrialState.COMPLETE)
 POLL_S = 5  # how often an idle ablation worker looks for jobs to take over
@@ -220,9 +222,8 @@ def write_trial_config(settings: TuneSettings, params: dict[str, Any], run_dir: 
         text = yaml.safe_dump({settings.env_id: {**base.raw, **algo_kwargs, "policy_kwargs": merged}}, sort_keys=False)
     except yaml.representer.RepresenterError:
         raise ValueError(f"Tuning needs plain-value policy_kwargs in {settings.config_file}, got {merged}.") from None
-    run_dir.mkdir(parents=True, exist_ok=True)
     path = run_dir / TRIAL_CONFIG
-    path.write_text(text)
+    write_text_atomic(path, text)
     return path
 
 
@@ -238,6 +239,22 @@ def trial_train_settings(settings: TuneSettings, params: dict[str, Any], run_dir
     )
 
 
+def trial_run_dir(settings: TuneSettings, study_name: str, trial: optuna.Trial) -> Path:
+    """``<out>/<study>/trial_<n>``: a retried trial (its worker died) inherits its original's user
+    attributes, so it resumes in that folder; ``ValueError`` for a folder name in the shared storage
+    that is not ``trial_<n>`` (it must not point outside ``--out``).
+
+    :param settings: the study's settings (``out_dir``).
+    :param study_name: the study's name, a plain folder name.
+    :param trial: the trial to run.
+    """
+    folder = trial.user_attrs.get(RUN_FOLDER_ATTR, f"trial_{trial.number}")
+    if not isinstance(folder, str) or not re.fullmatch(r"trial_\d+", folder):
+        raise ValueError(f"Trial {trial.number} of the study storage names the run folder {folder!r}, not trial_<n>: refused "
+                         "(run folders stay inside --out).")
+    return Path(settings.out_dir) / plain_name(study_name, "--study-name") / folder
+
+
 def tune_objective(settings: TuneSettings, study_name: str):
     """The objective: train the trial's run (in ``n_evaluations`` chunks, each reported, pruning
     allowed), return the val split's ``metric``."""
@@ -245,9 +262,9 @@ def tune_objective(settings: TuneSettings, study_name: str):
     def objective(trial: optuna.Trial) -> float:
         sample_hyperparameters(trial, settings.algo)
         trial.set_user_attr("worker", _worker())
-        # A retried trial (its worker died) inherits the user attributes, so it resumes in its original's folder.
-        run_dir = Path(trial.user_attrs.get("run_dir", Path(settings.out_dir) / study_name / f"trial_{trial.number}"))
-        trial.set_user_attr("run_dir", str(run_dir))
+        run_dir = trial_run_dir(settings, study_name, trial)
+        trial.set_user_attr(RUN_FOLDER_ATTR, run_dir.name)
+        trial.set_user_attr("run_dir", str(run_dir))  # shown to the user, never read back
         train_settings = trial_train_settings(settings, trial.params, run_dir)
         env_kwargs = env_kwargs_of(train_settings)
         for step in range(1, settings.n_evaluations + 1):
@@ -365,6 +382,4 @@ def _write_missing_results(settings: AblationSettings, study: optuna.Study, jobs
     for trial in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
         job = _job_of(trial)
         if job in jobs and job_result(settings, job) is None and "evaluation" in trial.user_attrs:
-            run_dir = Path(settings.job_settings(job).run_dir)
-            run_dir.mkdir(parents=True, exist_ok=True)
-            (run_dir / EVALUATION_FILE).write_text(json.dumps(trial.user_attrs["evaluation"], indent=1))
+            write_text_atomic(Path(settings.job_settings(job).run_dir) / EVALUATION_FILE, json.dumps(trial.user_attrs["evaluation"], indent=1))
