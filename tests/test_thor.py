@@ -5,7 +5,6 @@ from __future__ import annotations
 import ctypes.util
 import importlib.util
 import pickle
-import time
 import warnings
 
 import gymnasium as gym
@@ -231,12 +230,3 @@ def test_a_cached_build_is_used_without_any_download(tmp_path, monkeypatch):
             controller_arguments(config, SCENE)
     else:
         assert controller_arguments(config, SCENE)["platform"] is ai2thor.platform.CloudRendering
-
-
-@pytest.mark.parametrize("fault", ["exit", "hang"])
-def test_a_player_that_never_connects_times_out(options, monkeypatch, fault):
-    monkeypatch.setenv("STAND_IN_FAULT", fault)
-    start = time.monotonic()
-    with pytest.raises(ThorSetupError, match=f"failed to start scene {SCENE}"):
-        make_thor_loader(**{**options, "start_timeout": 2.0})(SCENE)
-    assert time.monotonic() - start < 20

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import ctypes.util
 import os
+import select
 import threading
 import time
 import warnings
@@ -181,30 +182,85 @@ def controller_arguments(config: ThorConfig, scene: str) -> dict[str, Any]:
     }
 
 
-def _unblock_pipes(server: Any, timeout: float) -> None:
-    """Watch the first opening of both FIFOs; if the player dies or ``timeout`` passes first, open the
-    other end ourselves so that ai2thor's blocking ``open`` returns and fails (it has no timeout)."""
-    deadline = time.monotonic() + timeout
-    give_up = deadline + 30.0
-    for attribute, path, mode in (("server_pipe", server.server_pipe_path, os.O_WRONLY), ("client_pipe", server.client_pipe_path, os.O_RDONLY)):
-        while getattr(server, attribute) is None and time.monotonic() < give_up:
+PLAYER_LOG = Path("~/.config/unity3d/Allen Institute for Artificial Intelligence/AI2-THOR/Player.log")
+
+
+def _fifo_server_class() -> type:
+    from ai2thor.fifo_server import FifoServer
+
+    class EndAwareFifoServer(FifoServer):
+        """ai2thor's FIFO server, except that a closed pipe (the player exited) ends a read at once:
+        ai2thor's own read spins on it at 100% CPU until its timeout and then reports a timeout."""
+
+        def _read_with_timeout(self, server_pipe: Any, message_size: int, timeout: float | None) -> bytes:
+            deadline = None if timeout is None else time.monotonic() + timeout
+            message = b""
+            while len(message) < message_size:
+                wait = None if deadline is None else max(deadline - time.monotonic(), 0.0)
+                if not select.select([server_pipe], [], [], wait)[0]:
+                    raise TimeoutError(f"Reading from AI2-THOR backend timed out (using {timeout}s) timeout.")
+                part = os.read(server_pipe.fileno(), message_size - len(message))
+                if not part:  # the player's end is closed: ai2thor reports the exit of an empty header
+                    if message:
+                        raise ConnectionError("The AI2-THOR player closed its pipe in the middle of a message.")
+                    break
+                message += part
+            return message
+
+    return EndAwareFifoServer
+
+
+class _StartWatch:
+    """Bounds a player's start to ``timeout``: once the player has exited, or ``timeout`` has passed
+    (then it is killed), open the far end of any FIFO ai2thor still waits to open, so that its
+    blocking ``open`` (it has no timeout) returns and the next read or write fails at once."""
+
+    def __init__(self, timeout: float) -> None:
+        self.timeout = timeout
+        self.done = threading.Event()
+        self.killed = False
+
+    def start(self, server: Any) -> None:
+        threading.Thread(target=self._watch, args=(server,), daemon=True).start()
+
+    def _watch(self, server: Any) -> None:
+        deadline = time.monotonic() + self.timeout
+        while not self.done.wait(0.05):
             process = server.unity_proc
-            if time.monotonic() > deadline or (process is not None and process.poll() is not None):
-                try:
-                    os.close(os.open(path, mode | os.O_NONBLOCK))
-                except OSError:  # ai2thor is not waiting on it yet: try again
-                    pass
-            time.sleep(0.05)
+            late = time.monotonic() > deadline
+            if late and process is not None and process.poll() is None:
+                process.kill()
+                self.killed = True
+            if late or (process is not None and process.poll() is not None):
+                for attribute, path, mode in (("server_pipe", server.server_pipe_path, os.O_WRONLY),
+                                              ("client_pipe", server.client_pipe_path, os.O_RDONLY)):
+                    if getattr(server, attribute) is None:
+                        try:
+                            os.close(os.open(path, mode | os.O_NONBLOCK))
+                        except OSError:  # ai2thor is not waiting on it yet: try again
+                            pass
 
 
 def start_controller(config: ThorConfig, scene: str) -> Any:
-    """A started ``ai2thor`` Controller showing ``scene``; ``ThorSetupError`` when it cannot start."""
+    """A started ``ai2thor`` Controller showing ``scene``; ``ThorSetupError`` when it cannot start:
+    at most ``start_timeout`` after starting the player, or as soon as the player exits.
+
+    :param config: the backend's options.
+    :param scene: the AI2-THOR scene to load first.
+    """
     from ai2thor.controller import Controller
+    from ai2thor.fifo_server import FifoServer
+
+    watch = _StartWatch(config.start_timeout)
+    server_class = _fifo_server_class()
 
     class GuardedController(Controller):
         def _build_server(self, host: str, port: int, width: int, height: int) -> None:
+            if self.server is None and self.server_class is FifoServer and FifoServer.server_type in self._build.server_types:
+                self.server = server_class(width=width, height=height, timeout=self.server_timeout,
+                                           depth_format=self.depth_format, add_depth_noise=self.add_depth_noise)
+                watch.start(self.server)
             super()._build_server(host, port, width, height)
-            threading.Thread(target=_unblock_pipes, args=(self.server, self.server_start_timeout), daemon=True).start()
 
     arguments = controller_arguments(config, scene)
     controller = None
@@ -215,11 +271,16 @@ def start_controller(config: ThorConfig, scene: str) -> Any:
             controller.__init__(**arguments)
     except Exception as error:
         server = getattr(controller, "server", None)
+        process = getattr(server, "unity_proc", None)
         if server is not None:
             server.stop()
-        log = Path.home() / ".ai2thor" / "log" / "unity.log"
-        raise ThorSetupError(
-            f"The AI2-THOR player failed to start scene {scene} ({type(error).__name__}: {error}); it is given "
-            f"start_timeout={config.start_timeout:g} s to connect. See {log} and Unity's Player.log."
-        ) from error
+        logs = f"See {Path(controller.log_dir) / 'unity.log'} and {PLAYER_LOG.expanduser()}."
+        if watch.killed:
+            raise ThorSetupError(f"The AI2-THOR player did not start scene {scene} within start_timeout={config.start_timeout:g} s "
+                                 f"and was stopped; raise start_timeout if it is only slow. {logs}") from error
+        if process is not None and process.poll() is not None:
+            raise ThorSetupError(f"The AI2-THOR player exited with code {process.returncode} while starting scene {scene}. {logs}") from error
+        raise ThorSetupError(f"The AI2-THOR player failed to start scene {scene} ({type(error).__name__}: {error}). {logs}") from error
+    finally:
+        watch.done.set()
     return controller
