@@ -1,0 +1,279 @@
+"""Faults injected on purpose: damaged cache files, runs killed (SIGKILL) or interrupted (SIGINT) at
+awkward moments, hostile entries in a shared study, players that hang or die, misuse of the env."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+from optuna.trial import TrialState
+from stand_in_player import write_launcher
+
+from iomnav_sb3.cli import main
+from iomnav_sb3.envs import ObjectNavEnv
+from iomnav_sb3.envs.simulator import SimulatorConfig, load_scene
+from iomnav_sb3.envs.simulator.cache import TABLES, cache_folder, read_tables
+from iomnav_sb3.envs.thor import ThorSetupError, make_thor_loader
+from iomnav_sb3.experiments.ablation import AblationSettings
+from iomnav_sb3.experiments.tuning import StorageSettings, TuneSettings, ablation_objective, load_study, trial_run_dir
+from iomnav_sb3.training.callbacks import checkpoints_newest_first, read_evaluations
+from iomnav_sb3.training.trainer import load_run_model, read_settings
+
+REPOSITORY = Path(__file__).resolve().parents[1]
+TINY = str(Path(__file__).parent / "configs" / "tiny.yml")
+# `iomnav <argv[4:]>`, where the `count`-th call of `moment` (an evaluation, a model save, imitation)
+# writes the marker file and waits there to be killed; a save first writes half of its file.
+CHILD = r"""
+import os, sys, time
+from pathlib import Path
+from stable_baselines3.common.base_class import BaseAlgorithm
+import iomnav_sb3.training.callbacks as callbacks
+import iomnav_sb3.training.trainer as trainer
+from iomnav_sb3.cli import main
+
+marker, moment, count = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3])
+calls = 0
+
+def pausing(function):
+    def wrapper(*args, **kwargs):
+        global calls
+        calls += 1
+        if calls == count:
+            if moment == "save":
+                function(*args, **kwargs)
+                path = Path(args[1])
+                path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+            marker.touch()
+            time.sleep(600)
+        return function(*args, **kwargs)
+    return wrapper
+
+if moment == "evaluation":
+    callbacks.run_episodes = pausing(callbacks.run_episodes)
+elif moment == "save":
+    BaseAlgorithm.save = pausing(BaseAlgorithm.save)
+else:
+    trainer.pretrain = pausing(trainer.pretrain)
+sys.exit(main(sys.argv[4:]))
+"""
+
+
+def _train_argv(run: Path, timesteps: int = 320, imitation: int = 0) -> list[str]:
+    return ["train", "--conf-file", TINY, "--out", str(run), "--timesteps", str(timesteps), "--imitation-episodes",
+            str(imitation), "--imitation-epochs", "1", "--eval-freq", "64", "--eval-episodes", "1",
+            "--checkpoint-freq", "128", "--no-progress"]
+
+
+def _signal_at(tmp_path: Path, moment: str, count: int, sig: signal.Signals, argv: list[str]) -> tuple[int, str]:
+    """Run ``iomnav argv`` in a child, send ``sig`` once it waits at the ``count``-th ``moment``;
+    returns its exit code and its output."""
+    marker = tmp_path / "paused"
+    child = subprocess.Popen([sys.executable, "-c", CHILD, str(marker), moment, str(count), *argv], cwd=REPOSITORY,
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 240
+        while not marker.exists():
+            assert child.poll() is None, f"the child ended before the fault: {child.communicate()[0]}"
+            assert time.monotonic() < deadline, "the child never reached the fault"
+            time.sleep(0.05)
+        child.send_signal(sig)
+        output = child.communicate(timeout=120)[0]
+    finally:
+        child.kill()
+    return child.returncode, output
+
+
+def _logged_steps(run: Path) -> list[int]:
+    return [record["timesteps"] for record in read_evaluations(run / "evaluations.jsonl")]
+
+
+# -- scene cache ------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("damage", ["truncated", "empty", "flipped byte", "other scene", "wrong shape", "nan"])
+def test_a_damaged_or_foreign_cache_file_is_recompiled_and_rewritten(damage, tmp_path, monkeypatch):
+    monkeypatch.setenv("IOMNAV_CACHE_DIR", str(tmp_path))
+    config = SimulatorConfig(miss_rate=0.05)  # not the lru-cached default: load_scene reads the disk
+    expected = read_or_compile("FloorPlan402", config)
+    path = cache_folder(config) / "FloorPlan402.npz"
+    good = path.read_bytes()
+    if damage == "truncated":
+        path.write_bytes(good[: len(good) // 2])
+    elif damage == "empty":
+        path.write_bytes(b"")
+    elif damage == "flipped byte":
+        path.write_bytes(good[:2000] + bytes([good[2000] ^ 0xFF]) + good[2001:])
+    else:
+        other = read_or_compile("FloorPlan403", config)
+        with np.load(path) as data:
+            tables = {key: data[key] for key in data.files}
+        if damage == "other scene":
+            tables.update({key: other[key] for key in TABLES})
+        elif damage == "wrong shape":
+            tables["image"] = tables["image"][:, :10]
+        else:
+            tables["image"][0, 0] = np.nan
+        np.savez(path, **tables)
+    load_scene.cache_clear()
+    with pytest.warns(RuntimeWarning, match=f"{path}.*compiling FloorPlan402 again"):
+        scene = load_scene("FloorPlan402", config)
+    assert scene.image.shape == expected["image"].shape and np.array_equal(scene.image, expected["image"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert np.array_equal(read_tables("FloorPlan402", config)["next_state"], expected["next_state"])  # rewritten
+    assert not list(path.parent.glob(".*"))  # no temporary file left
+
+
+def read_or_compile(name: str, config: SimulatorConfig) -> dict[str, np.ndarray]:
+    load_scene.cache_clear()
+    load_scene(name, config)
+    return read_tables(name, config)
+
+
+def test_cache_dir_with_a_tilde_is_in_the_home(monkeypatch, tmp_path):
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.setenv("IOMNAV_CACHE_DIR", "~/scenes")
+    assert cache_folder(SimulatorConfig()).parent == tmp_path / "scenes"
+
+
+# -- interrupted runs -------------------------------------------------------------------------------
+
+def test_sigkill_while_a_checkpoint_is_written_resumes_without_duplicate_evaluations(tmp_path):
+    run = tmp_path / "run"
+    code, output = _signal_at(tmp_path, "save", 2, signal.SIGKILL, _train_argv(run))  # checkpoint 256, after eval 192
+    assert code == -signal.SIGKILL, output
+    assert _logged_steps(run) == [64, 128, 192]
+    assert [p.name for p in checkpoints_newest_first(run / "checkpoints")] == ["model_128.zip"]
+    assert main(_train_argv(run)) == 0  # resumes from step 128: evaluation 192 is done again, not twice
+    assert _logged_steps(run) == [64, 128, 192, 256, 320]
+
+
+def test_sigint_during_an_evaluation_redoes_it_on_resume(tmp_path):
+    run = tmp_path / "run"
+    code, output = _signal_at(tmp_path, "evaluation", 2, signal.SIGINT, _train_argv(run, timesteps=256))
+    assert code == 130 and "Interrupted: saved" in output and "model_128.zip" in output, output
+    assert _logged_steps(run) == [64]
+    assert main(_train_argv(run, timesteps=256)) == 0
+    assert _logged_steps(run) == [64, 128, 192, 256]
+
+
+def test_sigkill_while_model_zip_is_written_leaves_the_checkpoints_in_charge(tmp_path, capsys):
+    run = tmp_path / "run"
+    code, output = _signal_at(tmp_path, "save", 3, signal.SIGKILL, _train_argv(run, timesteps=256))  # model.zip
+    assert code == -signal.SIGKILL, output
+    assert not (run / "model.zip").exists()
+    model, _, _ = load_run_model(run)
+    assert model.num_timesteps == 256
+    (run / "model.zip").write_bytes((run / "checkpoints" / "model_256.zip").read_bytes()[:500])  # as an old version left it
+    with pytest.warns(RuntimeWarning, match="Skipped .*model.zip.*loaded .*model_256.zip"):
+        assert load_run_model(run)[0].num_timesteps == 256
+    assert main(["evaluate", str(run), "--episodes", "1", "--repeats", "1", "--split", "val", "--out", str(tmp_path / "ev")]) == 0
+
+
+def test_sigint_during_imitation_says_what_happened(tmp_path):
+    run = tmp_path / "run"
+    code, output = _signal_at(tmp_path, "imitation", 1, signal.SIGINT, _train_argv(run, timesteps=64, imitation=2))
+    assert code == 130 and "Interrupted during imitation pre-training" in output and "same command again" in output, output
+    assert not (run / "imitation.zip").exists()
+
+
+def test_damaged_run_files_are_named(tmp_path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "run.json").write_text('{"run_dir": "x", "alg')
+    with pytest.raises(ValueError, match=f"{run / 'run.json'} is damaged"):
+        read_settings(run)
+    (run / "run.json").write_text(json.dumps({"run_dir": str(run), "colour": "blue"}))
+    with pytest.raises(ValueError, match=r"run.json field option\(s\) \['colour'\]"):
+        read_settings(run)
+    records = [{"timesteps": 64, "sr": 0.5, "spl": 0.2, "collisions": 1.0}] * 2
+    (run / "evaluations.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records) + '{"timesteps": 19')
+    assert main(["plot", "curves", str(run), "--out", str(tmp_path / "plots")]) == 0
+    (run / "evaluations.jsonl").write_text('{"timest\n' + json.dumps(records[0]) + "\n")
+    with pytest.raises(ValueError, match="evaluations.jsonl line 1"):
+        read_evaluations(run / "evaluations.jsonl")
+
+
+# -- shared study storage ---------------------------------------------------------------------------
+
+def test_hostile_study_entries_cannot_leave_out_or_run_code(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / "evilrow.yml").write_text(
+        "ObjectNav-IOM-v0:\n  policy: MultiInputPolicy\n  n_timesteps: 64\n"
+        "  policy_kwargs: \"__import__('pathlib').Path('PWNED').touch() or dict()\"\n")
+    out = tmp_path / "a" / "b" / "c" / "out"
+    study = load_study(StorageSettings(str(tmp_path / "journal.log"), "hostile"))
+    study.enqueue_trial({}, user_attrs={"row": "../../../../elsewhere/evilrow", "seed": 0})
+    study.optimize(ablation_objective(AblationSettings(out_dir=str(out)), study), n_trials=1, catch=(Exception,))
+    assert study.trials[0].state == TrialState.FAIL
+    assert not (tmp_path / "PWNED").exists() and not (tmp_path / "a").exists()
+
+    settings = TuneSettings(out_dir=str(out), conf_file=TINY, timesteps=64)
+    study.enqueue_trial({}, user_attrs={"run_dir": str(elsewhere)})  # an old attribute: no longer read
+    assert trial_run_dir(settings, "hostile", study.ask()) == out / "hostile" / "trial_1"
+    for folder in ("../../escape", "/somewhere", "trial_2/../../x", 7):
+        study.enqueue_trial({}, user_attrs={"run_folder": folder})
+        with pytest.raises(ValueError, match="not trial_<n>: refused"):
+            trial_run_dir(settings, "hostile", study.ask())
+
+
+def test_evaluate_name_cannot_leave_out(tmp_path, capsys):
+    start = time.monotonic()
+    assert main(["evaluate", "oracle", "--name", "../escape", "--episodes", "1", "--out", str(tmp_path / "ev")]) == 2
+    assert "plain name" in capsys.readouterr().err and time.monotonic() - start < 5
+    assert not list(tmp_path.rglob("escape*"))
+
+
+# -- AI2-THOR player start --------------------------------------------------------------------------
+
+@pytest.mark.parametrize("fault, timeout", [("exit", 20.0), ("hang", 3.0)])
+def test_a_dying_or_hanging_player_fails_fast_with_its_cause(fault, timeout, tmp_path, monkeypatch):
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.setenv("STAND_IN_FAULT", fault)
+    player = write_launcher(tmp_path)
+    start, cpu = time.monotonic(), time.process_time()
+    expected = "exited with code 3 while starting" if fault == "exit" else "did not start scene .* within start_timeout=3 s"
+    with pytest.raises(ThorSetupError, match=f"{expected}.*unity.log.*Player.log"):
+        make_thor_loader(local_executable_path=str(player), require_display=False, start_timeout=timeout)("FloorPlan405")
+    elapsed = time.monotonic() - start
+    assert (elapsed < timeout / 2) if fault == "exit" else (timeout <= elapsed < timeout + 5)  # the exit: not waited out
+    assert time.process_time() - cpu < 1.0  # no spinning on a closed pipe
+
+
+# -- env misuse --------------------------------------------------------------------------------------
+
+def test_step_after_the_end_is_refused_until_reset():
+    env = ObjectNavEnv(scenes=["FloorPlan401"], max_steps=3)
+    env.reset(seed=0)
+    for _ in range(3):
+        *_, terminated, truncated, info = env.step(0)
+    assert truncated and info["episode_metrics"]["path_length"] == 3
+    with pytest.raises(RuntimeError, match="episode has ended.*reset"):
+        env.step(0)
+    env.reset(seed=1)
+    *_, terminated, _, info = env.step(5)
+    assert terminated and info["episode_metrics"]["path_length"] == 1
+    with pytest.raises(RuntimeError, match="episode has ended"):
+        env.step(5)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"room_types": []}, "room_types must be a non-empty list"),
+    ({"targets": []}, "targets must be a non-empty list"),
+    ({"confidence_noise": -1}, "confidence_noise .* must be >= 0"),
+    ({"confidence_noise": float("nan")}, "confidence_noise .* must be >= 0"),
+    ({"image_rays": 2.5}, "image_rays must be a whole number"),
+    ({"max_depth": float("inf") * 0}, "max_depth must be positive"),
+])
+def test_bad_env_arguments_are_refused_up_front(kwargs, message):
+    start = time.monotonic()
+    with pytest.raises(ValueError, match=message):
+        ObjectNavEnv(**kwargs)
+    assert time.monotonic() - start < 1.0
