@@ -145,7 +145,12 @@ def train(settings: TrainSettings, progress_bar: bool = True) -> BaseAlgorithm:
                 model.set_parameters(str(run_dir / IMITATION_CHECKPOINT), device="cpu")
                 print(f"Loaded imitation weights from {run_dir / IMITATION_CHECKPOINT}")
             elif settings.imitation is not None:
-                _imitation_phase(model, settings, env_kwargs, run_dir)
+                try:
+                    _imitation_phase(model, settings, env_kwargs, run_dir)
+                except KeyboardInterrupt:
+                    print(f"\nInterrupted during imitation pre-training: nothing of it is kept ({IMITATION_CHECKPOINT} is "
+                          "written when it ends); run the same command again to start it over.", file=sys.stderr)
+                    raise
         callbacks = CallbackList([
             *config.callbacks,
             CheckpointEveryCallback(settings.checkpoint_freq, checkpoints),
@@ -168,15 +173,6 @@ def train(settings: TrainSettings, progress_bar: bool = True) -> BaseAlgorithm:
 
 
 def _imitation_phase(model: BaseAlgorithm, settings: TrainSettings, env_kwargs: dict[str, Any], run_dir: Path) -> None:
-    try:
-        _imitate(model, settings, env_kwargs, run_dir)
-    except KeyboardInterrupt:
-        print(f"\nInterrupted during imitation pre-training: nothing of it is kept ({IMITATION_CHECKPOINT} is written when "
-              "it ends); run the same command again to start it over.", file=sys.stderr)
-        raise
-
-
-def _imitate(model: BaseAlgorithm, settings: TrainSettings, env_kwargs: dict[str, Any], run_dir: Path) -> None:
     config = ImitationConfig(**settings.imitation)
     env = ObjectNavEnv(**env_kwargs)
     with tqdm(total=config.episodes, desc="expert episodes") as bar:
