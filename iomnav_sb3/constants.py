@@ -1,4 +1,4 @@
-"""Task constants shared by every backend: actions, categories, motion grid (see NOTES.md)."""
+"""Task constants shared by every backend: actions, categories, motion grid (see docs/method.md)."""
 
 from __future__ import annotations
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 from iomnav_sb3.envs import ObjectNavEnv
 from iomnav_sb3.envs.scene_graph import SceneGraph
 from iomnav_sb3.envs.simulator import SimulatorConfig, compile_layout
@@ -29,3 +31,22 @@ def state_at(scene: SceneGraph, x: float, z: float, yaw: int, horizon: int = 0) 
         if tuple(float(v) for v in pose) == (x, z, float(yaw), float(horizon)):
             return state
     raise KeyError((x, z, yaw, horizon))
+
+
+EXPECTED_WARNING = "unconventional shape"  # SB3's note on 2-D Box keys, which our extractor handles
+TWO_D_KEYS = {"iom", "target_memory", "objects"}
+
+
+def check_env_allowing_2d_keys(env) -> None:
+    """SB3's and gymnasium's env checkers pass with no warning but SB3's note on our 2-D Box keys."""
+    from gymnasium.utils.env_checker import check_env as gym_check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        sb3_check_env(env, warn=True)
+        gym_check_env(env, skip_render_check=env.render_mode is None)
+    unexpected = [str(w.message) for w in caught if EXPECTED_WARNING not in str(w.message)]
+    assert unexpected == []
+    flagged = {str(w.message).split()[2] for w in caught if EXPECTED_WARNING in str(w.message)}
+    assert flagged <= TWO_D_KEYS

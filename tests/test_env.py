@@ -15,29 +15,25 @@ from stable_baselines3.common.vec_env import SubprocVecEnv
 import iomnav_sb3
 from iomnav_sb3.constants import ACTIONS, DONE, MOVE_AHEAD, NUM_CATEGORIES
 from iomnav_sb3.envs import ObjectNavEnv
+from helpers import check_env_allowing_2d_keys
 
 SMALL = dict(scenes=["FloorPlan401", "FloorPlan402"])
-EXPECTED_WARNING = "unconventional shape"  # SB3's note on 2-D Box keys, which our extractor handles
+# Every env this package registers (as MiniGrid's tests walk its registry), each on its default split's first scene.
+ENV_IDS = sorted(spec.id for spec in gym.registry.values() if str(spec.entry_point).startswith("iomnav_sb3"))
 
 
-def _run_checkers(env_id: str, **kwargs) -> None:
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        sb3_check_env(gym.make(env_id, **kwargs).unwrapped, warn=True)
-        gym_check_env(gym.make(env_id, **kwargs).unwrapped, skip_render_check=False)
-    unexpected = [str(w.message) for w in caught if EXPECTED_WARNING not in str(w.message)]
-    assert unexpected == []
-    flagged = {str(w.message).split()[2] for w in caught if EXPECTED_WARNING in str(w.message)}
-    assert flagged <= {"iom", "target_memory", "objects"}
+def first_scene(env_id: str) -> list[str]:
+    return gym.make(env_id).unwrapped.scene_names[:1]
 
 
-@pytest.mark.parametrize("env_id, kwargs", [
-    ("ObjectNav-IOM-v0", SMALL),
-    ("ObjectNav-IOM-v0", dict(SMALL, render_mode="rgb_array", reward="sparse")),
-    ("ObjectNav-IOM-RoboTHOR-v0", dict(scenes=["FloorPlan_Val1_1"])),
-])
+def test_the_registry_holds_the_package_envs():
+    assert set(ENV_IDS) == set(iomnav_sb3.ENV_IDS)
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+@pytest.mark.parametrize("kwargs", [{}, dict(render_mode="rgb_array", reward="sparse")])
 def test_passes_sb3_and_gymnasium_checkers(env_id, kwargs):
-    _run_checkers(env_id, **kwargs)
+    check_env_allowing_2d_keys(gym.make(env_id, scenes=first_scene(env_id), **kwargs).unwrapped)
 
 
 def test_registered_ids_make_with_defaults():

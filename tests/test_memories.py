@@ -1,4 +1,4 @@
-"""The IOM and target-memory update rules (NOTES.md), on the memories and through the env."""
+"""The IOM and target-memory update rules (docs/method.md), on the memories and through the env."""
 
 import numpy as np
 import pytest

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import iomnav_sb3  # noqa: F401  (registers the environments)
+from helpers import check_env_allowing_2d_keys
 from iomnav_sb3.constants import LOOK_DOWN, LOOK_UP, MOVE_AHEAD, ROTATE_LEFT, ROTATE_RIGHT
 from iomnav_sb3.envs.offline import OfflineDataError, export_scene, load_offline_scene, make_offline_loader
 from iomnav_sb3.envs.offline.export import main as export_main
@@ -219,18 +220,6 @@ def test_older_per_category_detection_file_gives_the_same_detections(scene_copy)
 
 
 # ---------------------------------------------------------------------------------------- contracts
-def _check_with_only_the_unconventional_warning(env):
-    from gymnasium.utils.env_checker import check_env as gym_check_env
-    from stable_baselines3.common.env_checker import check_env as sb3_check_env
-
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        sb3_check_env(env)
-        gym_check_env(env)
-    unexpected = [str(w.message) for w in caught if "unconventional" not in str(w.message)]
-    assert not unexpected, unexpected
-
-
 def test_offline_env_passes_sb3_and_gymnasium_checks(data_dir):
     env = gym.make("ObjectNav-IOM-v0", scenes=[SCENE], backend="offline", data_dir=str(data_dir)).unwrapped
-    _check_with_only_the_unconventional_warning(env)
+    check_env_allowing_2d_keys(env)

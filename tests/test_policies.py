@@ -687,3 +687,40 @@ def test_fast_predict_matches_sb3(env, algo, policy, sb3_class):
             if states is not None:  # lstm_cell against the LSTM call: equal up to float rounding
                 for ours, expected_state in zip(states, expected_states, strict=True):
                     np.testing.assert_allclose(ours, expected_state, rtol=1e-5, atol=1e-6)
+
+
+def test_shared_lstm_critic_sends_no_gradient_into_the_actor_lstm():
+    """With shared_lstm the critic reads the actor's LSTM output detached (as the parent does): the value
+    alone gives the LSTM no gradient, on a SequenceBatch and on a padded batch."""
+    model = RecurrentPPO(IOMLstmPolicy, make_vec_env(make_env, n_envs=2, seed=0), n_steps=32, batch_size=32,
+                         policy_kwargs=dict(shared_lstm=True, enable_critic_lstm=False), seed=0, device="cpu")
+    model.learn(64, callback=FastSequenceBuffer())
+    policy = model.policy
+    for sequence_batches in (True, False):
+        (data, *_) = minibatches(model.rollout_buffer, 32, sequence_batches)
+        policy.zero_grad()
+        values, log_prob, _ = policy.evaluate_actions(data.observations, data.actions.long().flatten(),
+                                                      data.lstm_states, data.episode_starts)
+        values.sum().backward()
+        assert all(p.grad is None or (p.grad == 0).all() for p in policy.lstm_actor.parameters())
+        assert policy.value_net.weight.grad.abs().sum() > 0
+        policy.zero_grad()
+        log_prob.sum().backward()  # while the action head's loss does reach it
+        assert any(p.grad.abs().sum() > 0 for p in policy.lstm_actor.parameters())
+
+
+def test_same_seed_same_training():
+    """Two runs with one seed (RecurrentPPO with our buffer and policy) end with identical weights and
+    rollouts; another seed does not (as SB3's test_deterministic)."""
+    def trained(seed: int) -> RecurrentPPO:
+        model = RecurrentPPO(IOMLstmPolicy, make_vec_env(make_env, n_envs=2, seed=seed), n_steps=32, batch_size=32,
+                             n_epochs=2, seed=seed, device="cpu")
+        return model.learn(128, callback=FastSequenceBuffer())
+
+    first, second, other = trained(0), trained(0), trained(1)
+    for a, b in zip(first.policy.state_dict().values(), second.policy.state_dict().values(), strict=True):
+        assert th.equal(a, b)
+    assert not all(th.equal(a, b) for a, b in zip(first.policy.state_dict().values(),
+                                                   other.policy.state_dict().values(), strict=True))
+    env = make_env()
+    assert rollout_actions(first, env) == rollout_actions(second, env)

@@ -10,6 +10,7 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
+from helpers import check_env_allowing_2d_keys
 from stand_in_player import write_launcher
 
 import iomnav_sb3  # noqa: F401  (registers the environments)
@@ -132,15 +133,7 @@ def test_env_resets_steps_collides_and_ends_on_done(env):
 
 
 def test_thor_env_passes_sb3_and_gymnasium_checks(env):
-    from gymnasium.utils.env_checker import check_env as gym_check_env
-    from stable_baselines3.common.env_checker import check_env as sb3_check_env
-
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        sb3_check_env(env.unwrapped)
-        gym_check_env(env.unwrapped)
-    unexpected = [str(w.message) for w in caught if "unconventional" not in str(w.message)]
-    assert not unexpected, unexpected
+    check_env_allowing_2d_keys(env.unwrapped)
 
 
 # ---------------------------------------------------------------------------------------- setup errors

@@ -38,23 +38,22 @@ class ObjectNavEnv(gym.Env):
     D_t); ``target_mask``; ``pose`` (x, z from the episode start in metres, yaw, pitch in radians);
     ``iom_mask`` (1 for the filled IOM rows); ``goal`` (one-hot target category).
 
-    Args:
-        dataset: ``"ithor"`` or ``"robothor"``: which scene names ``split`` means.
-        split: ``"train"``, ``"val"`` or ``"test"`` (ignored when ``scenes`` is given).
-        scenes: explicit scene names to draw episodes from.
-        room_types: restrict an iTHOR split to these room types.
-        targets: restrict target categories to these names.
-        reward: ``"iom"`` (the paper's RM) or ``"sparse"`` (the baseline).
-        max_steps: step limit; None: 100, or 200 in living rooms and apartments.
-        iom_rows: e, rows of the implicit obstacle map.
-        iom_retention: ``"nearest"`` (the paper) or ``"recent"`` (the reference code).
-        memory_size: tau, rows of the target memory.
-        memory_eviction: ``"farthest"`` (the paper) or ``"fifo"`` (the reference code).
-        confidence_threshold: C, detections above it enter the target memory.
-        backend: ``"procedural"`` (embedded simulator), another name in ``backends.BACKENDS``, or a
-            function from scene name to ``Scene`` (then ``scenes`` names are passed to it as they are).
-        render_mode: None or ``"rgb_array"`` (a top-down picture).
-        **backend_options: passed to the backend (for ``procedural``: ``SimulatorConfig`` fields).
+    :param dataset: ``"ithor"`` or ``"robothor"``: which scene names ``split`` means.
+    :param split: ``"train"``, ``"val"`` or ``"test"`` (ignored when ``scenes`` is given).
+    :param scenes: explicit scene names to draw episodes from.
+    :param room_types: restrict an iTHOR split to these room types.
+    :param targets: restrict target categories to these names.
+    :param reward: ``"iom"`` (the paper's RM) or ``"sparse"`` (the baseline).
+    :param max_steps: step limit; None: 100, or 200 in living rooms and apartments.
+    :param iom_rows: e, rows of the implicit obstacle map.
+    :param iom_retention: ``"nearest"`` (the paper) or ``"recent"`` (the reference code).
+    :param memory_size: tau, rows of the target memory.
+    :param memory_eviction: ``"farthest"`` (the paper) or ``"fifo"`` (the reference code).
+    :param confidence_threshold: C, detections above it enter the target memory.
+    :param backend: ``"procedural"`` (embedded simulator), another name in ``backends.BACKENDS``, or a
+        function from scene name to ``Scene`` (then ``scenes`` names are passed to it as they are).
+    :param render_mode: None or ``"rgb_array"`` (a top-down picture).
+    :param backend_options: passed to the backend (for ``procedural``: ``SimulatorConfig`` fields).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}

@@ -17,13 +17,12 @@ SUCCESS_REWARD = 5.0
 class StepOutcome:
     """What one step did, as the reward functions need it.
 
-    Attributes:
-        moved: a MoveAhead changed the agent's position.
-        collided: a MoveAhead was blocked.
-        success: Done was issued with the target visible.
-        target_found: the target had entered the target memory before this step.
-        approached: the distance to the nearest target instance decreased.
-        escaped_obstacle: a MoveAhead succeeded from a position whose IOM row holds an impassable heading.
+    :param moved: a MoveAhead changed the agent's position.
+    :param collided: a MoveAhead was blocked.
+    :param success: Done was issued with the target visible.
+    :param target_found: the target had entered the target memory before this step.
+    :param approached: the distance to the nearest target instance decreased.
+    :param escaped_obstacle: a MoveAhead succeeded from a position whose IOM row holds an impassable heading.
     """
 
     moved: bool

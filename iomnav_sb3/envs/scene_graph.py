@@ -51,24 +51,23 @@ class FeatureTable(Protocol):
 class SceneGraph:
     """A scene as tables indexed by state id (N states, C = 22 target categories).
 
-    Attributes:
-        name: scene name, e.g. ``FloorPlan1``.
-        room_type: ``kitchen``, ``living_room``, ``bedroom``, ``bathroom`` or ``apartment``.
-        poses: (N, 4) float32 of x, z (metres), yaw and horizon (degrees).
-        next_state: (N, 5) int32 successor per motion action (Done excluded); itself when it fails.
-        image: per-state image features, ``image[state]`` of shape ``image_shape``.
-        image_shape: shape of one state's image features.
-        detections: (N, C, 5) float32 best detection per category: bbox x1, y1, x2, y2 divided by the
-            300-pixel frame size, then confidence; all zeros where nothing is detected.
-        visible: (N, C) bool, AI2-THOR visibility of any instance of the category.
-        target_distance: (N, C) float32 Euclidean distance (m) from the state's position to the
-            nearest instance of the category; ``inf`` where the scene has none.
-        layout: backend-specific geometry used only for rendering (None where unknown).
-        image_high: upper bound of the image features (their lower bound is 0).
-        optimal_length: (N, C) int32 states on the shortest path to a state where the category is
-            visible, the Done step included (edges + 1); ``UNREACHABLE`` (0) where there is none.
-        optimal_action: (N, C) int8 first action of a shortest path (Done where visible); -1 where
-            unreachable.
+    :param name: scene name, e.g. ``FloorPlan1``.
+    :param room_type: ``kitchen``, ``living_room``, ``bedroom``, ``bathroom`` or ``apartment``.
+    :param poses: (N, 4) float32 of x, z (metres), yaw and horizon (degrees).
+    :param next_state: (N, 5) int32 successor per motion action (Done excluded); itself when it fails.
+    :param image: per-state image features, ``image[state]`` of shape ``image_shape``.
+    :param image_shape: shape of one state's image features.
+    :param detections: (N, C, 5) float32 best detection per category: bbox x1, y1, x2, y2 divided by the
+        300-pixel frame size, then confidence; all zeros where nothing is detected.
+    :param visible: (N, C) bool, AI2-THOR visibility of any instance of the category.
+    :param target_distance: (N, C) float32 Euclidean distance (m) from the state's position to the
+        nearest instance of the category; ``inf`` where the scene has none.
+    :param layout: backend-specific geometry used only for rendering (None where unknown).
+    :param image_high: upper bound of the image features (their lower bound is 0).
+    :param optimal_length: (N, C) int32 states on the shortest path to a state where the category is
+        visible, the Done step included (edges + 1); ``UNREACHABLE`` (0) where there is none.
+    :param optimal_action: (N, C) int8 first action of a shortest path (Done where visible); -1 where
+        unreachable.
     """
 
     name: str

@@ -1,4 +1,4 @@
-"""Scene names, room types and the train/val/test splits of the offline codebases (NOTES.md)."""
+"""Scene names, room types and the train/val/test splits of the offline codebases (docs/method.md)."""
 
 from __future__ import annotations
 

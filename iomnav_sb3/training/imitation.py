@@ -30,15 +30,14 @@ from iomnav_sb3.policies import IOMLstmPolicy, SequenceBatch
 class ImitationConfig:
     """Settings of imitation pre-training (defaults: those used for the committed results).
 
-    Attributes:
-        episodes: expert episodes to collect.
-        exploration: share of steps that take a random motion action instead of the expert's.
-        bump: probability of a blocked MoveAhead where the agent faces an obstacle (0: an expert that
-            never collides).
-        epochs: passes over the collected episodes.
-        batch_episodes: episodes per gradient step (padded to the longest).
-        learning_rate: Adam learning rate.
-        seed: seed of the episodes and the exploration.
+    :param episodes: expert episodes to collect.
+    :param exploration: share of steps that take a random motion action instead of the expert's.
+    :param bump: probability of a blocked MoveAhead where the agent faces an obstacle (0: an expert that
+        never collides).
+    :param epochs: passes over the collected episodes.
+    :param batch_episodes: episodes per gradient step (padded to the longest).
+    :param learning_rate: Adam learning rate.
+    :param seed: seed of the episodes and the exploration.
     """
 
     episodes: int = 3000

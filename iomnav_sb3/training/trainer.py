@@ -1,5 +1,6 @@
 """``iomnav train``: optional imitation pre-training, then RecurrentPPO (or PPO) from a zoo config,
-with SubprocVecEnv across cores, val-split evaluation in TensorBoard, checkpoints and resume."""
+with the envs stepped in-process (``vec_env="subproc"`` for slow backends), val-split evaluation in
+TensorBoard, checkpoints and resume."""
 
 from __future__ import annotations
 

@@ -15,17 +15,16 @@ from iomnav_sb3.envs.options import checked_horizons, from_options
 class SimulatorConfig:
     """Perception settings; a scene is a pure function of its name and this config.
 
-    Attributes:
-        visibility_distance: AI2-THOR visibility range (m): in view, unoccluded and this close.
-        horizons: camera horizons (degrees, positive looks down), consecutive ``HORIZON_STEP`` apart.
-        camera_height: metres above the floor.
-        field_of_view: horizontal and vertical field of view (degrees), AI2-THOR's default 90.
-        image_rays: rays across the field of view in the ``image`` features.
-        max_depth: metres; a ray that hits nothing closer reads 1.0.
-        detection_range: metres; the simulated detector sees no farther.
-        miss_rate: probability that the detector misses a detectable instance (fixed per state).
-        false_positive_rate: per state and absent category, probability of a spurious box.
-        confidence_noise: standard deviation of the (per state fixed) confidence noise.
+    :param visibility_distance: AI2-THOR visibility range (m): in view, unoccluded and this close.
+    :param horizons: camera horizons (degrees, positive looks down), consecutive ``HORIZON_STEP`` apart.
+    :param camera_height: metres above the floor.
+    :param field_of_view: horizontal and vertical field of view (degrees), AI2-THOR's default 90.
+    :param image_rays: rays across the field of view in the ``image`` features.
+    :param max_depth: metres; a ray that hits nothing closer reads 1.0.
+    :param detection_range: metres; the simulated detector sees no farther.
+    :param miss_rate: probability that the detector misses a detectable instance (fixed per state).
+    :param false_positive_rate: per state and absent category, probability of a spurious box.
+    :param confidence_noise: standard deviation of the (per state fixed) confidence noise.
     """
 
     visibility_distance: float = VISIBILITY_DISTANCE

@@ -33,22 +33,21 @@ class ThorSetupError(RuntimeError):
 class ThorConfig:
     """Options of the live AI2-THOR backend (``backend="thor"``).
 
-    Attributes:
-        local_executable_path: a Unity player to run (skips ai2thor's build lookup and download).
-        platform: ``Linux64`` (X display) or ``CloudRendering`` (Vulkan, headless) for a build in the
-            ai2thor cache; None tries CloudRendering, then Linux64.
-        x_display: X display for Linux64, e.g. ``:0``; default ``$DISPLAY``.
-        require_display: check the X display before starting (False for players that need none,
-            such as the test stand-in; they are started with ``DISPLAY=x_display or :0``).
+    :param local_executable_path: a Unity player to run (skips ai2thor's build lookup and download).
+    :param platform: ``Linux64`` (X display) or ``CloudRendering`` (Vulkan, headless) for a build in the
+        ai2thor cache; None tries CloudRendering, then Linux64.
+    :param x_display: X display for Linux64, e.g. ``:0``; default ``$DISPLAY``.
+    :param require_display: check the X display before starting (False for players that need none,
+        such as the test stand-in; they are started with ``DISPLAY=x_display or :0``).
         width, height: frame size in pixels.
-        horizons: camera horizons the agent may take (LookDown / LookUp beyond them fail).
-        visibility_distance: AI2-THOR's ``visibilityDistance`` (m).
-        encoder: ``fallback`` (8 x 8 RGB means, no dependency) or ``resnet18`` (torchvision).
-        resnet_weights: a local ResNet18 state-dict file for ``encoder="resnet18"`` (never downloaded).
-        image: ResNet18 output, ``pooled`` (512) or ``map`` (25088, flattened 512 x 7 x 7).
-        start_timeout: seconds to wait for the player to connect and load the first scene.
-        action_timeout: seconds to wait for any one answer of the player.
-        check_timeout: seconds allowed to each pre-start check (e.g. connecting to the X display).
+    :param horizons: camera horizons the agent may take (LookDown / LookUp beyond them fail).
+    :param visibility_distance: AI2-THOR's ``visibilityDistance`` (m).
+    :param encoder: ``fallback`` (8 x 8 RGB means, no dependency) or ``resnet18`` (torchvision).
+    :param resnet_weights: a local ResNet18 state-dict file for ``encoder="resnet18"`` (never downloaded).
+    :param image: ResNet18 output, ``pooled`` (512) or ``map`` (25088, flattened 512 x 7 x 7).
+    :param start_timeout: seconds to wait for the player to connect and load the first scene.
+    :param action_timeout: seconds to wait for any one answer of the player.
+    :param check_timeout: seconds allowed to each pre-start check (e.g. connecting to the X display).
     """
 
     local_executable_path: str | None = None
