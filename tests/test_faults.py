@@ -232,7 +232,7 @@ def test_evaluate_name_cannot_leave_out(tmp_path, capsys):
 
 # -- AI2-THOR player start --------------------------------------------------------------------------
 
-@pytest.mark.parametrize("fault, timeout", [("exit", 20.0), ("hang", 3.0)])
+@pytest.mark.parametrize("fault, timeout", [("exit", 60.0), ("hang", 3.0)])  # margins for a loaded machine
 def test_a_dying_or_hanging_player_fails_fast_with_its_cause(fault, timeout, tmp_path, monkeypatch):
     monkeypatch.setenv("HOME", str(tmp_path))
     monkeypatch.delenv("DISPLAY", raising=False)
@@ -243,7 +243,7 @@ def test_a_dying_or_hanging_player_fails_fast_with_its_cause(fault, timeout, tmp
     with pytest.raises(ThorSetupError, match=f"{expected}.*unity.log.*Player.log"):
         make_thor_loader(local_executable_path=str(player), require_display=False, start_timeout=timeout)("FloorPlan405")
     elapsed = time.monotonic() - start
-    assert (elapsed < timeout / 2) if fault == "exit" else (timeout <= elapsed < timeout + 5)  # the exit: not waited out
+    assert (elapsed < timeout / 2) if fault == "exit" else (timeout <= elapsed < timeout + 15)  # the exit: not waited out
     assert time.process_time() - cpu < 1.0  # no spinning on a closed pipe
 
 

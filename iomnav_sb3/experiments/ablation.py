@@ -9,6 +9,7 @@ unfinished jobs and skips finished ones.
 
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -125,6 +126,11 @@ def run_ablation(settings: AblationSettings, rows: list[str], seeds: list[int], 
     return write_comparison(settings, rows, seeds)
 
 
+def _mean_over_seeds(reports: list[dict[str, Any]], key: str, check: str | None = None) -> float:
+    """Mean of ``key`` over the seeds' reports: of the protocol's mean, or of a check's figures."""
+    return float(np.mean([(report["checks"][check] if check else report["mean"])[key] for report in reports]))
+
+
 def _check_lines(settings: AblationSettings, rows: list[str], seeds: list[int]) -> list[str]:
     """The failure figures and the checks per row (mean over seeds; see :mod:`iomnav_sb3.evaluation.checks`)."""
     lines = [
@@ -140,9 +146,7 @@ def _check_lines(settings: AblationSettings, rows: list[str], seeds: list[int]) 
         if not reports:
             continue
 
-        def mean(key: str, source: str | None = None) -> float:
-            return float(np.mean([(r["checks"][source] if source else r["mean"])[key] for r in reports]))
-
+        mean = functools.partial(_mean_over_seeds, reports)
         timeouts = " / ".join(f"{100 * mean(f'ending_timeout_{kind}'):.1f}" for kind in ("collision_loop", "spinning", "wandering"))
         sampled = f"{100 * mean('sr', 'sampled'):.2f} / {mean('collisions', 'sampled'):.2f}"
         zeroed = "—"

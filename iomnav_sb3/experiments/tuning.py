@@ -16,6 +16,8 @@ resumes it from the checkpoints in its run folder (when run folders are on share
 
 from __future__ import annotations
 
+import functools
+
 import json
 import os
 import re
@@ -270,7 +272,7 @@ def tune_objective(settings: TuneSettings, study_name: str):
         for step in range(1, settings.n_evaluations + 1):
             chunk = replace(train_settings, timesteps=train_settings.timesteps * step // settings.n_evaluations)
             model = train(chunk, progress_bar=False)
-            report = evaluate(lambda: ModelAgent(model, run_dir.name), "val", settings.per_room_type,
+            report = evaluate(functools.partial(ModelAgent, model, run_dir.name), "val", settings.per_room_type,
                               settings.repeats, env_kwargs=env_kwargs)
             score = report["mean"][settings.metric]
             trial.report(score, step)

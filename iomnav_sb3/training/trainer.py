@@ -96,8 +96,9 @@ def _check_resumable(run_dir: Path, settings: TrainSettings) -> None:
     if previous is None:
         return
     stored, current = asdict(previous), json.loads(settings.to_json())
-    stored.pop("timesteps")
-    current.pop("timesteps")
+    for free in ("timesteps", "run_dir"):  # a run may be extended, and its folder moved or named another way
+        stored.pop(free)
+        current.pop(free)
     if stored != current:
         raise ValueError(f"{run_dir} holds a run with other settings ({run_dir / RUN_FILE}); choose another --out or the same settings to resume.")
 
@@ -185,7 +186,7 @@ def _imitation_phase(model: BaseAlgorithm, settings: TrainSettings, env_kwargs: 
         losses = pretrain(model.policy, episodes, config, progress=report)
     held_out = collect_expert_episodes(env, ImitationConfig(**{**asdict(config), "episodes": 100, "seed": config.seed + 1}))
     accuracy = expert_accuracy(model.policy, held_out)
-    print(f"Imitation: losses per epoch {[round(l, 3) for l in losses]}, accuracy on 100 held-out episodes {accuracy:.3f}")
+    print(f"Imitation: losses per epoch {[round(loss, 3) for loss in losses]}, accuracy on 100 held-out episodes {accuracy:.3f}")
     write_text_atomic(run_dir / "imitation.json", json.dumps({"losses": losses, "held_out_accuracy": accuracy, "config": asdict(config)}, indent=1))
     save_model(model, run_dir / IMITATION_CHECKPOINT)
 
