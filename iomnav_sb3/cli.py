@@ -1,26 +1,80 @@
-"""The ``iomnav`` command line: train, evaluate, ablate, plot, and the AI2-THOR data tools."""
+"""The iomnav command line: train, evaluate, ablate, tune, plot, and the AI2-THOR data tools.
+
+Only the chosen command's options are built, and each command imports what it needs when it runs,
+so that ``iomnav --help`` answers at once.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-import yaml
+from iomnav_sb3.constants import EPISODES_PER_ROOM_TYPE, REFERENCE_AGENTS
 
-from iomnav_sb3.evaluation.episodes import EPISODES_PER_ROOM_TYPE
-from iomnav_sb3.training.imitation import ImitationConfig
+SPLITS = ("train", "val", "test")
+DISTRIBUTED_MODULES = ("optuna", "psycopg2")
+DISTRIBUTED_HINT = "install the distributed extra: pip install 'iomnav-sb3[distributed]'"
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """Help that shows each option's default, except where there is none to show."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        help_text = action.help or ""
+        if action.default in (None, False, argparse.SUPPRESS) or "default" in help_text or not action.option_strings:
+            return help_text
+        default = " ".join(map(str, action.default)) if isinstance(action.default, list) else action.default
+        return f"{help_text} (default: {default})" if help_text else f"(default: {default})"
+
+
+def whole_number(minimum: int, meaning: str = "") -> Callable[[str], int]:
+    """An argparse type: an integer of at least ``minimum``.
+
+    :param minimum: the smallest value accepted.
+    :param meaning: what ``minimum`` means, said in the error (for example "0: no imitation").
+    """
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if value < minimum:
+            hint = f" ({meaning})" if meaning else ""
+            raise argparse.ArgumentTypeError(f"must be at least {minimum}{hint}, got {value}")
+        return value
+
+    parse.__name__ = f"whole number >= {minimum}"
+    return parse
+
+
+def share(text: str) -> float:
+    """An argparse type: a number in [0, 1)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text!r}") from None
+    if not 0.0 <= value < 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1), got {value}")
+    return value
+
+
+POSITIVE = whole_number(1)
+SEED = whole_number(0, "seeds are non-negative")
 
 
 def _key_values(pairs: list[str] | None) -> dict[str, Any]:
     """``["reward=sparse", "iom_rows=8"]`` -> ``{"reward": "sparse", "iom_rows": 8}`` (YAML values)."""
+    import yaml
+
     result = {}
     for pair in pairs or []:
         key, sep, value = pair.partition("=")
         if not sep or not key:
-            raise SystemExit(f"error: expected KEY=VALUE, got {pair!r}")
+            raise ValueError(f"expected KEY=VALUE, got {pair!r}")
         result[key] = yaml.safe_load(value)
     return result
 
@@ -31,54 +85,97 @@ def _imitation(args: argparse.Namespace) -> dict[str, Any] | None:
     return {"episodes": args.imitation_episodes, "epochs": args.imitation_epochs, "exploration": args.exploration}
 
 
+def home_of(model: str) -> Path:
+    """Where a model's outputs go unless ``--out`` says otherwise: its run folder (the folder of a
+    ``.zip`` or ``.json`` file), or ``runs/<name>`` for a reference policy.
+
+    :param model: a run folder, a file in one, or a reference policy's name.
+    """
+    if model in REFERENCE_AGENTS:
+        return Path("runs") / model
+    path = Path(model)
+    return path.parent if path.suffix in (".zip", ".json") else path
+
+
 def _add_training_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--env", default="ObjectNav-IOM-v0", help="registered env id")
-    parser.add_argument("--timesteps", type=int, default=None, help="RL steps (default: the config's n_timesteps)")
-    parser.add_argument("--n-envs", type=int, default=None, help="parallel envs (default: the config's n_envs)")
-    parser.add_argument("--vec-env", default="dummy", choices=("dummy", "subproc"), help="subproc: one process per env (for slow backends)")
-    parser.add_argument("--imitation-episodes", type=int, default=ImitationConfig.episodes, help="expert episodes for pre-training (0: none)")
-    parser.add_argument("--imitation-epochs", type=int, default=ImitationConfig.epochs)
-    parser.add_argument("--exploration", type=float, default=ImitationConfig.exploration, help="share of random actions in expert episodes")
+    from iomnav_sb3.training.imitation import ImitationConfig  # loads torch: only for the commands that train
+
+    parser.add_argument("--env", default="ObjectNav-IOM-v0", choices=("ObjectNav-IOM-v0", "ObjectNav-IOM-RoboTHOR-v0"),
+                        help="registered env id")
+    parser.add_argument("--timesteps", type=whole_number(0, "0: imitation only"), default=None,
+                        help="RL steps (default: the config's n_timesteps; 0: imitation pre-training only)")
+    parser.add_argument("--n-envs", type=POSITIVE, default=None, help="parallel envs (default: the config's n_envs)")
+    parser.add_argument("--vec-env", default="dummy", choices=("dummy", "subproc"),
+                        help="dummy: envs stepped in this process (fastest for the embedded simulator); subproc: one process per env (for slow backends)")
+    parser.add_argument("--imitation-episodes", type=whole_number(0, "0: no imitation"), default=ImitationConfig.episodes,
+                        help="expert episodes for imitation pre-training (0: none)")
+    parser.add_argument("--imitation-epochs", type=POSITIVE, default=ImitationConfig.epochs,
+                        help="passes of imitation pre-training over the expert episodes")
+    parser.add_argument("--exploration", type=share, default=ImitationConfig.exploration,
+                        help="share of random motion actions in expert episodes, in [0, 1)")
 
 
 def _add_run_arguments(parser: argparse.ArgumentParser, config_help: str, out: str, out_help: str) -> None:
     """Options of a command that trains from a zoo config into a folder."""
-    parser.add_argument("--algo", default="ppo_lstm", choices=("ppo_lstm", "ppo"))
+    parser.add_argument("--algo", default="ppo_lstm", choices=("ppo_lstm", "ppo"), help="ppo_lstm: RecurrentPPO + IOMLstmPolicy; ppo: PPO + IOMMultiInputPolicy")
     parser.add_argument("--conf-file", default=None, help=f"{config_help} (default: zoo_configs/<algo>.yml)")
     parser.add_argument("--out", default=out, help=out_help)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=SEED, default=0, help="seed of the envs, the weights and the imitation episodes")
     _add_training_arguments(parser)
 
 
-def _add_protocol_arguments(parser: argparse.ArgumentParser, default_episodes: int) -> None:
-    parser.add_argument("--split", default="test", choices=("train", "val", "test"))
-    parser.add_argument("--episodes", type=int, default=default_episodes, help="episodes per room type")
-    parser.add_argument("--repeats", type=int, default=3, help="runs on different fixed episode lists, averaged")
+def _add_protocol_arguments(parser: argparse.ArgumentParser, default_episodes: int, default_repeats: int = 3) -> None:
+    parser.add_argument("--split", default="test", choices=SPLITS, help="scenes to evaluate on")
+    parser.add_argument("--episodes", type=POSITIVE, default=default_episodes, help="episodes per room type")
+    parser.add_argument("--repeats", type=POSITIVE, default=default_repeats, help="runs on different fixed episode lists, averaged")
 
 
 def _add_storage_arguments(parser: argparse.ArgumentParser, study_name: str, storage_default: str | None) -> None:
     parser.add_argument("--storage", default=storage_default,
                         help="Optuna storage shared by the workers: postgresql://user:password@host/db, or a journal file path (one machine)")
-    parser.add_argument("--study-name", default=study_name)
-    parser.add_argument("--heartbeat-interval", type=int, default=60, help="seconds between a running trial's heartbeats (database storage)")
-    parser.add_argument("--grace-period", type=int, default=180, help="seconds without heartbeat before a trial is failed and retried")
-    parser.add_argument("--max-retry", type=int, default=3, help="retries of a trial whose worker died")
+    parser.add_argument("--study-name", default=study_name, help="the study's name in the storage")
+    parser.add_argument("--heartbeat-interval", type=POSITIVE, default=60, help="seconds between a running trial's heartbeats (database storage)")
+    parser.add_argument("--grace-period", type=POSITIVE, default=180, help="seconds without heartbeat before a trial is failed and retried")
+    parser.add_argument("--max-retry", type=whole_number(0), default=3, help="retries of a trial whose worker died")
 
 
-def _storage(args: argparse.Namespace):
+def _storage(args: argparse.Namespace) -> Any:
     from iomnav_sb3.experiments.tuning import StorageSettings
 
     return StorageSettings(args.storage, args.study_name, args.heartbeat_interval, args.grace_period, args.max_retry)
 
 
-def _progress(total: int, description: str):
+def _progress(total: int, description: str) -> Any:
     from tqdm import tqdm
 
     return tqdm(total=total, desc=description, unit="ep")
 
 
+def _evaluate_and_report(factory: Callable[[], Any], name: str, env_kwargs: dict[str, Any], out: Path, split: str,
+                         episodes: int, repeats: int, seed: int = 0) -> None:
+    """Run the protocol, print the captioned table and write ``<out>/<name>.json`` and ``.md``.
+
+    :param factory: makes a fresh agent for each run.
+    :param name: the method's name in the table and of the files.
+    :param env_kwargs: the env settings of the agent.
+    :param out: the output folder.
+    :param split: scenes to evaluate on.
+    :param episodes: episodes per room type.
+    :param repeats: runs on the episode lists of seeds ``seed``, ``seed + 1``, ...
+    :param seed: seed of the first episode list.
+    """
+    from iomnav_sb3.evaluation import evaluate, report_markdown, write_report
+
+    rooms = 1 if env_kwargs.get("dataset") == "robothor" else 4
+    with _progress(episodes * rooms * repeats, f"evaluating {name} on {split}") as bar:
+        report = evaluate(factory, split, episodes, repeats, seed=seed, env_kwargs=env_kwargs, progress=bar.update)
+    json_path, md_path = write_report(report, name, out)
+    print(report_markdown(name, report))
+    print(f"Wrote {json_path} and {md_path}")
+
+
 def cmd_train(args: argparse.Namespace) -> None:
-    from iomnav_sb3.evaluation import ModelAgent, evaluate, markdown_table, write_report
+    from iomnav_sb3.evaluation import ModelAgent
     from iomnav_sb3.training.trainer import TrainSettings, env_kwargs_of, train
 
     settings = TrainSettings(
@@ -94,35 +191,28 @@ def cmd_train(args: argparse.Namespace) -> None:
         sys.exit(130)
     print(f"Saved {Path(args.out) / 'model.zip'}")
     if args.evaluate:
-        env_kwargs = env_kwargs_of(settings)
-        rooms = 1 if "RoboTHOR" in args.env else 4
-        with _progress(args.evaluate * rooms * args.repeats, f"evaluating on {args.split}") as bar:
-            report = evaluate(lambda: ModelAgent(model), args.split, args.evaluate, args.repeats, env_kwargs=env_kwargs, progress=bar.update)
-        write_report(report, "evaluation", args.out)
-        print(markdown_table({Path(args.out).name: report}))
+        name = Path(args.out).resolve().name
+        _evaluate_and_report(lambda: ModelAgent(model, name), name, env_kwargs_of(settings), Path(args.out), args.split,
+                             args.evaluate, args.repeats)
 
 
 def cmd_evaluate(args: argparse.Namespace) -> None:
-    from iomnav_sb3.evaluation import REFERENCE_AGENTS, ModelAgent, evaluate, markdown_table, reference_agent, write_report
-    from iomnav_sb3.training.trainer import load_run_model
-
-    env_kwargs = _key_values(args.env_kwarg)
     if args.model in REFERENCE_AGENTS:
+        from iomnav_sb3.evaluation import reference_agent
+
         name = args.name or args.model
-        env_kwargs = {"dataset": args.dataset, **env_kwargs}
+        env_kwargs = {"dataset": args.dataset, **_key_values(args.env_kwarg)}
         factory = lambda: reference_agent(args.model, args.seed)  # noqa: E731
     else:
+        from iomnav_sb3.evaluation import ModelAgent
+        from iomnav_sb3.training.trainer import load_run_model
+
         model, model_env_kwargs, _ = load_run_model(args.model)
-        path = Path(args.model).resolve()
-        name = args.name or (path.parent.name if path.suffix == ".zip" else path.name)
-        env_kwargs = {**model_env_kwargs, **env_kwargs}
+        name = args.name or home_of(args.model).resolve().name
+        env_kwargs = {**model_env_kwargs, **_key_values(args.env_kwarg)}
         factory = lambda: ModelAgent(model, name)  # noqa: E731
-    rooms = 1 if env_kwargs.get("dataset") == "robothor" else 4
-    with _progress(args.episodes * rooms * args.repeats, f"evaluating {name}") as bar:
-        report = evaluate(factory, args.split, args.episodes, args.repeats, seed=args.seed, env_kwargs=env_kwargs, progress=bar.update)
-    json_path, md_path = write_report(report, name, args.out)
-    print(markdown_table({name: report}))
-    print(f"Wrote {json_path} and {md_path}")
+    out = Path(args.out) if args.out else home_of(args.model)
+    _evaluate_and_report(factory, name, env_kwargs, out, args.split, args.episodes, args.repeats, args.seed)
 
 
 def cmd_ablate(args: argparse.Namespace) -> None:
@@ -158,97 +248,159 @@ def cmd_tune(args: argparse.Namespace) -> None:
 def cmd_plot(args: argparse.Namespace) -> None:
     from iomnav_sb3.experiments import plots
 
-    outputs = plots.PLOTS[args.kind](args)
-    for path in outputs:
+    if args.out is None:
+        args.out = str(home_of(args.inputs[0]) / "plots")
+    for path in plots.PLOTS[args.kind](args):
         print(f"Wrote {path}")
 
 
-def cmd_export_offline(argv: list[str]) -> int:
-    from iomnav_sb3.envs.offline.export import main
+def _train_options(parser: argparse.ArgumentParser) -> None:
+    _add_run_arguments(parser, "zoo config", "runs/default", "run folder (rerun the same command to resume)")
+    parser.add_argument("--env-kwarg", action="append", metavar="KEY=VALUE", help="override an env kwarg (repeatable)")
+    parser.add_argument("--policy-kwarg", action="append", metavar="KEY=VALUE", help="override a policy kwarg (repeatable)")
+    parser.add_argument("--eval-freq", type=POSITIVE, default=20_000, help="steps between val-split evaluations (TensorBoard, evaluations.jsonl)")
+    parser.add_argument("--eval-episodes", type=POSITIVE, default=10, help="val episodes per room type at each evaluation")
+    parser.add_argument("--checkpoint-freq", type=POSITIVE, default=20_000, help="steps between checkpoints in <out>/checkpoints")
+    parser.add_argument("--torch-threads", type=POSITIVE, default=1, help="torch threads (one trains fastest on small CPUs)")
+    parser.add_argument("--evaluate", type=whole_number(0, "0: no evaluation"), default=0, metavar="N",
+                        help="afterwards, evaluate on N episodes per room type into <out>/<run name>.json and .md (0: no evaluation)")
+    parser.add_argument("--split", default="test", choices=SPLITS, help="split of --evaluate")
+    parser.add_argument("--repeats", type=POSITIVE, default=1, help="runs of --evaluate on different episode lists")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
-    return main(argv)
+
+def _evaluate_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("model", help="a run folder, a model .zip, or 'random' / 'oracle'")
+    _add_protocol_arguments(parser, EPISODES_PER_ROOM_TYPE)
+    parser.add_argument("--dataset", default="ithor", choices=("ithor", "robothor"), help="dataset of a reference policy (a model uses its own)")
+    parser.add_argument("--seed", type=SEED, default=0, help="seed of the first episode list (run r uses seed + r)")
+    parser.add_argument("--env-kwarg", action="append", metavar="KEY=VALUE", help="override an env kwarg (repeatable)")
+    parser.add_argument("--name", default=None, help="name in the table and of the output files (default: the run folder's name)")
+    parser.add_argument("--out", default=None, help="folder for <name>.json and <name>.md (default: the run folder; runs/<name> for random/oracle)")
 
 
-def cmd_crawl_thor(argv: list[str]) -> int:
-    from iomnav_sb3.envs.thor.crawl import main
+def _ablate_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--rows", nargs="+", default=None, help="rows (default: every file in zoo_configs/ablations)")
+    parser.add_argument("--seeds", nargs="+", type=SEED, default=[0, 1, 2], help="training seeds of each row")
+    parser.add_argument("--out", default="runs/ablation", help="folder of comparison.md and the runs/<row>_seed<n> run folders")
+    _add_training_arguments(parser)
+    _add_protocol_arguments(parser, EPISODES_PER_ROOM_TYPE)
+    parser.add_argument("--eval-freq", type=POSITIVE, default=50_000, help="steps between val evaluations and checkpoints")
+    _add_storage_arguments(parser, "iomnav-ablation", None)
 
-    return main(argv)
+
+def _tune_options(parser: argparse.ArgumentParser) -> None:
+    _add_run_arguments(parser, "base zoo config", "runs/tune", "trial run folders: <out>/<study name>/trial_<n>")
+    parser.add_argument("--metric", default="sr", choices=("sr", "spl"), help="val-split figure to maximise")
+    _add_protocol_arguments(parser, 10, default_repeats=1)
+    parser.add_argument("--n-trials", type=POSITIVE, default=20, help="trials this worker runs")
+    parser.add_argument("--n-evaluations", type=POSITIVE, default=1, help="val evaluations per trial (reported; pruning)")
+    parser.add_argument("--sampler", default="tpe", choices=("tpe", "random"), help="Optuna sampler")
+    parser.add_argument("--pruner", default="median", choices=("median", "none"), help="Optuna pruner")
+    parser.add_argument("--fixed", action="append", metavar="PARAM=VALUE", help="a hyperparameter not to sample (repeatable)")
+    _add_storage_arguments(parser, "iomnav-tune", "runs/tune/optuna.log")
 
 
-PASS_THROUGH = {"export-offline": cmd_export_offline, "crawl-thor": cmd_crawl_thor}
+PLOT_KINDS = {
+    "trajectory": "top-down pictures of episodes: path, start, end, collisions and the IOM's headings (Fig. 7); --gif adds an animation",
+    "attention": "NTMA's mean attention weight by memory age (Fig. 6)",
+    "collisions": "collisions per episode by room type, one bar per evaluation JSON file (Fig. 5)",
+    "curves": "val-split SR, SPL and collisions against training steps, one line per run folder",
+}
+PLOT_OUT_HELP = "output folder (default: plots/ in the folder of the first input; runs/<name>/plots for random/oracle)"
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="iomnav", description=__doc__)
-    commands = parser.add_subparsers(dest="command", required=True)
+def _plot_options(parser: argparse.ArgumentParser) -> None:
+    kinds = parser.add_subparsers(dest="kind", required=True, metavar="KIND")
+    for kind, help_text in PLOT_KINDS.items():
+        sub = kinds.add_parser(kind, help=help_text, description=help_text, formatter_class=HelpFormatter)
+        if kind in ("trajectory", "attention"):
+            sub.add_argument("inputs", nargs=1, metavar="model",
+                             help="a run folder or model .zip" + (", or 'random' / 'oracle'" if kind == "trajectory" else ""))
+            sub.add_argument("--split", default="test", choices=SPLITS, help="scenes of the episodes")
+            sub.add_argument("--seed", type=SEED, default=0, help="seed of the evaluation episode list")
+            sub.add_argument("--count", type=POSITIVE, default=3 if kind == "trajectory" else 20, help="episodes")
+        if kind == "trajectory":
+            sub.add_argument("--episode", type=whole_number(0), default=0, help="first episode of the (filtered) list")
+            sub.add_argument("--room-type", default=None, choices=("kitchen", "living_room", "bedroom", "bathroom"),
+                             help="only episodes in this room type")
+            sub.add_argument("--min-length", type=whole_number(1), default=5,
+                             help="only episodes whose shortest path L* has at least this many actions (the paper's long episodes: 5)")
+            sub.add_argument("--gif", action="store_true", help="also write an animated GIF of each episode, the IOM filling in")
+        if kind == "collisions":
+            sub.add_argument("inputs", nargs="+", metavar="report", help="evaluation JSON files")
+        if kind == "curves":
+            sub.add_argument("inputs", nargs="+", metavar="run", help="run folders")
+        sub.add_argument("--out", default=None, help=PLOT_OUT_HELP)
 
-    train = commands.add_parser("train", help="imitation pre-training, then RecurrentPPO with our policy")
-    _add_run_arguments(train, "zoo config", "runs/default", "run folder (rerun the same command to resume)")
-    train.add_argument("--env-kwarg", action="append", metavar="KEY=VALUE", help="override an env kwarg")
-    train.add_argument("--policy-kwarg", action="append", metavar="KEY=VALUE", help="override a policy kwarg")
-    train.add_argument("--eval-freq", type=int, default=20_000, help="steps between val-split evaluations")
-    train.add_argument("--eval-episodes", type=int, default=10, help="val episodes per room type at each evaluation")
-    train.add_argument("--checkpoint-freq", type=int, default=20_000)
-    train.add_argument("--torch-threads", type=int, default=1)
-    train.add_argument("--evaluate", type=int, default=0, metavar="N", help="afterwards, evaluate on N episodes per room type")
-    train.add_argument("--split", default="test", choices=("train", "val", "test"), help="split of --evaluate")
-    train.add_argument("--repeats", type=int, default=1, help="runs of --evaluate")
-    train.add_argument("--no-progress", action="store_true")
-    train.set_defaults(func=cmd_train)
 
-    evaluate = commands.add_parser("evaluate", help="the paper's protocol for a model or a reference policy")
-    evaluate.add_argument("model", help="a run folder, a model .zip, or 'random' / 'oracle'")
-    _add_protocol_arguments(evaluate, EPISODES_PER_ROOM_TYPE)
-    evaluate.add_argument("--dataset", default="ithor", choices=("ithor", "robothor"), help="for reference policies")
-    evaluate.add_argument("--seed", type=int, default=0, help="seed of the first episode list")
-    evaluate.add_argument("--env-kwarg", action="append", metavar="KEY=VALUE")
-    evaluate.add_argument("--name", default=None, help="name in the table and of the output files")
-    evaluate.add_argument("--out", default="results/evaluations")
-    evaluate.set_defaults(func=cmd_evaluate)
+def _pass_through(module: str) -> Callable[[list[str]], int]:
+    def run(argv: list[str]) -> int:
+        import importlib
 
-    ablate = commands.add_parser("ablate", help="train and evaluate the paper's ablation rows over seeds")
-    ablate.add_argument("--rows", nargs="+", default=None, help="rows (default: all files in zoo_configs/ablations)")
-    ablate.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    ablate.add_argument("--out", default="results/ablation")
-    _add_training_arguments(ablate)
-    _add_protocol_arguments(ablate, EPISODES_PER_ROOM_TYPE)
-    ablate.add_argument("--eval-freq", type=int, default=50_000, help="steps between val evaluations and checkpoints")
-    _add_storage_arguments(ablate, "iomnav-ablation", None)
-    ablate.set_defaults(func=cmd_ablate)
+        return importlib.import_module(module).main(argv)
 
-    tune = commands.add_parser("tune", help="Optuna study of PPO/RecurrentPPO hyperparameters, val-split SR or SPL")
-    _add_run_arguments(tune, "base zoo config", "runs/tune", "trial run folders: <out>/<study name>/trial_<n>")
-    tune.add_argument("--metric", default="sr", choices=("sr", "spl"))
-    tune.add_argument("--episodes", type=int, default=10, help="val episodes per room type")
-    tune.add_argument("--repeats", type=int, default=1)
-    tune.add_argument("--n-trials", type=int, default=20, help="trials this worker runs")
-    tune.add_argument("--n-evaluations", type=int, default=1, help="val evaluations per trial (reported; pruning)")
-    tune.add_argument("--sampler", default="tpe", choices=("tpe", "random"))
-    tune.add_argument("--pruner", default="median", choices=("median", "none"))
-    tune.add_argument("--fixed", action="append", metavar="PARAM=VALUE", help="a hyperparameter not to sample")
-    _add_storage_arguments(tune, "iomnav-tune", "runs/tune/optuna.log")
-    tune.set_defaults(func=cmd_tune)
+    return run
 
-    plot = commands.add_parser("plot", help="PNG figures: trajectory, attention, collisions, curves")
-    from iomnav_sb3.experiments.plots import add_plot_arguments
 
-    add_plot_arguments(plot)
-    plot.set_defaults(func=cmd_plot)
+# name: (help, add the options, run); a pass-through command parses its own options.
+COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None] | None, Callable[..., Any]]] = {
+    "train": ("imitation pre-training, then RecurrentPPO (or PPO) with the IOM/NTMA policy, into a run folder", _train_options, cmd_train),
+    "evaluate": ("the paper's protocol for a run or a reference policy: SR/SPL/SAE table, JSON and Markdown", _evaluate_options, cmd_evaluate),
+    "ablate": ("train and evaluate the paper's ablation rows over seeds, and a table beside the paper's figures", _ablate_options, cmd_ablate),
+    "tune": ("Optuna study of PPO/RecurrentPPO hyperparameters on val-split SR or SPL (needs the [distributed] extra)", _tune_options, cmd_tune),
+    "plot": ("PNG figures (and GIFs) of episodes, attention, collisions and learning curves", _plot_options, cmd_plot),
+    "export-offline": ("write embedded scenes in the offline AI2-THOR data format (docs/backends.md)", None,
+                       _pass_through("iomnav_sb3.envs.offline.export")),
+    "crawl-thor": ("crawl live AI2-THOR scenes into the offline data format (docs/backends.md)", None,
+                   _pass_through("iomnav_sb3.envs.thor.crawl")),
+}
 
-    for name in PASS_THROUGH:
-        commands.add_parser(name, help=f"see 'iomnav {name} --help'", add_help=False)
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``iomnav`` parser, with the options of ``command`` only (all commands are listed).
+
+    :param command: the command whose options to build; None: none (enough for ``iomnav --help``).
+    """
+    parser = argparse.ArgumentParser(prog="iomnav", description=__doc__.split("\n\n")[0], formatter_class=HelpFormatter,
+                                     epilog="'iomnav COMMAND --help' lists a command's options.")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (help_text, add_options, run) in COMMANDS.items():
+        sub = commands.add_parser(name, help=help_text, description=help_text, formatter_class=HelpFormatter,
+                                  add_help=add_options is not None)
+        if name == command and add_options is not None:
+            add_options(sub)
+            sub.set_defaults(func=run)
     return parser
 
 
+def _check(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Checks that involve more than one option."""
+    if args.command == "train" and args.timesteps == 0 and args.imitation_episodes == 0:
+        parser.error("--timesteps 0 with --imitation-episodes 0 trains nothing: give --timesteps N or --imitation-episodes N above 0")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``iomnav``; returns the exit status.
+
+    :param argv: the arguments (default: ``sys.argv[1:]``).
+    """
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] in PASS_THROUGH:
-        return PASS_THROUGH[argv[0]](argv[1:])
-    args = build_parser().parse_args(argv)
+    command = argv[0] if argv and argv[0] in COMMANDS else None
+    if command is not None and COMMANDS[command][1] is None:
+        return COMMANDS[command][2](argv[1:])
+    parser = build_parser(command)
+    args = parser.parse_args(argv)
+    _check(parser, args)
     try:
         args.func(args)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as error:
+        if error.name not in DISTRIBUTED_MODULES:
+            raise
+        print(f"error: iomnav {command} needs {error.name}: {DISTRIBUTED_HINT}", file=sys.stderr)
         return 2
     return 0
 

@@ -30,3 +30,6 @@ IOM_ROWS = 14  # e
 MEMORY_SIZE = 27  # tau
 
 ROOM_TYPES: tuple[str, ...] = ("kitchen", "living_room", "bedroom", "bathroom")
+
+EPISODES_PER_ROOM_TYPE = 250  # evaluation protocol: episodes per room type and run
+REFERENCE_AGENTS: tuple[str, ...] = ("random", "oracle")  # reference policies the evaluator knows

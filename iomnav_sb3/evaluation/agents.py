@@ -11,9 +11,9 @@ from typing import Protocol
 import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 
+from iomnav_sb3.constants import REFERENCE_AGENTS
 from iomnav_sb3.envs import ObjectNavEnv
 
-REFERENCE_AGENTS = ("random", "oracle")
 
 
 class Agent(Protocol):

@@ -5,11 +5,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from iomnav_sb3.constants import TARGET_CATEGORIES
+from iomnav_sb3.constants import EPISODES_PER_ROOM_TYPE, TARGET_CATEGORIES
 from iomnav_sb3.envs import ObjectNavEnv
 from iomnav_sb3.envs.scenes import parse_scene, split_scenes
 
-EPISODES_PER_ROOM_TYPE = 250
 SCENE_CHOICE_KWARGS = ("split", "scenes", "room_types")  # the protocol chooses the episodes itself
 
 
