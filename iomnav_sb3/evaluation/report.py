@@ -1,47 +1,104 @@
-"""Evaluation reports as JSON and Markdown tables (percentages, mean ± spread over runs)."""
+"""Evaluation reports as JSON and captioned Markdown tables (percentages, mean ± spread over runs)."""
 
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 PERCENT_KEYS = ("sr", "spl", "sae", "sr_long", "spl_long", "sae_long")
-HEADERS = ("SR", "SPL", "SAE", "SR L>=5", "SPL L>=5", "SAE L>=5", "collisions/ep", "s/ep")
+HEADERS = ("SR", "SPL", "SAE", "SR L>=5", "SPL L>=5", "SAE L>=5", "collisions/ep")
 
 
-def _cell(mean: dict[str, float], std: dict[str, float], key: str) -> str:
-    if key in PERCENT_KEYS:
-        return f"{100 * mean[key]:.2f} ± {100 * std[key]:.2f}"
-    return f"{mean[key]:.3f} ± {std[key]:.3f}" if key == "seconds_per_episode" else f"{mean[key]:.2f} ± {std[key]:.2f}"
+@contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """A temporary path beside ``path`` to write to; renamed to ``path`` once the block ends without
+    an error, so a crash never leaves half a file under the final name.
+
+    :param path: the file to write (its folder is created).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(f".{path.stem}.partial{path.suffix}")
+    try:
+        yield partial
+        partial.replace(path)
+    finally:
+        partial.unlink(missing_ok=True)
+
+
+def _cell(mean: dict[str, float], std: dict[str, float], key: str, spread: bool) -> str:
+    scale = 100 if key in PERCENT_KEYS else 1
+    text = f"{scale * mean[key]:.2f}"
+    return f"{text} ± {scale * std[key]:.2f}" if spread else text
 
 
 def markdown_rows(name: str, report: dict[str, Any], per_room_type: bool = True) -> list[str]:
-    """Table rows for one evaluated method: overall, then one per room type."""
-    keys = PERCENT_KEYS + ("collisions", "seconds_per_episode")
-    rows = [f"| {name} | all | " + " | ".join(_cell(report["mean"], report["std"], k) for k in keys) + " |"]
-    if per_room_type:
-        for room, figures in report["room_types"].items():
-            cells = [_cell(figures["mean"], figures["std"], k) if k in figures["mean"] else "" for k in keys]
-            rows.append(f"| {name} | {room} | " + " | ".join(cells) + " |")
-    return rows
+    """Table rows for one evaluated method: overall, then one per room type (± std over runs when
+    there are several runs).
+
+    :param name: the method's name in the first column.
+    :param report: an :func:`iomnav_sb3.evaluation.evaluate` report.
+    :param per_room_type: add a row per room type.
+    """
+    keys = PERCENT_KEYS + ("collisions",)
+    spread = report["repeats"] > 1
+    groups = [("all", report)] + (list(report["room_types"].items()) if per_room_type else [])
+    return [f"| {name} | {room} | " + " | ".join(_cell(figures["mean"], figures["std"], k, spread) for k in keys) + " |"
+            for room, figures in groups]
 
 
 def markdown_table(reports: dict[str, dict[str, Any]], per_room_type: bool = True) -> str:
-    """A Markdown table of several methods' reports (metrics in %, mean ± std over runs)."""
+    """A Markdown table of several methods' reports (metrics in %).
+
+    :param reports: method name -> report.
+    :param per_room_type: add a row per room type for each method.
+    """
     lines = ["| method | rooms | " + " | ".join(HEADERS) + " |", "|" + "---|" * (len(HEADERS) + 2)]
     for name, report in reports.items():
         lines += markdown_rows(name, report, per_room_type)
     return "\n".join(lines) + "\n"
 
 
+def caption(name: str, report: dict[str, Any]) -> str:
+    """What a report's table shows: method, split, episodes, runs, how actions were chosen, speed.
+
+    :param name: the method's name.
+    :param report: an :func:`iomnav_sb3.evaluation.evaluate` report.
+    """
+    rooms = len(report["room_types"])
+    repeats, seed = report["repeats"], report.get("seed", 0)
+    runs = (f"{repeats} runs on the episode lists of seeds {seed}-{seed + repeats - 1}, mean ± std over runs"
+            if repeats > 1 else f"1 run on the episode list of seed {seed}")
+    actions = "sampled" if not report.get("deterministic", True) else "deterministic"
+    return (f"**{name}** on the {report['split']} split ({report['dataset']}): {report['per_room_type']} episodes per room type "
+            f"x {rooms} room types = {report['per_room_type'] * rooms} episodes per run; {runs}; {actions} actions; "
+            f"{report['mean']['seconds_per_episode']:.3f} s per episode. SR, SPL, SAE in %; L>=5: episodes whose "
+            "shortest path takes 5 or more actions.")
+
+
+def report_markdown(name: str, report: dict[str, Any]) -> str:
+    """A report's caption and table, as printed and as written to ``<name>.md``.
+
+    :param name: the method's name.
+    :param report: an :func:`iomnav_sb3.evaluation.evaluate` report.
+    """
+    return caption(name, report) + "\n\n" + markdown_table({name: report})
+
+
 def write_report(report: dict[str, Any], name: str, out_dir: str | Path) -> tuple[Path, Path]:
-    """Write ``<name>.json`` (everything, episodes included) and ``<name>.md`` into ``out_dir``."""
+    """Write ``<name>.json`` (everything, episodes included) and ``<name>.md`` into ``out_dir``,
+    each through a temporary file.
+
+    :param report: an :func:`iomnav_sb3.evaluation.evaluate` report.
+    :param name: the method's name, in the table and as the files' name.
+    :param out_dir: the folder (created).
+    """
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    json_path, md_path = out / f"{name}.json", out / f"{name}.md"
-    json_path.write_text(json.dumps(report, indent=1))
-    header = (f"{report['split']} split ({report['dataset']}), {report['per_room_type']} episodes per room type, "
-              f"{report['repeats']} runs (mean ± std)\n\n")
-    md_path.write_text(header + markdown_table({name: report}))
-    return json_path, md_path
+    paths = out / f"{name}.json", out / f"{name}.md"
+    for path, text in zip(paths, (json.dumps(report, indent=1), report_markdown(name, report))):
+        with atomic_path(path) as partial:
+            partial.write_text(text)
+    return paths
