@@ -13,7 +13,9 @@ import yaml
 from rl_zoo3.exp_manager import ExperimentManager
 from rl_zoo3.utils import get_class_by_name
 
-PACKAGE_CONFIGS = Path(__file__).resolve().parents[2] / "zoo_configs"
+_PACKAGE = Path(__file__).resolve().parents[1]
+# An installed package holds a copy of the top-level zoo_configs/ (setup.py); a checkout has only that.
+PACKAGE_CONFIGS = next((p for p in (_PACKAGE / "zoo_configs", _PACKAGE.parent / "zoo_configs") if p.is_dir()), _PACKAGE.parent / "zoo_configs")
 
 
 @dataclass
@@ -48,7 +50,7 @@ def _callbacks(spec: Any) -> list[Any]:
 
 
 def resolve_config_path(conf_file: str | Path) -> Path:
-    """``conf_file`` as given, or relative to the repository's ``zoo_configs/``."""
+    """``conf_file`` as given, or relative to the package's ``zoo_configs/``."""
     path = Path(conf_file)
     if path.is_file():
         return path
