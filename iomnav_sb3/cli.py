@@ -15,6 +15,7 @@ from typing import Any
 from iomnav_sb3.constants import EPISODES_PER_ROOM_TYPE, REFERENCE_AGENTS
 
 SPLITS = ("train", "val", "test")
+EVALUATION_STEM = "evaluation"  # <run>/evaluation.json and .md: a run's evaluation in its own folder
 DISTRIBUTED_MODULES = ("optuna", "psycopg2")
 DISTRIBUTED_HINT = "install the distributed extra: pip install 'iomnav-sb3[distributed]'"
 
@@ -151,14 +152,15 @@ def _progress(total: int, description: str) -> Any:
     return tqdm(total=total, desc=description, unit="ep")
 
 
-def _evaluate_and_report(factory: Callable[[], Any], name: str, env_kwargs: dict[str, Any], out: Path, split: str,
+def _evaluate_and_report(factory: Callable[[], Any], name: str, env_kwargs: dict[str, Any], out: Path, stem: str, split: str,
                          episodes: int, repeats: int, seed: int = 0) -> None:
-    """Run the protocol, print the captioned table and write ``<out>/<name>.json`` and ``.md``.
+    """Run the protocol, print the captioned table and write ``<out>/<stem>.json`` and ``.md``.
 
     :param factory: makes a fresh agent for each run.
-    :param name: the method's name in the table and of the files.
+    :param name: the method's name in the table.
     :param env_kwargs: the env settings of the agent.
     :param out: the output folder.
+    :param stem: the output files' name.
     :param split: scenes to evaluate on.
     :param episodes: episodes per room type.
     :param repeats: runs on the episode lists of seeds ``seed``, ``seed + 1``, ...
@@ -169,7 +171,7 @@ def _evaluate_and_report(factory: Callable[[], Any], name: str, env_kwargs: dict
     rooms = 1 if env_kwargs.get("dataset") == "robothor" else 4
     with _progress(episodes * rooms * repeats, f"evaluating {name} on {split}") as bar:
         report = evaluate(factory, split, episodes, repeats, seed=seed, env_kwargs=env_kwargs, progress=bar.update)
-    json_path, md_path = write_report(report, name, out)
+    json_path, md_path = write_report(report, name, out, stem)
     print(report_markdown(name, report))
     print(f"Wrote {json_path} and {md_path}")
 
@@ -192,8 +194,8 @@ def cmd_train(args: argparse.Namespace) -> None:
     print(f"Saved {Path(args.out) / 'model.zip'}")
     if args.evaluate:
         name = Path(args.out).resolve().name
-        _evaluate_and_report(lambda: ModelAgent(model, name), name, env_kwargs_of(settings), Path(args.out), args.split,
-                             args.evaluate, args.repeats)
+        _evaluate_and_report(lambda: ModelAgent(model, name), name, env_kwargs_of(settings), Path(args.out), EVALUATION_STEM,
+                             args.split, args.evaluate, args.repeats)
 
 
 def cmd_evaluate(args: argparse.Namespace) -> None:
@@ -211,8 +213,8 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         name = args.name or home_of(args.model).resolve().name
         env_kwargs = {**model_env_kwargs, **_key_values(args.env_kwarg)}
         factory = lambda: ModelAgent(model, name)  # noqa: E731
-    out = Path(args.out) if args.out else home_of(args.model)
-    _evaluate_and_report(factory, name, env_kwargs, out, args.split, args.episodes, args.repeats, args.seed)
+    out, stem = (Path(args.out), name) if args.out else (home_of(args.model), EVALUATION_STEM)
+    _evaluate_and_report(factory, name, env_kwargs, out, stem, args.split, args.episodes, args.repeats, args.seed)
 
 
 def cmd_ablate(args: argparse.Namespace) -> None:
@@ -263,7 +265,7 @@ def _train_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint-freq", type=POSITIVE, default=20_000, help="steps between checkpoints in <out>/checkpoints")
     parser.add_argument("--torch-threads", type=POSITIVE, default=1, help="torch threads (one trains fastest on small CPUs)")
     parser.add_argument("--evaluate", type=whole_number(0, "0: no evaluation"), default=0, metavar="N",
-                        help="afterwards, evaluate on N episodes per room type into <out>/<run name>.json and .md (0: no evaluation)")
+                        help="afterwards, evaluate on N episodes per room type into <out>/evaluation.json and .md (0: no evaluation)")
     parser.add_argument("--split", default="test", choices=SPLITS, help="split of --evaluate")
     parser.add_argument("--repeats", type=POSITIVE, default=1, help="runs of --evaluate on different episode lists")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -275,8 +277,9 @@ def _evaluate_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", default="ithor", choices=("ithor", "robothor"), help="dataset of a reference policy (a model uses its own)")
     parser.add_argument("--seed", type=SEED, default=0, help="seed of the first episode list (run r uses seed + r)")
     parser.add_argument("--env-kwarg", action="append", metavar="KEY=VALUE", help="override an env kwarg (repeatable)")
-    parser.add_argument("--name", default=None, help="name in the table and of the output files (default: the run folder's name)")
-    parser.add_argument("--out", default=None, help="folder for <name>.json and <name>.md (default: the run folder; runs/<name> for random/oracle)")
+    parser.add_argument("--name", default=None, help="method name in the table (default: the run folder's name)")
+    parser.add_argument("--out", default=None,
+                        help="write <out>/<name>.json and .md (default: evaluation.json and .md in the run folder; in runs/<name> for random/oracle)")
 
 
 def _ablate_options(parser: argparse.ArgumentParser) -> None:

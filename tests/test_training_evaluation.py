@@ -100,10 +100,14 @@ def test_cli_train_evaluate_plot(tmp_path, capsys):
     assert code == 0
     output = capsys.readouterr().out
     assert "| run | all |" in output and (run / "evaluation.json").exists() and (run / "imitation.zip").exists()
+    assert "| run | all |" in (run / "evaluation.md").read_text()  # the method is named as printed
+    assert main(["evaluate", str(run / "model.zip"), "--episodes", "1", "--repeats", "2"]) == 0  # into the run folder
+    assert json.loads((run / "evaluation.json").read_text())["repeats"] == 2 and "0.00 ±" in (run / "evaluation.md").read_text()
     assert main(["evaluate", str(run), "--episodes", "2", "--repeats", "1", "--split", "val", "--out", str(tmp_path / "ev")]) == 0
     report = json.loads((tmp_path / "ev" / "run.json").read_text())
     assert report["split"] == "val" and len(report["runs"][0]["episodes"]) == 8
     assert main(["evaluate", "oracle", "--episodes", "2", "--repeats", "1", "--out", str(tmp_path / "ev")]) == 0
+    assert main(["plot", "curves", str(run)]) == 0 and (run / "plots" / "learning_curves.png").exists()  # beside the run
     plots = tmp_path / "plots"
     assert main(["plot", "trajectory", "oracle", "--count", "1", "--room-type", "bathroom", "--out", str(plots)]) == 0
     assert main(["plot", "curves", str(run), "--out", str(plots)]) == 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -30,6 +31,8 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
 
 
 def _cell(mean: dict[str, float], std: dict[str, float], key: str, spread: bool) -> str:
+    if math.isnan(mean[key]):
+        return "–"  # no episode of the kind (such as none with L* >= 5)
     scale = 100 if key in PERCENT_KEYS else 1
     text = f"{scale * mean[key]:.2f}"
     return f"{text} ± {scale * std[key]:.2f}" if spread else text
@@ -76,7 +79,7 @@ def caption(name: str, report: dict[str, Any]) -> str:
     return (f"**{name}** on the {report['split']} split ({report['dataset']}): {report['per_room_type']} episodes per room type "
             f"x {rooms} room types = {report['per_room_type'] * rooms} episodes per run; {runs}; {actions} actions; "
             f"{report['mean']['seconds_per_episode']:.3f} s per episode. SR, SPL, SAE in %; L>=5: episodes whose "
-            "shortest path takes 5 or more actions.")
+            "shortest path takes 5 or more actions; –: no such episode.")
 
 
 def report_markdown(name: str, report: dict[str, Any]) -> str:
@@ -88,16 +91,17 @@ def report_markdown(name: str, report: dict[str, Any]) -> str:
     return caption(name, report) + "\n\n" + markdown_table({name: report})
 
 
-def write_report(report: dict[str, Any], name: str, out_dir: str | Path) -> tuple[Path, Path]:
-    """Write ``<name>.json`` (everything, episodes included) and ``<name>.md`` into ``out_dir``,
+def write_report(report: dict[str, Any], name: str, out_dir: str | Path, stem: str | None = None) -> tuple[Path, Path]:
+    """Write ``<stem>.json`` (everything, episodes included) and ``<stem>.md`` into ``out_dir``,
     each through a temporary file.
 
     :param report: an :func:`iomnav_sb3.evaluation.evaluate` report.
-    :param name: the method's name, in the table and as the files' name.
+    :param name: the method's name in the table.
     :param out_dir: the folder (created).
+    :param stem: the files' name (default: ``name``).
     """
     out = Path(out_dir)
-    paths = out / f"{name}.json", out / f"{name}.md"
+    paths = out / f"{stem or name}.json", out / f"{stem or name}.md"
     for path, text in zip(paths, (json.dumps(report, indent=1), report_markdown(name, report))):
         with atomic_path(path) as partial:
             partial.write_text(text)
