@@ -25,7 +25,8 @@ class HelpFormatter(argparse.HelpFormatter):
 
     def _get_help_string(self, action: argparse.Action) -> str:
         help_text = action.help or ""
-        if action.default in (None, False, argparse.SUPPRESS) or "default" in help_text or not action.option_strings:
+        nothing = action.default is None or action.default is False or action.default == argparse.SUPPRESS
+        if nothing or "default" in help_text or not action.option_strings:
             return help_text
         default = " ".join(map(str, action.default)) if isinstance(action.default, list) else action.default
         return f"{help_text} (default: {default})" if help_text else f"(default: {default})"

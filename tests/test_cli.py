@@ -70,7 +70,7 @@ def test_every_option_explains_itself_and_shows_its_default():
             for action in parser._actions:
                 assert action.help, f"iomnav {name} {action.option_strings or action.dest} has no help"
     train_help = build_parser("train")._subparsers._group_actions[0].choices["train"].format_help()
-    assert "(default: 3000)" in train_help and "(default: runs/default)" in train_help
+    assert "(default: 3000)" in train_help and "(default: runs/default)" in train_help and "episodes (default: 0)" in train_help
 
 
 def test_top_level_help_and_light_commands_load_no_torch():
@@ -115,7 +115,8 @@ def test_tune_without_optuna_says_which_extra_to_install(in_tmp, monkeypatch, ca
     assert "pip install 'iomnav-sb3[distributed]'" in capsys.readouterr().err
 
 
-def test_wheel_ships_the_zoo_configs(tmp_path):
+def test_installed_wheel_trains_outside_the_repository(tmp_path):
+    """A wheel holds zoo_configs/ as iomnav_sb3/zoo_configs, and iomnav train finds them there."""
     subprocess.run([sys.executable, "-m", "pip", "wheel", str(ROOT), "--no-deps", "--no-build-isolation", "-q", "-w", str(tmp_path)],
                    check=True, capture_output=True, cwd=tmp_path)
     (wheel,) = tmp_path.glob("iomnav_sb3-*.whl")
@@ -123,3 +124,16 @@ def test_wheel_ships_the_zoo_configs(tmp_path):
     expected = {f"iomnav_sb3/zoo_configs/{p.relative_to(ROOT / 'zoo_configs').as_posix()}"
                 for p in (ROOT / "zoo_configs").rglob("*") if p.is_file() and "__pycache__" not in p.parts}
     assert shipped == expected
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", "--without-pip", str(venv)], check=True)
+    python = venv / "bin" / "python"
+    subprocess.run([sys.executable, "-m", "pip", "--python", str(python), "install", "--no-deps", "-q", str(wheel)],
+                   check=True, capture_output=True)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    where = subprocess.run([str(python), "-c", "import iomnav_sb3.training.zoo_config as z; print(z.PACKAGE_CONFIGS)"],
+                           cwd=elsewhere, check=True, capture_output=True, text=True).stdout.strip()
+    assert Path(where) == venv / "lib" / f"python{sys.version_info.major}.{sys.version_info.minor}" / "site-packages" / "iomnav_sb3" / "zoo_configs"
+    subprocess.run([str(venv / "bin" / "iomnav"), "train", "--out", "run", "--timesteps", "64", "--n-envs", "1",
+                    "--imitation-episodes", "0", "--no-progress"], cwd=elsewhere, check=True, capture_output=True)
+    assert (elsewhere / "run" / "model.zip").exists()
