@@ -25,6 +25,7 @@ from matplotlib.patches import Patch  # noqa: E402
 from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar  # noqa: E402
 from PIL import Image  # noqa: E402
 
+from iomnav_sb3.cli import home_of  # noqa: E402
 from iomnav_sb3.constants import HEADING_STEPS, NUM_HEADINGS, REFERENCE_AGENTS, TARGET_CATEGORIES  # noqa: E402
 from iomnav_sb3.envs import ObjectNavEnv  # noqa: E402
 from iomnav_sb3.envs.memories import IMPASSABLE, PASSABLE  # noqa: E402
@@ -44,7 +45,12 @@ def _agent(model: str) -> tuple[Agent, dict]:
     from iomnav_sb3.training.trainer import load_run_model
 
     loaded, env_kwargs, _ = load_run_model(model)
-    return ModelAgent(loaded, Path(model).name), env_kwargs
+    return ModelAgent(loaded, _name(model)), env_kwargs
+
+
+def _name(model: str) -> str:
+    """A model's name in titles: its run folder's (``runs/quick/model.zip``: quick)."""
+    return home_of(model).resolve().name
 
 
 def _play(agent: Agent, env: ObjectNavEnv, options: dict, on_step: Callable[[dict, dict, dict], None] | None = None) -> dict:
@@ -116,7 +122,7 @@ def plot_trajectory(args: argparse.Namespace) -> list[Path]:
         env.reset(options=spec.reset_options())
         record = EpisodeRecord(origin=np.asarray(env.scene.pose(env.state)[:2], dtype=float))
         metrics = _play(agent, env, spec.reset_options(), record.on_step)
-        scene = _Scene.of(env, spec, metrics, Path(model).name)
+        scene = _Scene.of(env, spec, metrics, _name(model))
         stem = f"trajectory_{spec.scene}_{spec.target}_{'success' if metrics['success'] else 'failure'}"
         paths.append(scene.save_png(record, Path(args.out) / f"{stem}.png"))
         if args.gif:
@@ -283,7 +289,7 @@ def plot_attention(args: argparse.Namespace) -> list[Path]:
     axis.bar(ages, [np.mean(weights_by_age[a]) for a in ages], color="#3a6fc8")
     axis.set_xlabel("memory age (rows newer than this one)")
     axis.set_ylabel("mean NTMA attention weight")
-    axis.set_title(f"NTMA attention by memory age ({Path(model).name}, {args.count} {args.split} episodes per room type)")
+    axis.set_title(f"NTMA attention by memory age ({_name(model)}, {args.count} {args.split} episodes per room type)")
     return [_save(figure, Path(args.out) / "attention_by_age.png")]
 
 
