@@ -53,7 +53,9 @@ def main() -> None:
     scenes = split_scenes("train")
     compile_times = precompute_seconds(scenes)
     values = np.array(list(compile_times.values()))
-    print(f"scene precompute: {len(values)} iTHOR train scenes, mean {values.mean():.3f} s, max {values.max():.3f} s, total {values.sum():.1f} s")
+    print(
+        f"scene precompute: {len(values)} iTHOR train scenes, mean {values.mean():.3f} s, max {values.max():.3f} s, total {values.sum():.1f} s"
+    )
     apartments = precompute_seconds(split_scenes("train", "robothor")[:5])
     print(f"scene precompute: 5 RoboTHOR apartments, mean {np.mean(list(apartments.values())):.3f} s")
     for env_id in ("ObjectNav-IOM-v0", "ObjectNav-IOM-RoboTHOR-v0"):
@@ -61,8 +63,10 @@ def main() -> None:
         env.unwrapped.load_scenes()  # compile outside the timed loop
         wrapped = steps_per_second(env, args.steps, args.seed)
         raw = steps_per_second(env.unwrapped, args.steps, args.seed)
-        print(f"{env_id}: {wrapped:,.0f} steps/s through gym.make, {raw:,.0f} steps/s unwrapped "
-              f"({wrapped / 20_000:.2f}x / {raw / 20_000:.2f}x the 20,000 steps/s goal)")
+        print(
+            f"{env_id}: {wrapped:,.0f} steps/s through gym.make, {raw:,.0f} steps/s unwrapped "
+            f"({wrapped / 20_000:.2f}x / {raw / 20_000:.2f}x the 20,000 steps/s goal)"
+        )
 
 
 if __name__ == "__main__":

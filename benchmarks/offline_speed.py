@@ -70,7 +70,10 @@ def per_state_reads(folder: Path, keys: list[str], rounds: int) -> dict[str, flo
     for _ in range(rounds):
         with h5py.File(folder / RESNET_FILE, "r") as resnet, h5py.File(folder / DETR_FILE, "r") as detr:
             tables = {
-                mode: (ResNetFeatureTable(folder.name, folder / RESNET_FILE, keys, mode), DetectionTable(folder.name, folder / DETR_FILE, keys))
+                mode: (
+                    ResNetFeatureTable(folder.name, folder / RESNET_FILE, keys, mode),
+                    DetectionTable(folder.name, folder / DETR_FILE, keys),
+                )
                 for mode in ("pooled", "map")
             }
             detections = DetectionTable(folder.name, folder / DETR_FILE, keys)
@@ -80,10 +83,15 @@ def per_state_reads(folder: Path, keys: list[str], rounds: int) -> dict[str, flo
                 "reference": lambda s: (resnet[keys[s]][()], detr[keys[s]][()]),
                 "reference detections": lambda s: detr[keys[s]][()],
                 "detections": detections.__getitem__,
-                **{mode: lambda s, image=image, found=found: (image[s], found[s]) for mode, (image, found) in tables.items()},
+                **{
+                    mode: lambda s, image=image, found=found: (image[s], found[s])
+                    for mode, (image, found) in tables.items()
+                },
             }
             first = _interleaved_us(readers, states)
-            warm = _interleaved_us({"reference": readers["reference"], "pooled": readers["pooled"], "map": readers["map"]}, states)
+            warm = _interleaved_us(
+                {"reference": readers["reference"], "pooled": readers["pooled"], "map": readers["map"]}, states
+            )
         figures = {**first, **{f"{name} warm": value for name, value in warm.items()}}
         best = {name: min(value, best.get(name, value)) for name, value in figures.items()}
     return best
@@ -91,13 +99,19 @@ def per_state_reads(folder: Path, keys: list[str], rounds: int) -> dict[str, flo
 
 def report_reads(label: str, figures: dict[str, float]) -> None:
     reference, warm = figures["reference"], figures["reference warm"]
-    print(f"{label}: raw h5py read {reference:.0f} us/state (image + detections; {warm:.0f} us on the second pass), "
-          f"{figures['reference detections']:.0f} us detections alone")
+    print(
+        f"{label}: raw h5py read {reference:.0f} us/state (image + detections; {warm:.0f} us on the second pass), "
+        f"{figures['reference detections']:.0f} us detections alone"
+    )
     detections = figures["detections"]
-    print(f"  detections, first visit: {detections:.0f} us ({figures['reference detections'] / detections:.2f}x the raw read)")
+    print(
+        f"  detections, first visit: {detections:.0f} us ({figures['reference detections'] / detections:.2f}x the raw read)"
+    )
     for mode in ("pooled", "map"):
         first, later = figures[mode], figures[f"{mode} warm"]
-        print(f"  {mode}: first visit {first:.0f} us ({reference / first:.2f}x), warm {later:.1f} us ({warm / later:.1f}x)")
+        print(
+            f"  {mode}: first visit {first:.0f} us ({reference / first:.2f}x), warm {later:.1f} us ({warm / later:.1f}x)"
+        )
 
 
 def main() -> None:
@@ -107,7 +121,9 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--states", type=int, default=500, help="states per scene for the per-state reads")
     parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds of per-state reads (the best counts)")
-    parser.add_argument("--data-dir", type=Path, help="offline data to read (default: export --scenes to a temporary folder)")
+    parser.add_argument(
+        "--data-dir", type=Path, help="offline data to read (default: export --scenes to a temporary folder)"
+    )
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as scratch:
         data_dir = args.data_dir or Path(scratch)
@@ -121,7 +137,9 @@ def main() -> None:
             load_offline_scene(data_dir / name)
         print(f"offline read: {len(args.scenes)} scene(s) in {time.perf_counter() - start:.2f} s")
         for name in args.scenes:
-            keys = [node["id"] for node in json.loads((data_dir / name / GRAPH_FILE).read_text())["nodes"]][: args.states]
+            keys = [node["id"] for node in json.loads((data_dir / name / GRAPH_FILE).read_text())["nodes"]][
+                : args.states
+            ]
             report_reads(f"{name}, files as written", per_state_reads(data_dir / name, keys, args.rounds))
             copy = _contiguous_copy(data_dir / name, keys, Path(scratch) / "contiguous" / name)
             report_reads(f"{name}, contiguous uncompressed copy", per_state_reads(copy, keys, args.rounds))

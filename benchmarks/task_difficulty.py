@@ -49,7 +49,9 @@ def main() -> None:
         print(f"  L* in [{low:>2}, {high:>4}): {count:5d} {'#' * int(60 * count / len(lengths))}")
     for room in sorted({e["room_type"] for e in episodes}):
         subset = summarize(e for e in episodes if e["room_type"] == room)
-        print(f"  {room:12s} random SR {100 * subset['sr']:.1f}%  L*>=5 share {100 * subset['episodes_long'] / subset['episodes']:.0f}%")
+        print(
+            f"  {room:12s} random SR {100 * subset['sr']:.1f}%  L*>=5 share {100 * subset['episodes_long'] / subset['episodes']:.0f}%"
+        )
 
 
 if __name__ == "__main__":

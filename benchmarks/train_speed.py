@@ -43,8 +43,13 @@ from iomnav_sb3.constants import DONE, ROTATE_RIGHT
 from iomnav_sb3.policies import FastSequenceBuffer, IOMLstmPolicy, IOMMultiInputPolicy, IOMNavExtractor
 
 # sb3-contrib's policy built as IOMLstmPolicy's defaults build it
-OUR_ARCHITECTURE = dict(features_extractor_class=IOMNavExtractor, net_arch=dict(pi=[], vf=[64]), lstm_hidden_size=64,
-                        enable_critic_lstm=False, optimizer_kwargs=dict(fused=True))
+OUR_ARCHITECTURE = dict(
+    features_extractor_class=IOMNavExtractor,
+    net_arch=dict(pi=[], vf=[64]),
+    lstm_hidden_size=64,
+    enable_critic_lstm=False,
+    optimizer_kwargs=dict(fused=True),
+)
 
 
 class NoDone(gym.ActionWrapper):
@@ -72,8 +77,9 @@ def inference_latency_ms(model: RecurrentPPO, env_id: str, episodes: int = 5) ->
         observations, state, done = [], None, False
         while not done:
             observations.append(obs)
-            action, state = model.predict(obs, state=state, episode_start=np.array([len(observations) == 1]),
-                                          deterministic=True)
+            action, state = model.predict(
+                obs, state=state, episode_start=np.array([len(observations) == 1]), deterministic=True
+            )
             obs, _, terminated, truncated, _ = env.step(int(action))
             done = terminated or truncated
         state, begin = None, time.perf_counter()
@@ -97,7 +103,12 @@ def main() -> None:
     wrapper = NoDone if args.long_episodes else None
     hyper = dict(n_steps=args.n_steps, batch_size=args.batch_size, n_epochs=args.n_epochs, seed=0, device="cpu")
     runs = {  # name: algorithm, policy, policy_kwargs, callback
-        "stock RecurrentPPO(MultiInputLstmPolicy, our architecture)": (RecurrentPPO, "MultiInputLstmPolicy", OUR_ARCHITECTURE, None),
+        "stock RecurrentPPO(MultiInputLstmPolicy, our architecture)": (
+            RecurrentPPO,
+            "MultiInputLstmPolicy",
+            OUR_ARCHITECTURE,
+            None,
+        ),
         "stock RecurrentPPO(MultiInputLstmPolicy, default)": (RecurrentPPO, "MultiInputLstmPolicy", None, None),
         "RecurrentPPO(IOMLstmPolicy)": (RecurrentPPO, IOMLstmPolicy, None, FastSequenceBuffer()),
         "PPO(MultiInputPolicy)": (PPO, "MultiInputPolicy", None, None),
@@ -126,16 +137,24 @@ def main() -> None:
         th.set_num_threads(threads)
         for name in runs:
             times = seconds[threads, name]
-            print(f"[{threads} thread(s)] {name}: {speeds[threads, name]:.1f} steps/s "
-                  f"(rounds: {steps / max(times):.0f}-{steps / min(times):.0f})")
+            print(
+                f"[{threads} thread(s)] {name}: {speeds[threads, name]:.1f} steps/s "
+                f"(rounds: {steps / max(times):.0f}-{steps / min(times):.0f})"
+            )
         same, default, ours, ppo, _ = (speeds[threads, name] for name in runs)
-        print(f"[{threads} thread(s)] ours / stock at our architecture = {ours / same:.2f}x, "
-              f"ours / stock default = {ours / default:.1f}x, ours / PPO(MultiInputPolicy) = {ours / ppo:.2f}x")
+        print(
+            f"[{threads} thread(s)] ours / stock at our architecture = {ours / same:.2f}x, "
+            f"ours / stock default = {ours / default:.1f}x, ours / PPO(MultiInputPolicy) = {ours / ppo:.2f}x"
+        )
         median, best = inference_latency_ms(models["RecurrentPPO(IOMLstmPolicy)"], args.env)
-        print(f"[{threads} thread(s)] IOMLstmPolicy inference (batch 1): {median:.3f} ms/step (best episode {best:.3f})")
+        print(
+            f"[{threads} thread(s)] IOMLstmPolicy inference (batch 1): {median:.3f} ms/step (best episode {best:.3f})"
+        )
     for threads in args.threads[1:]:
-        gains = ", ".join(f"{name.split('(')[-1].rstrip(')')} {speeds[threads, name] / speeds[args.threads[0], name]:.2f}x"
-                          for name in runs)
+        gains = ", ".join(
+            f"{name.split('(')[-1].rstrip(')')} {speeds[threads, name] / speeds[args.threads[0], name]:.2f}x"
+            for name in runs
+        )
         print(f"[{threads} vs {args.threads[0]} thread(s)] speed ratio per model: {gains}")
 
 

@@ -22,8 +22,10 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 import iomnav_sb3  # noqa: F401  (registers ObjectNav-IOM-v0)
 from iomnav_sb3.policies import IOMNavExtractor
 
-EXTRACTOR = dict(features_extractor_class=IOMNavExtractor,
-                 features_extractor_kwargs=dict(obstacle_memory="iom", target_aggregation="ntma"))
+EXTRACTOR = dict(
+    features_extractor_class=IOMNavExtractor,
+    features_extractor_kwargs=dict(obstacle_memory="iom", target_aggregation="ntma"),
+)
 # algo: (class, policy, settings); replay buffers kept small: each observation is ~650 floats.
 AGENTS: dict[str, tuple[type[BaseAlgorithm], str, dict[str, Any]]] = {
     "ppo": (PPO, "MultiInputPolicy", dict(n_steps=128, batch_size=64)),
@@ -50,7 +52,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--algo", default="dqn", choices=sorted(AGENTS), help="the SB3 agent (default: dqn)")
     parser.add_argument("--timesteps", type=int, default=20_000, help="training steps (default: 20000)")
-    parser.add_argument("--out", default="runs/custom_agent.zip", help="where to save the model (default: runs/custom_agent.zip)")
+    parser.add_argument(
+        "--out", default="runs/custom_agent.zip", help="where to save the model (default: runs/custom_agent.zip)"
+    )
     args = parser.parse_args(argv)
     th.set_num_threads(1)  # one thread trains fastest on small CPUs
     overrides = {"learning_starts": min(500, args.timesteps // 2)} if "learning_starts" in AGENTS[args.algo][2] else {}

@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 from collections.abc import Sequence
 from pathlib import Path
-
 from typing import Any
 
 import torch as th
@@ -23,7 +22,6 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 
 from iomnav_sb3.evaluation import ModelAgent, evaluate, report_markdown, write_report
 from iomnav_sb3.training.trainer import RUN_FILE, load_run_model
-
 
 ALGOS = {"recurrent_ppo": RecurrentPPO, "ppo": PPO, "a2c": A2C, "dqn": DQN, "qrdqn": QRDQN}
 
@@ -41,7 +39,12 @@ def load(path: str, algo: str) -> tuple[BaseAlgorithm, dict[str, Any]]:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("model", help="a run folder or a model .zip")
-    parser.add_argument("--algo", default="recurrent_ppo", choices=sorted(ALGOS), help="algorithm of a bare .zip (default: recurrent_ppo)")
+    parser.add_argument(
+        "--algo",
+        default="recurrent_ppo",
+        choices=sorted(ALGOS),
+        help="algorithm of a bare .zip (default: recurrent_ppo)",
+    )
     parser.add_argument("--split", default="test", choices=("train", "val", "test"), help="scenes (default: test)")
     parser.add_argument("--episodes", type=int, default=50, help="episodes per room type (default: 50)")
     parser.add_argument("--repeats", type=int, default=1, help="runs on different episode lists (default: 1)")
@@ -50,7 +53,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     th.set_num_threads(1)
     model, env_kwargs = load(args.model, args.algo)
     path = Path(args.model).resolve()
-    name = path.stem if path.suffix == ".zip" and path.stem != "model" else (path.parent.name if path.suffix else path.name)
+    name = (
+        path.stem
+        if path.suffix == ".zip" and path.stem != "model"
+        else (path.parent.name if path.suffix else path.name)
+    )
     report = evaluate(lambda: ModelAgent(model, name), args.split, args.episodes, args.repeats, env_kwargs=env_kwargs)
     print(report_markdown(name, report))
     out = Path(args.out) if args.out else (Path(args.model) if Path(args.model).is_dir() else Path(args.model).parent)

@@ -29,8 +29,12 @@ from iomnav_sb3.policies import FastSequenceBuffer, IOMLstmPolicy
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--data-dir", default=None, help="folder of scene folders (default: one exported embedded scene)")
-    parser.add_argument("--scenes", nargs="+", default=["FloorPlan401"], help="scene folder names (default: FloorPlan401)")
+    parser.add_argument(
+        "--data-dir", default=None, help="folder of scene folders (default: one exported embedded scene)"
+    )
+    parser.add_argument(
+        "--scenes", nargs="+", default=["FloorPlan401"], help="scene folder names (default: FloorPlan401)"
+    )
     parser.add_argument("--timesteps", type=int, default=5000, help="RecurrentPPO steps (default: 5000)")
     parser.add_argument("--episodes", type=int, default=20, help="episodes to evaluate (default: 20)")
     args = parser.parse_args(argv)

@@ -13,7 +13,6 @@ from pathlib import Path
 from typing import Any
 
 from iomnav_sb3.constants import EPISODES_PER_ROOM_TYPE, REFERENCE_AGENTS
-
 from iomnav_sb3.files import plain_name
 
 SPLITS = ("train", "val", "test")
@@ -104,24 +103,53 @@ def home_of(model: str) -> Path:
 def _add_training_arguments(parser: argparse.ArgumentParser) -> None:
     from iomnav_sb3.training.imitation import ImitationConfig  # loads torch: only for the commands that train
 
-    parser.add_argument("--env", default="ObjectNav-IOM-v0", choices=("ObjectNav-IOM-v0", "ObjectNav-IOM-RoboTHOR-v0"),
-                        help="registered env id")
-    parser.add_argument("--timesteps", type=whole_number(0, "0: imitation only"), default=None,
-                        help="RL steps (default: the config's n_timesteps; 0: imitation pre-training only)")
+    parser.add_argument(
+        "--env",
+        default="ObjectNav-IOM-v0",
+        choices=("ObjectNav-IOM-v0", "ObjectNav-IOM-RoboTHOR-v0"),
+        help="registered env id",
+    )
+    parser.add_argument(
+        "--timesteps",
+        type=whole_number(0, "0: imitation only"),
+        default=None,
+        help="RL steps (default: the config's n_timesteps; 0: imitation pre-training only)",
+    )
     parser.add_argument("--n-envs", type=POSITIVE, default=None, help="parallel envs (default: the config's n_envs)")
-    parser.add_argument("--vec-env", default="dummy", choices=("dummy", "subproc"),
-                        help="dummy: envs stepped in this process (fastest for the embedded simulator); subproc: one process per env (for slow backends)")
-    parser.add_argument("--imitation-episodes", type=whole_number(0, "0: no imitation"), default=ImitationConfig.episodes,
-                        help="expert episodes for imitation pre-training (0: none)")
-    parser.add_argument("--imitation-epochs", type=POSITIVE, default=ImitationConfig.epochs,
-                        help="passes of imitation pre-training over the expert episodes")
-    parser.add_argument("--exploration", type=share, default=ImitationConfig.exploration,
-                        help="share of random motion actions in expert episodes, in [0, 1)")
+    parser.add_argument(
+        "--vec-env",
+        default="dummy",
+        choices=("dummy", "subproc"),
+        help="dummy: envs stepped in this process (fastest for the embedded simulator); subproc: one process per env (for slow backends)",
+    )
+    parser.add_argument(
+        "--imitation-episodes",
+        type=whole_number(0, "0: no imitation"),
+        default=ImitationConfig.episodes,
+        help="expert episodes for imitation pre-training (0: none)",
+    )
+    parser.add_argument(
+        "--imitation-epochs",
+        type=POSITIVE,
+        default=ImitationConfig.epochs,
+        help="passes of imitation pre-training over the expert episodes",
+    )
+    parser.add_argument(
+        "--exploration",
+        type=share,
+        default=ImitationConfig.exploration,
+        help="share of random motion actions in expert episodes, in [0, 1)",
+    )
 
 
 def _add_run_arguments(parser: argparse.ArgumentParser, config_help: str, out: str, out_help: str) -> None:
     """Options of a command that trains from a zoo config into a folder."""
-    parser.add_argument("--algo", default="ppo_lstm", choices=("ppo_lstm", "ppo"), help="ppo_lstm: RecurrentPPO + IOMLstmPolicy; ppo: PPO + IOMMultiInputPolicy")
+    parser.add_argument(
+        "--algo",
+        default="ppo_lstm",
+        choices=("ppo_lstm", "ppo"),
+        help="ppo_lstm: RecurrentPPO + IOMLstmPolicy; ppo: PPO + IOMMultiInputPolicy",
+    )
     parser.add_argument("--conf-file", default=None, help=f"{config_help} (default: zoo_configs/<algo>.yml)")
     parser.add_argument("--out", default=out, help=out_help)
     parser.add_argument("--seed", type=SEED, default=0, help="seed of the envs, the weights and the imitation episodes")
@@ -131,15 +159,30 @@ def _add_run_arguments(parser: argparse.ArgumentParser, config_help: str, out: s
 def _add_protocol_arguments(parser: argparse.ArgumentParser, default_episodes: int, default_repeats: int = 3) -> None:
     parser.add_argument("--split", default="test", choices=SPLITS, help="scenes to evaluate on")
     parser.add_argument("--episodes", type=POSITIVE, default=default_episodes, help="episodes per room type")
-    parser.add_argument("--repeats", type=POSITIVE, default=default_repeats, help="runs on different fixed episode lists, averaged")
+    parser.add_argument(
+        "--repeats", type=POSITIVE, default=default_repeats, help="runs on different fixed episode lists, averaged"
+    )
 
 
 def _add_storage_arguments(parser: argparse.ArgumentParser, study_name: str, storage_default: str | None) -> None:
-    parser.add_argument("--storage", default=storage_default,
-                        help="Optuna storage shared by the workers: postgresql://user:password@host/db, or a journal file path (one machine)")
+    parser.add_argument(
+        "--storage",
+        default=storage_default,
+        help="Optuna storage shared by the workers: postgresql://user:password@host/db, or a journal file path (one machine)",
+    )
     parser.add_argument("--study-name", default=study_name, help="the study's name in the storage")
-    parser.add_argument("--heartbeat-interval", type=POSITIVE, default=60, help="seconds between a running trial's heartbeats (database storage)")
-    parser.add_argument("--grace-period", type=POSITIVE, default=180, help="seconds without heartbeat before a trial is failed and retried")
+    parser.add_argument(
+        "--heartbeat-interval",
+        type=POSITIVE,
+        default=60,
+        help="seconds between a running trial's heartbeats (database storage)",
+    )
+    parser.add_argument(
+        "--grace-period",
+        type=POSITIVE,
+        default=180,
+        help="seconds without heartbeat before a trial is failed and retried",
+    )
     parser.add_argument("--max-retry", type=whole_number(0), default=3, help="retries of a trial whose worker died")
 
 
@@ -155,9 +198,19 @@ def _progress(total: int, description: str) -> Any:
     return tqdm(total=total, desc=description, unit="ep")
 
 
-def _evaluate_and_report(factory: Callable[[], Any], name: str, env_kwargs: dict[str, Any], out: Path, stem: str, split: str,
-                         episodes: int, repeats: int, seed: int = 0, deterministic: bool = True,
-                         iom_codes_zeroed: bool = False) -> None:
+def _evaluate_and_report(
+    factory: Callable[[], Any],
+    name: str,
+    env_kwargs: dict[str, Any],
+    out: Path,
+    stem: str,
+    split: str,
+    episodes: int,
+    repeats: int,
+    seed: int = 0,
+    deterministic: bool = True,
+    iom_codes_zeroed: bool = False,
+) -> None:
     """Run the protocol, print the captioned table and write ``<out>/<stem>.json`` and ``.md``.
 
     :param factory: makes a fresh agent for each run.
@@ -192,10 +245,20 @@ def cmd_train(args: argparse.Namespace) -> None:
     from iomnav_sb3.training.trainer import TrainSettings, env_kwargs_of, train
 
     settings = TrainSettings(
-        run_dir=args.out, algo=args.algo, env_id=args.env, conf_file=args.conf_file or f"{args.algo}.yml",
-        timesteps=args.timesteps, n_envs=args.n_envs, seed=args.seed, env_overrides=_key_values(args.env_kwarg),
-        policy_overrides=_key_values(args.policy_kwarg), imitation=_imitation(args), eval_freq=args.eval_freq,
-        eval_episodes_per_room_type=args.eval_episodes, checkpoint_freq=args.checkpoint_freq, torch_threads=args.torch_threads,
+        run_dir=args.out,
+        algo=args.algo,
+        env_id=args.env,
+        conf_file=args.conf_file or f"{args.algo}.yml",
+        timesteps=args.timesteps,
+        n_envs=args.n_envs,
+        seed=args.seed,
+        env_overrides=_key_values(args.env_kwarg),
+        policy_overrides=_key_values(args.policy_kwarg),
+        imitation=_imitation(args),
+        eval_freq=args.eval_freq,
+        eval_episodes_per_room_type=args.eval_episodes,
+        checkpoint_freq=args.checkpoint_freq,
+        torch_threads=args.torch_threads,
         vec_env=args.vec_env,
     )
     try:
@@ -205,8 +268,16 @@ def cmd_train(args: argparse.Namespace) -> None:
     print(f"Saved {Path(args.out) / 'model.zip'}")
     if args.evaluate:
         name = Path(args.out).resolve().name
-        _evaluate_and_report(lambda: ModelAgent(model, name), name, env_kwargs_of(settings), Path(args.out), EVALUATION_STEM,
-                             args.split, args.evaluate, args.repeats)
+        _evaluate_and_report(
+            lambda: ModelAgent(model, name),
+            name,
+            env_kwargs_of(settings),
+            Path(args.out),
+            EVALUATION_STEM,
+            args.split,
+            args.evaluate,
+            args.repeats,
+        )
 
 
 def cmd_evaluate(args: argparse.Namespace) -> None:
@@ -228,8 +299,19 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         raise ValueError("--sample and --zero-iom-codes apply to a trained model, not to 'random' or 'oracle'.")
     plain_name(name, "The report name (--name)")  # before the evaluation, not after it
     out, stem = (Path(args.out), name) if args.out else (home_of(args.model), EVALUATION_STEM)
-    _evaluate_and_report(factory, name, env_kwargs, out, stem, args.split, args.episodes, args.repeats, args.seed,
-                         deterministic=not args.sample, iom_codes_zeroed=args.zero_iom_codes)
+    _evaluate_and_report(
+        factory,
+        name,
+        env_kwargs,
+        out,
+        stem,
+        args.split,
+        args.episodes,
+        args.repeats,
+        args.seed,
+        deterministic=not args.sample,
+        iom_codes_zeroed=args.zero_iom_codes,
+    )
 
 
 def cmd_ablate(args: argparse.Namespace) -> None:
@@ -237,8 +319,16 @@ def cmd_ablate(args: argparse.Namespace) -> None:
 
     rows = args.rows or available_rows()
     settings = AblationSettings(
-        out_dir=args.out, env_id=args.env, timesteps=args.timesteps, n_envs=args.n_envs, vec_env=args.vec_env, imitation=_imitation(args),
-        split=args.split, per_room_type=args.episodes, repeats=args.repeats, eval_freq=args.eval_freq,
+        out_dir=args.out,
+        env_id=args.env,
+        timesteps=args.timesteps,
+        n_envs=args.n_envs,
+        vec_env=args.vec_env,
+        imitation=_imitation(args),
+        split=args.split,
+        per_room_type=args.episodes,
+        repeats=args.repeats,
+        eval_freq=args.eval_freq,
     )
     if args.storage:
         from iomnav_sb3.experiments.tuning import run_ablation_worker
@@ -252,9 +342,20 @@ def cmd_tune(args: argparse.Namespace) -> None:
     from iomnav_sb3.experiments.tuning import TuneSettings, tune
 
     settings = TuneSettings(
-        out_dir=args.out, algo=args.algo, env_id=args.env, conf_file=args.conf_file, timesteps=args.timesteps,
-        n_envs=args.n_envs, vec_env=args.vec_env, seed=args.seed, imitation=_imitation(args), metric=args.metric, per_room_type=args.episodes,
-        repeats=args.repeats, n_evaluations=args.n_evaluations, fixed=_key_values(args.fixed),
+        out_dir=args.out,
+        algo=args.algo,
+        env_id=args.env,
+        conf_file=args.conf_file,
+        timesteps=args.timesteps,
+        n_envs=args.n_envs,
+        vec_env=args.vec_env,
+        seed=args.seed,
+        imitation=_imitation(args),
+        metric=args.metric,
+        per_room_type=args.episodes,
+        repeats=args.repeats,
+        n_evaluations=args.n_evaluations,
+        fixed=_key_values(args.fixed),
     )
     study = tune(settings, _storage(args), args.n_trials, args.sampler, args.pruner)
     best = study.best_trial
@@ -274,13 +375,31 @@ def cmd_plot(args: argparse.Namespace) -> None:
 def _train_options(parser: argparse.ArgumentParser) -> None:
     _add_run_arguments(parser, "zoo config", "runs/default", "run folder (rerun the same command to resume)")
     parser.add_argument("--env-kwarg", action="append", metavar="KEY=VALUE", help="override an env kwarg (repeatable)")
-    parser.add_argument("--policy-kwarg", action="append", metavar="KEY=VALUE", help="override a policy kwarg (repeatable)")
-    parser.add_argument("--eval-freq", type=POSITIVE, default=20_000, help="steps between val-split evaluations (TensorBoard, evaluations.jsonl)")
-    parser.add_argument("--eval-episodes", type=POSITIVE, default=10, help="val episodes per room type at each evaluation")
-    parser.add_argument("--checkpoint-freq", type=POSITIVE, default=20_000, help="steps between checkpoints in <out>/checkpoints")
-    parser.add_argument("--torch-threads", type=POSITIVE, default=1, help="torch threads (one trains fastest on small CPUs)")
-    parser.add_argument("--evaluate", type=whole_number(0, "0: no evaluation"), default=0, metavar="N",
-                        help="afterwards, evaluate on N episodes per room type into <out>/evaluation.json and .md (0: no evaluation)")
+    parser.add_argument(
+        "--policy-kwarg", action="append", metavar="KEY=VALUE", help="override a policy kwarg (repeatable)"
+    )
+    parser.add_argument(
+        "--eval-freq",
+        type=POSITIVE,
+        default=20_000,
+        help="steps between val-split evaluations (TensorBoard, evaluations.jsonl)",
+    )
+    parser.add_argument(
+        "--eval-episodes", type=POSITIVE, default=10, help="val episodes per room type at each evaluation"
+    )
+    parser.add_argument(
+        "--checkpoint-freq", type=POSITIVE, default=20_000, help="steps between checkpoints in <out>/checkpoints"
+    )
+    parser.add_argument(
+        "--torch-threads", type=POSITIVE, default=1, help="torch threads (one trains fastest on small CPUs)"
+    )
+    parser.add_argument(
+        "--evaluate",
+        type=whole_number(0, "0: no evaluation"),
+        default=0,
+        metavar="N",
+        help="afterwards, evaluate on N episodes per room type into <out>/evaluation.json and .md (0: no evaluation)",
+    )
     parser.add_argument("--split", default="test", choices=SPLITS, help="split of --evaluate")
     parser.add_argument("--repeats", type=POSITIVE, default=1, help="runs of --evaluate on different episode lists")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -289,24 +408,41 @@ def _train_options(parser: argparse.ArgumentParser) -> None:
 def _evaluate_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("model", help="a run folder, a model .zip, or 'random' / 'oracle'")
     _add_protocol_arguments(parser, EPISODES_PER_ROOM_TYPE)
-    parser.add_argument("--dataset", default="ithor", choices=("ithor", "robothor"), help="dataset of a reference policy (a model uses its own)")
+    parser.add_argument(
+        "--dataset",
+        default="ithor",
+        choices=("ithor", "robothor"),
+        help="dataset of a reference policy (a model uses its own)",
+    )
     parser.add_argument("--seed", type=SEED, default=0, help="seed of the first episode list (run r uses seed + r)")
     parser.add_argument("--env-kwarg", action="append", metavar="KEY=VALUE", help="override an env kwarg (repeatable)")
     parser.add_argument("--name", default=None, help="method name in the table (default: the run folder's name)")
-    parser.add_argument("--sample", action="store_true", help="sample a model's actions instead of taking the most likely")
-    parser.add_argument("--zero-iom-codes", action="store_true",
-                        help="show a model IOM rows with their heading codes zeroed: what its results owe to its IOM")
-    parser.add_argument("--out", default=None,
-                        help="write <out>/<name>.json and .md (default: evaluation.json and .md in the run folder; in runs/<name> for random/oracle)")
+    parser.add_argument(
+        "--sample", action="store_true", help="sample a model's actions instead of taking the most likely"
+    )
+    parser.add_argument(
+        "--zero-iom-codes",
+        action="store_true",
+        help="show a model IOM rows with their heading codes zeroed: what its results owe to its IOM",
+    )
+    parser.add_argument(
+        "--out",
+        default=None,
+        help="write <out>/<name>.json and .md (default: evaluation.json and .md in the run folder; in runs/<name> for random/oracle)",
+    )
 
 
 def _ablate_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rows", nargs="+", default=None, help="rows (default: every file in zoo_configs/ablations)")
     parser.add_argument("--seeds", nargs="+", type=SEED, default=[0, 1, 2], help="training seeds of each row")
-    parser.add_argument("--out", default="runs/ablation", help="folder of comparison.md and the runs/<row>_seed<n> run folders")
+    parser.add_argument(
+        "--out", default="runs/ablation", help="folder of comparison.md and the runs/<row>_seed<n> run folders"
+    )
     _add_training_arguments(parser)
     _add_protocol_arguments(parser, EPISODES_PER_ROOM_TYPE)
-    parser.add_argument("--eval-freq", type=POSITIVE, default=50_000, help="steps between val evaluations and checkpoints")
+    parser.add_argument(
+        "--eval-freq", type=POSITIVE, default=50_000, help="steps between val evaluations and checkpoints"
+    )
     _add_storage_arguments(parser, "iomnav-ablation", None)
 
 
@@ -315,10 +451,14 @@ def _tune_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--metric", default="sr", choices=("sr", "spl"), help="val-split figure to maximise")
     _add_protocol_arguments(parser, 10, default_repeats=1)
     parser.add_argument("--n-trials", type=POSITIVE, default=20, help="trials this worker runs")
-    parser.add_argument("--n-evaluations", type=POSITIVE, default=1, help="val evaluations per trial (reported; pruning)")
+    parser.add_argument(
+        "--n-evaluations", type=POSITIVE, default=1, help="val evaluations per trial (reported; pruning)"
+    )
     parser.add_argument("--sampler", default="tpe", choices=("tpe", "random"), help="Optuna sampler")
     parser.add_argument("--pruner", default="median", choices=("median", "none"), help="Optuna pruner")
-    parser.add_argument("--fixed", action="append", metavar="PARAM=VALUE", help="a hyperparameter not to sample (repeatable)")
+    parser.add_argument(
+        "--fixed", action="append", metavar="PARAM=VALUE", help="a hyperparameter not to sample (repeatable)"
+    )
     _add_storage_arguments(parser, "iomnav-tune", "runs/tune/optuna.log")
 
 
@@ -336,18 +476,32 @@ def _plot_options(parser: argparse.ArgumentParser) -> None:
     for kind, help_text in PLOT_KINDS.items():
         sub = kinds.add_parser(kind, help=help_text, description=help_text, formatter_class=HelpFormatter)
         if kind in ("trajectory", "attention"):
-            sub.add_argument("inputs", nargs=1, metavar="model",
-                             help="a run folder or model .zip" + (", or 'random' / 'oracle'" if kind == "trajectory" else ""))
+            sub.add_argument(
+                "inputs",
+                nargs=1,
+                metavar="model",
+                help="a run folder or model .zip" + (", or 'random' / 'oracle'" if kind == "trajectory" else ""),
+            )
             sub.add_argument("--split", default="test", choices=SPLITS, help="scenes of the episodes")
             sub.add_argument("--seed", type=SEED, default=0, help="seed of the evaluation episode list")
             sub.add_argument("--count", type=POSITIVE, default=3 if kind == "trajectory" else 20, help="episodes")
         if kind == "trajectory":
             sub.add_argument("--episode", type=whole_number(0), default=0, help="first episode of the (filtered) list")
-            sub.add_argument("--room-type", default=None, choices=("kitchen", "living_room", "bedroom", "bathroom"),
-                             help="only episodes in this room type")
-            sub.add_argument("--min-length", type=whole_number(1), default=5,
-                             help="only episodes whose shortest path L* has at least this many actions (the paper's long episodes: 5)")
-            sub.add_argument("--gif", action="store_true", help="also write an animated GIF of each episode, the IOM filling in")
+            sub.add_argument(
+                "--room-type",
+                default=None,
+                choices=("kitchen", "living_room", "bedroom", "bathroom"),
+                help="only episodes in this room type",
+            )
+            sub.add_argument(
+                "--min-length",
+                type=whole_number(1),
+                default=5,
+                help="only episodes whose shortest path L* has at least this many actions (the paper's long episodes: 5)",
+            )
+            sub.add_argument(
+                "--gif", action="store_true", help="also write an animated GIF of each episode, the IOM filling in"
+            )
         if kind == "collisions":
             sub.add_argument("inputs", nargs="+", metavar="report", help="evaluation JSON files")
         if kind == "curves":
@@ -366,15 +520,37 @@ def _pass_through(module: str) -> Callable[[list[str]], int]:
 
 # name: (help, add the options, run); a pass-through command parses its own options.
 COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None] | None, Callable[..., Any]]] = {
-    "train": ("imitation pre-training, then RecurrentPPO (or PPO) with the IOM/NTMA policy, into a run folder", _train_options, cmd_train),
-    "evaluate": ("the paper's protocol for a run or a reference policy: SR/SPL/SAE table, JSON and Markdown", _evaluate_options, cmd_evaluate),
-    "ablate": ("train and evaluate the paper's ablation rows over seeds, and a table beside the paper's figures", _ablate_options, cmd_ablate),
-    "tune": ("Optuna study of PPO/RecurrentPPO hyperparameters on val-split SR or SPL (needs the [distributed] extra)", _tune_options, cmd_tune),
+    "train": (
+        "imitation pre-training, then RecurrentPPO (or PPO) with the IOM/NTMA policy, into a run folder",
+        _train_options,
+        cmd_train,
+    ),
+    "evaluate": (
+        "the paper's protocol for a run or a reference policy: SR/SPL/SAE table, JSON and Markdown",
+        _evaluate_options,
+        cmd_evaluate,
+    ),
+    "ablate": (
+        "train and evaluate the paper's ablation rows over seeds, and a table beside the paper's figures",
+        _ablate_options,
+        cmd_ablate,
+    ),
+    "tune": (
+        "Optuna study of PPO/RecurrentPPO hyperparameters on val-split SR or SPL (needs the [distributed] extra)",
+        _tune_options,
+        cmd_tune,
+    ),
     "plot": ("PNG figures (and GIFs) of episodes, attention, collisions and learning curves", _plot_options, cmd_plot),
-    "export-offline": ("write embedded scenes in the offline AI2-THOR data format (docs/backends.md)", None,
-                       _pass_through("iomnav_sb3.envs.offline.export")),
-    "crawl-thor": ("crawl live AI2-THOR scenes into the offline data format (docs/backends.md)", None,
-                   _pass_through("iomnav_sb3.envs.thor.crawl")),
+    "export-offline": (
+        "write embedded scenes in the offline AI2-THOR data format (docs/backends.md)",
+        None,
+        _pass_through("iomnav_sb3.envs.offline.export"),
+    ),
+    "crawl-thor": (
+        "crawl live AI2-THOR scenes into the offline data format (docs/backends.md)",
+        None,
+        _pass_through("iomnav_sb3.envs.thor.crawl"),
+    ),
 }
 
 
@@ -383,12 +559,17 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
     :param command: the command whose options to build; None: none (enough for ``iomnav --help``).
     """
-    parser = argparse.ArgumentParser(prog="iomnav", description=__doc__.split("\n\n")[0], formatter_class=HelpFormatter,
-                                     epilog="'iomnav COMMAND --help' lists a command's options.")
+    parser = argparse.ArgumentParser(
+        prog="iomnav",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=HelpFormatter,
+        epilog="'iomnav COMMAND --help' lists a command's options.",
+    )
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (help_text, add_options, run) in COMMANDS.items():
-        sub = commands.add_parser(name, help=help_text, description=help_text, formatter_class=HelpFormatter,
-                                  add_help=add_options is not None)
+        sub = commands.add_parser(
+            name, help=help_text, description=help_text, formatter_class=HelpFormatter, add_help=add_options is not None
+        )
         if name == command and add_options is not None:
             add_options(sub)
             sub.set_defaults(func=run)
@@ -398,7 +579,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 def _check(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     """Checks that involve more than one option."""
     if args.command == "train" and args.timesteps == 0 and args.imitation_episodes == 0:
-        parser.error("--timesteps 0 with --imitation-episodes 0 trains nothing: give --timesteps N or --imitation-episodes N above 0")
+        parser.error(
+            "--timesteps 0 with --imitation-episodes 0 trains nothing: give --timesteps N or --imitation-episodes N above 0"
+        )
 
 
 def main(argv: Sequence[str] | None = None) -> int:

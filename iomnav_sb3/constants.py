@@ -7,9 +7,28 @@ MOVE_AHEAD, ROTATE_LEFT, ROTATE_RIGHT, LOOK_DOWN, LOOK_UP, DONE = range(len(ACTI
 NUM_MOTION_ACTIONS = DONE  # every action but Done moves the simulator
 
 TARGET_CATEGORIES: tuple[str, ...] = (
-    "AlarmClock", "Book", "Bowl", "CellPhone", "Chair", "CoffeeMachine", "DeskLamp", "FloorLamp",
-    "Fridge", "GarbageCan", "Kettle", "Laptop", "LightSwitch", "Microwave", "Pan", "Plate", "Pot",
-    "RemoteControl", "Sink", "StoveBurner", "Television", "Toaster",
+    "AlarmClock",
+    "Book",
+    "Bowl",
+    "CellPhone",
+    "Chair",
+    "CoffeeMachine",
+    "DeskLamp",
+    "FloorLamp",
+    "Fridge",
+    "GarbageCan",
+    "Kettle",
+    "Laptop",
+    "LightSwitch",
+    "Microwave",
+    "Pan",
+    "Plate",
+    "Pot",
+    "RemoteControl",
+    "Sink",
+    "StoveBurner",
+    "Television",
+    "Toaster",
 )
 NUM_CATEGORIES = len(TARGET_CATEGORIES)
 CATEGORY_INDEX: dict[str, int] = {name: i for i, name in enumerate(TARGET_CATEGORIES)}

@@ -21,25 +21,28 @@ def in_tmp(tmp_path, monkeypatch):
     return tmp_path
 
 
-@pytest.mark.parametrize("argv, flag", [
-    (["train", "--timesteps", "-5", "--imitation-episodes", "0"], "--timesteps"),
-    (["train", "--timesteps", "many"], "--timesteps"),
-    (["train", "--imitation-episodes", "-1"], "--imitation-episodes"),
-    (["train", "--imitation-epochs", "0"], "--imitation-epochs"),
-    (["train", "--exploration", "1.5"], "--exploration"),
-    (["train", "--n-envs", "0"], "--n-envs"),
-    (["train", "--checkpoint-freq", "0"], "--checkpoint-freq"),
-    (["train", "--torch-threads", "0"], "--torch-threads"),
-    (["train", "--seed", "-1"], "--seed"),
-    (["train", "--evaluate", "-2"], "--evaluate"),
-    (["evaluate", "oracle", "--episodes", "-1"], "--episodes"),
-    (["evaluate", "oracle", "--repeats", "0"], "--repeats"),
-    (["ablate", "--seeds", "0", "-1"], "--seeds"),
-    (["tune", "--n-trials", "0"], "--n-trials"),
-    (["tune", "--grace-period", "0"], "--grace-period"),
-    (["plot", "trajectory", "oracle", "--count", "0"], "--count"),
-    (["plot", "trajectory", "oracle", "--min-length", "0"], "--min-length"),
-])
+@pytest.mark.parametrize(
+    "argv, flag",
+    [
+        (["train", "--timesteps", "-5", "--imitation-episodes", "0"], "--timesteps"),
+        (["train", "--timesteps", "many"], "--timesteps"),
+        (["train", "--imitation-episodes", "-1"], "--imitation-episodes"),
+        (["train", "--imitation-epochs", "0"], "--imitation-epochs"),
+        (["train", "--exploration", "1.5"], "--exploration"),
+        (["train", "--n-envs", "0"], "--n-envs"),
+        (["train", "--checkpoint-freq", "0"], "--checkpoint-freq"),
+        (["train", "--torch-threads", "0"], "--torch-threads"),
+        (["train", "--seed", "-1"], "--seed"),
+        (["train", "--evaluate", "-2"], "--evaluate"),
+        (["evaluate", "oracle", "--episodes", "-1"], "--episodes"),
+        (["evaluate", "oracle", "--repeats", "0"], "--repeats"),
+        (["ablate", "--seeds", "0", "-1"], "--seeds"),
+        (["tune", "--n-trials", "0"], "--n-trials"),
+        (["tune", "--grace-period", "0"], "--grace-period"),
+        (["plot", "trajectory", "oracle", "--count", "0"], "--count"),
+        (["plot", "trajectory", "oracle", "--min-length", "0"], "--min-length"),
+    ],
+)
 def test_bad_numbers_are_refused_at_parse_time_naming_the_flag(argv, flag, in_tmp, capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(argv)
@@ -70,14 +73,20 @@ def test_every_option_explains_itself_and_shows_its_default():
             for action in parser._actions:
                 assert action.help, f"iomnav {name} {action.option_strings or action.dest} has no help"
     train_help = build_parser("train")._subparsers._group_actions[0].choices["train"].format_help()
-    assert "(default: 3000)" in train_help and "(default: runs/default)" in train_help and "episodes (default: 0)" in train_help
+    assert (
+        "(default: 3000)" in train_help
+        and "(default: runs/default)" in train_help
+        and "episodes (default: 0)" in train_help
+    )
 
 
 def test_top_level_help_and_light_commands_load_no_torch():
-    script = ("import sys\nfrom iomnav_sb3.cli import main\n"
-              "for argv in (['--help'], ['evaluate', '--help'], ['plot', 'trajectory', '--help']):\n"
-              "    try:\n        main(argv)\n    except SystemExit as e:\n        assert e.code == 0\n"
-              "print('torch' in sys.modules, 'matplotlib' in sys.modules)")
+    script = (
+        "import sys\nfrom iomnav_sb3.cli import main\n"
+        "for argv in (['--help'], ['evaluate', '--help'], ['plot', 'trajectory', '--help']):\n"
+        "    try:\n        main(argv)\n    except SystemExit as e:\n        assert e.code == 0\n"
+        "print('torch' in sys.modules, 'matplotlib' in sys.modules)"
+    )
     out = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, check=True).stdout
     assert "export-offline" in out and "(default: 250)" in out and out.strip().endswith("False False")
 
@@ -93,7 +102,11 @@ def test_outputs_default_beside_the_run_never_in_results(in_tmp, capsys):
     assert home_of("random") == Path("runs/random") and home_of("runs/a/a.json") == Path("runs/a")
     assert main(["evaluate", "oracle", "--episodes", "1", "--repeats", "1", "--split", "val"]) == 0
     printed = capsys.readouterr().out
-    assert "**oracle** on the val split" in printed and "1 run on the episode list of seed 0" in printed and "±" not in printed
+    assert (
+        "**oracle** on the val split" in printed
+        and "1 run on the episode list of seed 0" in printed
+        and "±" not in printed
+    )
     report = in_tmp / "runs" / "oracle" / "evaluation.json"
     assert json.loads(report.read_text())["split"] == "val"
     assert (in_tmp / "runs" / "oracle" / "evaluation.md").read_text().startswith("**oracle** on the val split")
@@ -117,23 +130,73 @@ def test_tune_without_optuna_says_which_extra_to_install(in_tmp, monkeypatch, ca
 
 def test_installed_wheel_trains_outside_the_repository(tmp_path):
     """A wheel holds zoo_configs/ as iomnav_sb3/zoo_configs, and iomnav train finds them there."""
-    subprocess.run([sys.executable, "-m", "pip", "wheel", str(ROOT), "--no-deps", "--no-build-isolation", "-q", "-w", str(tmp_path)],
-                   check=True, capture_output=True, cwd=tmp_path)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            str(ROOT),
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(tmp_path),
+        ],
+        check=True,
+        capture_output=True,
+        cwd=tmp_path,
+    )
     (wheel,) = tmp_path.glob("iomnav_sb3-*.whl")
     shipped = {name for name in zipfile.ZipFile(wheel).namelist() if name.startswith("iomnav_sb3/zoo_configs/")}
-    expected = {f"iomnav_sb3/zoo_configs/{p.relative_to(ROOT / 'zoo_configs').as_posix()}"
-                for p in (ROOT / "zoo_configs").rglob("*") if p.is_file() and "__pycache__" not in p.parts}
+    expected = {
+        f"iomnav_sb3/zoo_configs/{p.relative_to(ROOT / 'zoo_configs').as_posix()}"
+        for p in (ROOT / "zoo_configs").rglob("*")
+        if p.is_file() and "__pycache__" not in p.parts
+    }
     assert shipped == expected
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", "--without-pip", str(venv)], check=True)
     python = venv / "bin" / "python"
-    subprocess.run([sys.executable, "-m", "pip", "--python", str(python), "install", "--no-deps", "-q", str(wheel)],
-                   check=True, capture_output=True)
+    subprocess.run(
+        [sys.executable, "-m", "pip", "--python", str(python), "install", "--no-deps", "-q", str(wheel)],
+        check=True,
+        capture_output=True,
+    )
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
-    where = subprocess.run([str(python), "-c", "import iomnav_sb3.training.zoo_config as z; print(z.PACKAGE_CONFIGS)"],
-                           cwd=elsewhere, check=True, capture_output=True, text=True).stdout.strip()
-    assert Path(where) == venv / "lib" / f"python{sys.version_info.major}.{sys.version_info.minor}" / "site-packages" / "iomnav_sb3" / "zoo_configs"
-    subprocess.run([str(venv / "bin" / "iomnav"), "train", "--out", "run", "--timesteps", "64", "--n-envs", "1",
-                    "--imitation-episodes", "0", "--no-progress"], cwd=elsewhere, check=True, capture_output=True)
+    where = subprocess.run(
+        [str(python), "-c", "import iomnav_sb3.training.zoo_config as z; print(z.PACKAGE_CONFIGS)"],
+        cwd=elsewhere,
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout.strip()
+    assert (
+        Path(where)
+        == venv
+        / "lib"
+        / f"python{sys.version_info.major}.{sys.version_info.minor}"
+        / "site-packages"
+        / "iomnav_sb3"
+        / "zoo_configs"
+    )
+    subprocess.run(
+        [
+            str(venv / "bin" / "iomnav"),
+            "train",
+            "--out",
+            "run",
+            "--timesteps",
+            "64",
+            "--n-envs",
+            "1",
+            "--imitation-episodes",
+            "0",
+            "--no-progress",
+        ],
+        cwd=elsewhere,
+        check=True,
+        capture_output=True,
+    )
     assert (elsewhere / "run" / "model.zip").exists()

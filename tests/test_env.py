@@ -3,19 +3,16 @@
 import pickle
 import subprocess
 import sys
-import warnings
 
 import gymnasium as gym
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env as gym_check_env
-from stable_baselines3.common.env_checker import check_env as sb3_check_env
+from helpers import check_env_allowing_2d_keys
 from stable_baselines3.common.vec_env import SubprocVecEnv
 
 import iomnav_sb3
 from iomnav_sb3.constants import ACTIONS, DONE, MOVE_AHEAD, NUM_CATEGORIES
 from iomnav_sb3.envs import ObjectNavEnv
-from helpers import check_env_allowing_2d_keys
 
 SMALL = dict(scenes=["FloorPlan401", "FloorPlan402"])
 # Every env this package registers (as MiniGrid's tests walk its registry), each on its default split's first scene.
@@ -139,24 +136,27 @@ def test_episode_limits_and_done():
     assert terminated and not truncated and info["is_success"] is False  # starts never see the target
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    (dict(scenes=["FloorPlan31"]), "Unknown scene"),
-    (dict(scenes="FloorPlan1"), "non-empty list"),
-    (dict(split="holdout"), "Unknown split"),
-    (dict(dataset="habitat"), "Unknown dataset"),
-    (dict(reward="dense"), "Unknown reward"),
-    (dict(targets=["Banana"]), "Unknown target"),
-    (dict(max_steps=0), "max_steps"),
-    (dict(iom_rows=0), "iom_rows"),
-    (dict(memory_size=-1), "memory_size"),
-    (dict(iom_retention="oldest"), "iom_retention"),
-    (dict(memory_eviction="lifo"), "memory_eviction"),
-    (dict(render_mode="human"), "render_mode"),
-    (dict(backend="unity"), "Unknown backend"),
-    (dict(image_rays=0), "image_rays"),
-    (dict(horizons=(0, 45)), "horizons"),
-    (dict(fog=True), "Unknown simulator option"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(scenes=["FloorPlan31"]), "Unknown scene"),
+        (dict(scenes="FloorPlan1"), "non-empty list"),
+        (dict(split="holdout"), "Unknown split"),
+        (dict(dataset="habitat"), "Unknown dataset"),
+        (dict(reward="dense"), "Unknown reward"),
+        (dict(targets=["Banana"]), "Unknown target"),
+        (dict(max_steps=0), "max_steps"),
+        (dict(iom_rows=0), "iom_rows"),
+        (dict(memory_size=-1), "memory_size"),
+        (dict(iom_retention="oldest"), "iom_retention"),
+        (dict(memory_eviction="lifo"), "memory_eviction"),
+        (dict(render_mode="human"), "render_mode"),
+        (dict(backend="unity"), "Unknown backend"),
+        (dict(image_rays=0), "image_rays"),
+        (dict(horizons=(0, 45)), "horizons"),
+        (dict(fog=True), "Unknown simulator option"),
+    ],
+)
 def test_bad_settings_raise_clear_errors(kwargs, message):
     with pytest.raises(ValueError, match=message):
         ObjectNavEnv(**kwargs)
@@ -198,5 +198,6 @@ def test_render_shows_agent_and_iom():
     assert picture.dtype == np.uint8 and picture.ndim == 3 and picture.shape[2] == 3
     colours = {tuple(c) for c in picture.reshape(-1, 3)}
     from iomnav_sb3.envs.rendering import COLOURS
+
     assert COLOURS["agent"] in colours and COLOURS["impassable"] in colours and COLOURS["target"] in colours
     assert ObjectNavEnv(scenes=["FloorPlan401"]).render() is None

@@ -64,17 +64,39 @@ sys.exit(main(sys.argv[4:]))
 
 
 def _train_argv(run: Path, timesteps: int = 320, imitation: int = 0) -> list[str]:
-    return ["train", "--conf-file", TINY, "--out", str(run), "--timesteps", str(timesteps), "--imitation-episodes",
-            str(imitation), "--imitation-epochs", "1", "--eval-freq", "64", "--eval-episodes", "1",
-            "--checkpoint-freq", "128", "--no-progress"]
+    return [
+        "train",
+        "--conf-file",
+        TINY,
+        "--out",
+        str(run),
+        "--timesteps",
+        str(timesteps),
+        "--imitation-episodes",
+        str(imitation),
+        "--imitation-epochs",
+        "1",
+        "--eval-freq",
+        "64",
+        "--eval-episodes",
+        "1",
+        "--checkpoint-freq",
+        "128",
+        "--no-progress",
+    ]
 
 
 def _signal_at(tmp_path: Path, moment: str, count: int, sig: signal.Signals, argv: list[str]) -> tuple[int, str]:
     """Run ``iomnav argv`` in a child, send ``sig`` once it waits at the ``count``-th ``moment``;
     returns its exit code and its output."""
     marker = tmp_path / "paused"
-    child = subprocess.Popen([sys.executable, "-c", CHILD, str(marker), moment, str(count), *argv], cwd=REPOSITORY,
-                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    child = subprocess.Popen(
+        [sys.executable, "-c", CHILD, str(marker), moment, str(count), *argv],
+        cwd=REPOSITORY,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         deadline = time.monotonic() + 240
         while not marker.exists():
@@ -93,6 +115,7 @@ def _logged_steps(run: Path) -> list[int]:
 
 
 # -- scene cache ------------------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("damage", ["truncated", "empty", "flipped byte", "other scene", "wrong shape", "nan"])
 def test_a_damaged_or_foreign_cache_file_is_recompiled_and_rewritten(damage, tmp_path, monkeypatch):
@@ -142,6 +165,7 @@ def test_cache_dir_with_a_tilde_is_in_the_home(monkeypatch, tmp_path):
 
 # -- interrupted runs -------------------------------------------------------------------------------
 
+
 def test_sigkill_while_a_checkpoint_is_written_resumes_without_duplicate_evaluations(tmp_path):
     run = tmp_path / "run"
     code, output = _signal_at(tmp_path, "save", 2, signal.SIGKILL, _train_argv(run))  # checkpoint 256, after eval 192
@@ -168,16 +192,25 @@ def test_sigkill_while_model_zip_is_written_leaves_the_checkpoints_in_charge(tmp
     assert not (run / "model.zip").exists()
     model, _, _ = load_run_model(run)
     assert model.num_timesteps == 256
-    (run / "model.zip").write_bytes((run / "checkpoints" / "model_256.zip").read_bytes()[:500])  # as an old version left it
+    (run / "model.zip").write_bytes(
+        (run / "checkpoints" / "model_256.zip").read_bytes()[:500]
+    )  # as an old version left it
     with pytest.warns(RuntimeWarning, match="Skipped .*model.zip.*loaded .*model_256.zip"):
         assert load_run_model(run)[0].num_timesteps == 256
-    assert main(["evaluate", str(run), "--episodes", "1", "--repeats", "1", "--split", "val", "--out", str(tmp_path / "ev")]) == 0
+    assert (
+        main(
+            ["evaluate", str(run), "--episodes", "1", "--repeats", "1", "--split", "val", "--out", str(tmp_path / "ev")]
+        )
+        == 0
+    )
 
 
 def test_sigint_during_imitation_says_what_happened(tmp_path):
     run = tmp_path / "run"
     code, output = _signal_at(tmp_path, "imitation", 1, signal.SIGINT, _train_argv(run, timesteps=64, imitation=2))
-    assert code == 130 and "Interrupted during imitation pre-training" in output and "same command again" in output, output
+    assert code == 130 and "Interrupted during imitation pre-training" in output and "same command again" in output, (
+        output
+    )
     assert not (run / "imitation.zip").exists()
 
 
@@ -200,13 +233,15 @@ def test_damaged_run_files_are_named(tmp_path, capsys):
 
 # -- shared study storage ---------------------------------------------------------------------------
 
+
 def test_hostile_study_entries_cannot_leave_out_or_run_code(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     (elsewhere / "evilrow.yml").write_text(
         "ObjectNav-IOM-v0:\n  policy: MultiInputPolicy\n  n_timesteps: 64\n"
-        "  policy_kwargs: \"__import__('pathlib').Path('PWNED').touch() or dict()\"\n")
+        "  policy_kwargs: \"__import__('pathlib').Path('PWNED').touch() or dict()\"\n"
+    )
     out = tmp_path / "a" / "b" / "c" / "out"
     study = load_study(StorageSettings(str(tmp_path / "journal.log"), "hostile"))
     study.enqueue_trial({}, user_attrs={"row": "../../../../elsewhere/evilrow", "seed": 0})
@@ -232,6 +267,7 @@ def test_evaluate_name_cannot_leave_out(tmp_path, capsys):
 
 # -- AI2-THOR player start --------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("fault, timeout", [("exit", 60.0), ("hang", 3.0)])  # margins for a loaded machine
 def test_a_dying_or_hanging_player_fails_fast_with_its_cause(fault, timeout, tmp_path, monkeypatch):
     monkeypatch.setenv("HOME", str(tmp_path))
@@ -239,15 +275,22 @@ def test_a_dying_or_hanging_player_fails_fast_with_its_cause(fault, timeout, tmp
     monkeypatch.setenv("STAND_IN_FAULT", fault)
     player = write_launcher(tmp_path)
     start, cpu = time.monotonic(), time.process_time()
-    expected = "exited with code 3 while starting" if fault == "exit" else "did not start scene .* within start_timeout=3 s"
+    expected = (
+        "exited with code 3 while starting" if fault == "exit" else "did not start scene .* within start_timeout=3 s"
+    )
     with pytest.raises(ThorSetupError, match=f"{expected}.*unity.log.*Player.log"):
-        make_thor_loader(local_executable_path=str(player), require_display=False, start_timeout=timeout)("FloorPlan405")
+        make_thor_loader(local_executable_path=str(player), require_display=False, start_timeout=timeout)(
+            "FloorPlan405"
+        )
     elapsed = time.monotonic() - start
-    assert (elapsed < timeout / 2) if fault == "exit" else (timeout <= elapsed < timeout + 15)  # the exit: not waited out
+    assert (
+        (elapsed < timeout / 2) if fault == "exit" else (timeout <= elapsed < timeout + 15)
+    )  # the exit: not waited out
     assert time.process_time() - cpu < 1.0  # no spinning on a closed pipe
 
 
 # -- env misuse --------------------------------------------------------------------------------------
+
 
 def test_step_after_the_end_is_refused_until_reset():
     env = ObjectNavEnv(scenes=["FloorPlan401"], max_steps=3)
@@ -264,14 +307,17 @@ def test_step_after_the_end_is_refused_until_reset():
         env.step(5)
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    ({"room_types": []}, "room_types must be a non-empty list"),
-    ({"targets": []}, "targets must be a non-empty list"),
-    ({"confidence_noise": -1}, "confidence_noise .* must be >= 0"),
-    ({"confidence_noise": float("nan")}, "confidence_noise .* must be >= 0"),
-    ({"image_rays": 2.5}, "image_rays must be a whole number"),
-    ({"max_depth": float("inf") * 0}, "max_depth must be positive"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"room_types": []}, "room_types must be a non-empty list"),
+        ({"targets": []}, "targets must be a non-empty list"),
+        ({"confidence_noise": -1}, "confidence_noise .* must be >= 0"),
+        ({"confidence_noise": float("nan")}, "confidence_noise .* must be >= 0"),
+        ({"image_rays": 2.5}, "image_rays must be a whole number"),
+        ({"max_depth": float("inf") * 0}, "max_depth must be positive"),
+    ],
+)
 def test_bad_env_arguments_are_refused_up_front(kwargs, message):
     start = time.monotonic()
     with pytest.raises(ValueError, match=message):

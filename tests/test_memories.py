@@ -2,10 +2,10 @@
 
 import numpy as np
 import pytest
+from helpers import corridor_env, state_at
 
 from iomnav_sb3.constants import DONE, MOVE_AHEAD, ROTATE_LEFT, ROTATE_RIGHT
 from iomnav_sb3.envs.memories import IMPASSABLE, PASSABLE, ImplicitObstacleMap, TargetMemory
-from helpers import corridor_env, state_at
 
 
 def test_blocked_move_marks_current_heading_impassable():
@@ -37,10 +37,13 @@ def test_revisited_position_updates_its_row():
     assert iom.codes(0.0, 0.25)[4] == PASSABLE
 
 
-@pytest.mark.parametrize("retention, kept", [
-    ("recent", [(0.5, 0.0), (0.75, 0.0), (0.0, 0.25)]),  # the oldest row (0, 0) goes
-    ("nearest", [(0.0, 0.0), (0.5, 0.0), (0.0, 0.25)]),  # the row farthest from (0, 0.25) goes
-])
+@pytest.mark.parametrize(
+    "retention, kept",
+    [
+        ("recent", [(0.5, 0.0), (0.75, 0.0), (0.0, 0.25)]),  # the oldest row (0, 0) goes
+        ("nearest", [(0.0, 0.0), (0.5, 0.0), (0.0, 0.25)]),  # the row farthest from (0, 0.25) goes
+    ],
+)
 def test_full_map_retention(retention, kept):
     iom = ImplicitObstacleMap(rows=3, retention=retention)
     iom.reset(0.0, 0.0)

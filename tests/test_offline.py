@@ -5,20 +5,26 @@ from __future__ import annotations
 import json
 import pickle
 import shutil
-import warnings
 
 import gymnasium as gym
 import h5py
 import numpy as np
 import pytest
+from helpers import check_env_allowing_2d_keys
 
 import iomnav_sb3  # noqa: F401  (registers the environments)
-from helpers import check_env_allowing_2d_keys
 from iomnav_sb3.constants import LOOK_DOWN, LOOK_UP, MOVE_AHEAD, ROTATE_LEFT, ROTATE_RIGHT
 from iomnav_sb3.envs.offline import OfflineDataError, export_scene, load_offline_scene, make_offline_loader
 from iomnav_sb3.envs.offline.export import main as export_main
 from iomnav_sb3.envs.offline.format import (
-    DETR_FILE, GRAPH_FILE, RESNET_FILE, VISIBLE_MAP_FILE, graph_from_json, next_pose, parse_object_id, state_key,
+    DETR_FILE,
+    GRAPH_FILE,
+    RESNET_FILE,
+    VISIBLE_MAP_FILE,
+    graph_from_json,
+    next_pose,
+    parse_object_id,
+    state_key,
 )
 from iomnav_sb3.envs.simulator import load_scene
 
@@ -77,19 +83,36 @@ def test_full_map_mode_is_the_flattened_resnet_map(data_dir):
     scene = load_offline_scene(data_dir / SCENE, image="map")
     assert scene.image_shape == (25088,)
     feature_map = scene.image_features(5).reshape(512, 7, 7)
-    np.testing.assert_allclose(feature_map.mean(axis=(1, 2)), load_offline_scene(data_dir / SCENE).image_features(5), atol=1e-6)
+    np.testing.assert_allclose(
+        feature_map.mean(axis=(1, 2)), load_offline_scene(data_dir / SCENE).image_features(5), atol=1e-6
+    )
 
 
 def _rollout(env, seed, actions):
     """Per step: everything but the image (embedded: 96 values; offline: those, zero-padded to 512)."""
     observation, info = env.reset(seed=seed)
-    trace = [{"state": env.unwrapped.state, "target": info["target"], "optimal": env.unwrapped.optimal_length,
-              **{k: v for k, v in observation.items() if k != "image"}}]
+    trace = [
+        {
+            "state": env.unwrapped.state,
+            "target": info["target"],
+            "optimal": env.unwrapped.optimal_length,
+            **{k: v for k, v in observation.items() if k != "image"},
+        }
+    ]
     for action in actions:
         observation, reward, terminated, truncated, info = env.step(int(action))
-        trace.append({"state": env.unwrapped.state, "reward": reward, "terminated": terminated, "truncated": truncated,
-                      **info.get("episode_metrics", {}), "success": info["is_success"], "collided": info["collided"],
-                      **{k: v for k, v in observation.items() if k != "image"}})
+        trace.append(
+            {
+                "state": env.unwrapped.state,
+                "reward": reward,
+                "terminated": terminated,
+                "truncated": truncated,
+                **info.get("episode_metrics", {}),
+                "success": info["is_success"],
+                "collided": info["collided"],
+                **{k: v for k, v in observation.items() if k != "image"},
+            }
+        )
         if terminated or truncated:
             break
     return trace
@@ -140,7 +163,10 @@ def test_export_command_writes_the_format(tmp_path, capsys):
     assert "FloorPlan403" in capsys.readouterr().out
     graph = graph_from_json(json.loads((tmp_path / "FloorPlan403" / GRAPH_FILE).read_text()))
     assert graph.is_directed() and graph.number_of_nodes() == load_scene("FloorPlan403").num_states
-    with h5py.File(tmp_path / "FloorPlan403" / RESNET_FILE) as resnet, h5py.File(tmp_path / "FloorPlan403" / DETR_FILE) as detr:
+    with (
+        h5py.File(tmp_path / "FloorPlan403" / RESNET_FILE) as resnet,
+        h5py.File(tmp_path / "FloorPlan403" / DETR_FILE) as detr,
+    ):
         key = next(iter(graph.nodes))
         assert resnet[key].shape == (512, 7, 7) and detr[key].shape == (100, 264)
 

@@ -65,12 +65,21 @@ def write_reference_scene(root: Path) -> Path:
         step = {90: 0.25, 270: -0.25}.get(yaw)
         if step is not None and round(x + step, 2) in XS:
             links.append({"source": here, "target": _key(round(x + step, 2), yaw, h)})
-    graph = {"directed": True, "multigraph": False, "graph": {}, "nodes": [{"id": _key(*s)} for s in states], "links": links}
+    graph = {
+        "directed": True,
+        "multigraph": False,
+        "graph": {},
+        "nodes": [{"id": _key(*s)} for s in states],
+        "links": links,
+    }
     (folder / "graph.json").write_text(json.dumps(graph))
     (folder / "grid.json").write_text(json.dumps([{"x": x, "y": 0.9, "z": 0.0} for x in XS]))
     visible = {identifier: [_key(x, yaw, h) for h in HORIZONS] for identifier, (x, yaw) in OBJECTS.items()}
     (folder / "visible_object_map_1.5.json").write_text(json.dumps(visible))
-    with h5py.File(folder / "resnet18_featuremap.hdf5", "w") as resnet, h5py.File(folder / "detr_features_22cls.hdf5", "w") as detr:
+    with (
+        h5py.File(folder / "resnet18_featuremap.hdf5", "w") as resnet,
+        h5py.File(folder / "detr_features_22cls.hdf5", "w") as detr,
+    ):
         for x, yaw, h in states:
             resnet.create_dataset(_key(x, yaw, h), data=np.full((512, 7, 7), x + yaw / 360, dtype=np.float32))
             detr.create_dataset(_key(x, yaw, h), data=_detr_rows(x, yaw))
@@ -83,7 +92,11 @@ def folder(tmp_path):
 
 
 def _state(scene, x: float, yaw: int, horizon: int = 0) -> int:
-    return int(np.flatnonzero((np.abs(scene.poses[:, 0] - x) < 1e-6) & (scene.poses[:, 2] == yaw) & (scene.poses[:, 3] == horizon))[0])
+    return int(
+        np.flatnonzero(
+            (np.abs(scene.poses[:, 0] - x) < 1e-6) & (scene.poses[:, 2] == yaw) & (scene.poses[:, 3] == horizon)
+        )[0]
+    )
 
 
 def test_one_based_labels_land_on_their_category(folder):
@@ -99,8 +112,14 @@ def test_one_based_labels_land_on_their_category(folder):
 
 
 def test_target_memory_fills_from_the_target_category(folder):
-    env = gym.make("ObjectNav-IOM-v0", scenes=[SCENE], targets=["Toaster"], backend="offline", data_dir=str(folder.parent),
-                   memory_eviction="fifo").unwrapped
+    env = gym.make(
+        "ObjectNav-IOM-v0",
+        scenes=[SCENE],
+        targets=["Toaster"],
+        backend="offline",
+        data_dir=str(folder.parent),
+        memory_eviction="fifo",
+    ).unwrapped
     env.reset(seed=0)
     done, seen = False, 0
     while not done:
@@ -135,8 +154,10 @@ def _write(folder: Path, file: str, key: str, change) -> None:
         data[key][...] = values
 
 
-@pytest.mark.parametrize("value, problem", [(np.nan, "non-finite"), (np.inf, "non-finite"), (1e6, "values in \\[0.*1e\\+06\\]"),
-                                            (-100.0, "values in \\[-")])
+@pytest.mark.parametrize(
+    "value, problem",
+    [(np.nan, "non-finite"), (np.inf, "non-finite"), (1e6, "values in \\[0.*1e\\+06\\]"), (-100.0, "values in \\[-")],
+)
 @pytest.mark.parametrize("image", ["pooled", "map"])
 def test_bad_image_values_name_the_file_and_state(folder, value, problem, image):
     key = _key(0.25, 45, 30)
@@ -160,9 +181,16 @@ def test_bad_detection_values_name_the_file_and_state(folder):
 
 def test_boxes_beyond_the_frame_are_clipped(folder):
     key = _key(0.75, 90, 0)
-    _write(folder, "detr_features_22cls.hdf5", key, lambda v: v.__setitem__((1, slice(260, 264)), [-12.0, 30.0, 150.0, 312.0]))
+    _write(
+        folder,
+        "detr_features_22cls.hdf5",
+        key,
+        lambda v: v.__setitem__((1, slice(260, 264)), [-12.0, 30.0, 150.0, 312.0]),
+    )
     scene = load_offline_scene(folder)
-    np.testing.assert_allclose(scene.detection(_state(scene, 0.75, 90))[CATEGORY_INDEX["Toaster"], :4], [0.0, 0.1, 0.5, 1.0])
+    np.testing.assert_allclose(
+        scene.detection(_state(scene, 0.75, 90))[CATEGORY_INDEX["Toaster"], :4], [0.0, 0.1, 0.5, 1.0]
+    )
 
 
 def test_damaged_hdf5_metadata_names_the_file(folder):

@@ -27,9 +27,13 @@ def example(name: str):
 
 custom_agent = example("custom_agent")
 # Few steps, and learning that starts within them: every agent's update runs at least once.
-QUICK = {"ppo": dict(n_steps=64, batch_size=32, n_epochs=1), "a2c": dict(n_steps=8),
-         "dqn": dict(learning_starts=64, buffer_size=1000), "qrdqn": dict(learning_starts=64, buffer_size=1000),
-         "recurrent_ppo": dict(n_steps=64, batch_size=32, n_epochs=1)}
+QUICK = {
+    "ppo": dict(n_steps=64, batch_size=32, n_epochs=1),
+    "a2c": dict(n_steps=8),
+    "dqn": dict(learning_starts=64, buffer_size=1000),
+    "qrdqn": dict(learning_starts=64, buffer_size=1000),
+    "recurrent_ppo": dict(n_steps=64, batch_size=32, n_epochs=1),
+}
 
 
 @pytest.mark.parametrize("algo", sorted(custom_agent.AGENTS))

@@ -12,8 +12,8 @@ from sb3_contrib.common.recurrent.policies import (
     RecurrentActorCriticPolicy,
     RecurrentMultiInputActorCriticPolicy,
 )
-from stable_baselines3 import A2C, PPO
 from sb3_contrib.common.recurrent.type_aliases import RNNStates
+from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.distributions import CategoricalDistribution
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.policies import MultiInputActorCriticPolicy
@@ -28,9 +28,9 @@ from iomnav_sb3.policies import (
     IOMMultiInputPolicy,
     IOMNavExtractor,
     PaddedDictRolloutBuffer,
+    sequences,
 )
 from iomnav_sb3.policies import ntma as ntma_module
-from iomnav_sb3.policies import sequences
 from iomnav_sb3.policies.actions import categorical_actions, categorical_log_prob_entropy
 from iomnav_sb3.policies.geometry import relative_iom, relative_memory
 from iomnav_sb3.policies.grid_map import GridMapEncoder
@@ -86,8 +86,10 @@ def test_every_variant_gives_finite_features(env, batch, obstacle_memory, target
 
 
 def test_variants_differ_in_modules(env):
-    sizes = {variant: sum(p.numel() for p in IOMNavExtractor(env.observation_space, 64, *variant).parameters())
-             for variant in VARIANTS}
+    sizes = {
+        variant: sum(p.numel() for p in IOMNavExtractor(env.observation_space, 64, *variant).parameters())
+        for variant in VARIANTS
+    }
     assert len(set(sizes.values())) == len(VARIANTS)
 
 
@@ -107,8 +109,9 @@ def test_iom_empty_rows_contribute_nothing(batch):
     th.manual_seed(0)
     iom, mask, pose = batch["iom"], batch["iom_mask"], batch["pose"]
     encoder, wider = IOMEncoder(iom.shape[1]), IOMEncoder(iom.shape[1] + 3)
-    wider.load_state_dict(encoder.state_dict() | {"across_rows.weight": th.cat(
-        (encoder.across_rows.weight, th.randn(1, 3)), dim=1)})
+    wider.load_state_dict(
+        encoder.state_dict() | {"across_rows.weight": th.cat((encoder.across_rows.weight, th.randn(1, 3)), dim=1)}
+    )
     padded = th.cat((iom, th.randn(iom.shape[0], 3, iom.shape[2])), dim=1)  # empty rows hold garbage
     padded_mask = th.cat((mask, th.zeros(mask.shape[0], 3)), dim=1)
     expected = encoder(iom, mask, pose)
@@ -135,8 +138,10 @@ def rotated_world(iom: th.Tensor, pose: th.Tensor, steps: int) -> tuple[th.Tenso
     (only whole multiples of 90 degrees keep the positions on the grid)."""
     angle = steps * th.pi / 4
     sin, cos = np.sin(angle), np.cos(angle)
+
     def turn(xz: th.Tensor) -> th.Tensor:  # yaw measured from +z towards +x
         return th.stack((xz[..., 0] * cos + xz[..., 1] * sin, -xz[..., 0] * sin + xz[..., 1] * cos), -1)
+
     turned_iom = th.cat((iom[..., :8].roll(steps, dims=-1), turn(iom[..., 8:])), -1)
     turned_pose = th.cat((turn(pose[:, :2]), (pose[:, 2:3] + angle) % (2 * th.pi), pose[:, 3:]), -1)
     return turned_iom, turned_pose
@@ -257,8 +262,8 @@ def test_ntma_matches_formula_9_computed_head_by_head(batch):
     w_q, w_k = ntma.query.weight.T, ntma.key.weight.T  # x @ W, as in the paper
     heads = []
     for i in range(4):
-        q_i = p_hat @ w_q[:, i * d_k:(i + 1) * d_k]  # (B, d_k)
-        k_i = t_hat @ w_k[:, i * d_k:(i + 1) * d_k]  # (B, tau, d_k)
+        q_i = p_hat @ w_q[:, i * d_k : (i + 1) * d_k]  # (B, d_k)
+        k_i = t_hat @ w_k[:, i * d_k : (i + 1) * d_k]  # (B, tau, d_k)
         scores = th.einsum("bd,bnd->bn", q_i, k_i) / d_k**0.5
         heads.append(th.softmax(scores.masked_fill(mask == 0, -1e30), dim=-1) * mask)
     weights = th.einsum("h,hbn->bn", ntma.head_mix, th.stack(heads))  # cat(h_i) W^O
@@ -341,8 +346,15 @@ def test_training_batches_match_the_stock_policy(policy_kwargs, monkeypatch):
     padded or bucketed observations: the values, log-probs, entropies and gradients of the stock pass
     (extractor on every row, per-step LSTM) on the padded batch."""
     monkeypatch.setattr(sequences, "CALL_COST_IN_ROWS", 1)  # many buckets, to exercise their bookkeeping
-    model = RecurrentPPO(IOMLstmPolicy, make_vec_env(make_env, n_envs=2, seed=0), n_steps=64, batch_size=48,
-                         policy_kwargs=policy_kwargs, seed=0, device="cpu")
+    model = RecurrentPPO(
+        IOMLstmPolicy,
+        make_vec_env(make_env, n_envs=2, seed=0),
+        n_steps=64,
+        batch_size=48,
+        policy_kwargs=policy_kwargs,
+        seed=0,
+        device="cpu",
+    )
     model.learn(128, callback=FastSequenceBuffer())
     assert model.rollout_buffer.sequence_batches
     policy = model.policy
@@ -355,14 +367,17 @@ def test_training_batches_match_the_stock_policy(policy_kwargs, monkeypatch):
         padded_rows += int((~mask).sum())
         buckets += len(bucketed.observations.buckets.buckets)
         results = []
-        for evaluate, observations in ((IOMLstmPolicy.evaluate_actions, bucketed.observations),
-                                       (IOMLstmPolicy.evaluate_actions, data.observations),
-                                       (RecurrentMultiInputActorCriticPolicy.evaluate_actions, data.observations)):
+        for evaluate, observations in (
+            (IOMLstmPolicy.evaluate_actions, bucketed.observations),
+            (IOMLstmPolicy.evaluate_actions, data.observations),
+            (RecurrentMultiInputActorCriticPolicy.evaluate_actions, data.observations),
+        ):
             policy.zero_grad()
             values, log_prob, entropy = evaluate(policy, observations, actions, data.lstm_states, data.episode_starts)
             (values.flatten()[mask].sum() + log_prob[mask].sum() + entropy[mask].sum()).backward()
-            results.append([values.flatten()[mask], log_prob[mask], entropy[mask],
-                            *(p.grad.clone() for p in policy.parameters())])
+            results.append(
+                [values.flatten()[mask], log_prob[mask], entropy[mask], *(p.grad.clone() for p in policy.parameters())]
+            )
         for actual_bucketed, actual, expected in zip(*results, strict=True):
             th.testing.assert_close(actual_bucketed, expected, rtol=1e-5, atol=1e-6)
             th.testing.assert_close(actual, expected, rtol=1e-5, atol=1e-6)
@@ -370,8 +385,9 @@ def test_training_batches_match_the_stock_policy(policy_kwargs, monkeypatch):
 
 
 def test_bucketed_observations_are_the_real_rows_in_bucket_order():
-    model = RecurrentPPO(IOMLstmPolicy, make_vec_env(make_env, n_envs=2, seed=0), n_steps=40, batch_size=32,
-                         seed=0, device="cpu")
+    model = RecurrentPPO(
+        IOMLstmPolicy, make_vec_env(make_env, n_envs=2, seed=0), n_steps=40, batch_size=32, seed=0, device="cpu"
+    )
     model.learn(80, callback=FastSequenceBuffer())
     for padded, bucketed in zip(*(minibatches(model.rollout_buffer, 32, bucketed) for bucketed in (False, True))):
         rows = bucketed.observations.buckets.rows
@@ -380,14 +396,23 @@ def test_bucketed_observations_are_the_real_rows_in_bucket_order():
             assert th.equal(bucketed.observations.observations[key], value[rows])
 
 
-ROLLOUT_POLICIES = [{}, dict(enable_critic_lstm=True, n_lstm_layers=2), dict(shared_lstm=True, enable_critic_lstm=False)]
+ROLLOUT_POLICIES = [
+    {},
+    dict(enable_critic_lstm=True, n_lstm_layers=2),
+    dict(shared_lstm=True, enable_critic_lstm=False),
+]
 
 
 def stock_twin(policy: IOMLstmPolicy, **policy_kwargs) -> RecurrentMultiInputActorCriticPolicy:
     """sb3-contrib's own policy with ``policy``'s architecture and weights (its stock passes throughout)."""
     twin = RecurrentMultiInputActorCriticPolicy(
-        policy.observation_space, policy.action_space, lambda _: 1e-4, net_arch=dict(pi=[], vf=[64]),
-        features_extractor_class=IOMNavExtractor, lstm_hidden_size=64, **{"enable_critic_lstm": False, **policy_kwargs},
+        policy.observation_space,
+        policy.action_space,
+        lambda _: 1e-4,
+        net_arch=dict(pi=[], vf=[64]),
+        features_extractor_class=IOMNavExtractor,
+        lstm_hidden_size=64,
+        **{"enable_critic_lstm": False, **policy_kwargs},
     )
     twin.load_state_dict(policy.state_dict())
     return twin.eval()
@@ -397,8 +422,15 @@ def stock_twin(policy: IOMLstmPolicy, **policy_kwargs) -> RecurrentMultiInputAct
 def test_rollout_forward_matches_the_stock_policy(policy_kwargs):
     """forward and predict_values (rollout collection): the stock policy's actions, values, log-probs and
     LSTM states."""
-    model = RecurrentPPO(IOMLstmPolicy, make_vec_env(make_env, n_envs=3, seed=0), n_steps=16, batch_size=48,
-                         policy_kwargs=policy_kwargs, seed=0, device="cpu")
+    model = RecurrentPPO(
+        IOMLstmPolicy,
+        make_vec_env(make_env, n_envs=3, seed=0),
+        n_steps=16,
+        batch_size=48,
+        policy_kwargs=policy_kwargs,
+        seed=0,
+        device="cpu",
+    )
     policy, env = model.policy.eval(), model.env
     stock = stock_twin(policy, **policy_kwargs)
     obs, states = env.reset(), None
@@ -426,16 +458,23 @@ def test_rollout_forward_matches_the_stock_policy(policy_kwargs):
 
 
 def test_grid_map_policy_learns_and_predicts():
-    model = RecurrentPPO(IOMLstmPolicy, make_env(), n_steps=32, batch_size=32, seed=0, device="cpu",
-                         policy_kwargs=dict(features_extractor_kwargs=dict(obstacle_memory="grid_map")))
+    model = RecurrentPPO(
+        IOMLstmPolicy,
+        make_env(),
+        n_steps=32,
+        batch_size=32,
+        seed=0,
+        device="cpu",
+        policy_kwargs=dict(features_extractor_kwargs=dict(obstacle_memory="grid_map")),
+    )
     model.learn(32)
     action, state = model.predict(make_env().reset(seed=0)[0], deterministic=True)
     assert model.action_space.contains(int(action)) and state[0].shape == (1, 1, 64)
 
 
 @pytest.mark.parametrize(
-    ("lengths", "starts_mid_sequence"), [([5, 1, 3, 1, 1, 2], False), ([40, 2, 2, 1, 1, 1, 1, 1, 1], False),
-                                         ([3, 3], True)]
+    ("lengths", "starts_mid_sequence"),
+    [([5, 1, 3, 1, 1, 2], False), ([40, 2, 2, 1, 1, 1, 1, 1, 1], False), ([3, 3], True)],
 )
 def test_length_buckets_run_the_padded_lstm_on_real_rows_only(lengths, starts_mid_sequence):
     th.manual_seed(0)
@@ -501,12 +540,16 @@ def test_torch_softmax_of_any_axis_length_matches_torch(shape, axis):
     th.manual_seed(0)
     inputs = th.randn(*shape, requires_grad=True)
     weights = th.randn(shape)
-    ours_grad, reference_grad = (th.autograd.grad((f(inputs) * weights).sum(), inputs)[0] for f in (
-        lambda x: softmax(x, axis), lambda x: th.softmax(x, dim=axis)))
+    ours_grad, reference_grad = (
+        th.autograd.grad((f(inputs) * weights).sum(), inputs)[0]
+        for f in (lambda x: softmax(x, axis), lambda x: th.softmax(x, dim=axis))
+    )
     th.testing.assert_close(softmax(inputs, axis), th.softmax(inputs, dim=axis), rtol=0, atol=1e-7)
     th.testing.assert_close(ours_grad, reference_grad, rtol=0, atol=1e-6)
-    ours_grad, reference_grad = (th.autograd.grad((f(inputs) * weights).sum(), inputs)[0] for f in (
-        log_softmax, lambda x: th.log_softmax(x, dim=-1)))
+    ours_grad, reference_grad = (
+        th.autograd.grad((f(inputs) * weights).sum(), inputs)[0]
+        for f in (log_softmax, lambda x: th.log_softmax(x, dim=-1))
+    )
     th.testing.assert_close(log_softmax(inputs), th.log_softmax(inputs, dim=-1), rtol=0, atol=1e-6)
     th.testing.assert_close(ours_grad, reference_grad, rtol=0, atol=1e-6)
 
@@ -523,8 +566,10 @@ def test_ntma_trimming_empty_rows_changes_nothing(batch, monkeypatch):
     differ by rounding)."""
     th.manual_seed(0)
     ntma = NTMA(22, dropout=0.0).double().train()
-    inputs = [batch[key].repeat(40, *([1] * (batch[key].dim() - 1))).double() for key in (
-        "target_memory", "target_mask", "pose", "goal")]
+    inputs = [
+        batch[key].repeat(40, *([1] * (batch[key].dim() - 1))).double()
+        for key in ("target_memory", "target_mask", "pose", "goal")
+    ]
     assert inputs[1].shape[0] * inputs[1].shape[1] > ntma_module.TRIM_ABOVE
     assert not inputs[1][:, -1].any() and 0 < inputs[1].any(1).sum() < len(inputs[1])  # both trimmings apply
     results = []
@@ -558,8 +603,14 @@ def test_ntma_dropout_acts_in_training_only(batch):
     ("algo", "policy", "policy_kwargs"),
     [
         (RecurrentPPO, IOMLstmPolicy, {}),
-        (RecurrentPPO, IOMLstmPolicy, dict(enable_critic_lstm=True, features_extractor_kwargs=dict(
-            obstacle_memory="grid_map", target_aggregation="tamsa"))),
+        (
+            RecurrentPPO,
+            IOMLstmPolicy,
+            dict(
+                enable_critic_lstm=True,
+                features_extractor_kwargs=dict(obstacle_memory="grid_map", target_aggregation="tamsa"),
+            ),
+        ),
         (PPO, IOMMultiInputPolicy, {}),
         (PPO, "MultiInputPolicy", dict(features_extractor_class=IOMNavExtractor)),
         (A2C, IOMMultiInputPolicy, dict(features_extractor_kwargs=dict(target_aggregation="mean"))),
@@ -628,8 +679,9 @@ def policy_zero_state(policy: IOMLstmPolicy) -> tuple[th.Tensor, th.Tensor]:
 
 
 def test_padded_buffer_gives_the_stock_minibatches():
-    model = RecurrentPPO(IOMLstmPolicy, make_vec_env(make_env, n_envs=3, seed=0), n_steps=40, batch_size=32,
-                         seed=0, device="cpu")
+    model = RecurrentPPO(
+        IOMLstmPolicy, make_vec_env(make_env, n_envs=3, seed=0), n_steps=40, batch_size=32, seed=0, device="cpu"
+    )
     model.learn(120, callback=FastSequenceBuffer())
     buffer = model.rollout_buffer
     assert type(buffer) is PaddedDictRolloutBuffer
@@ -664,8 +716,13 @@ def test_fast_predict_matches_sb3(env, algo, policy, sb3_class):
     if policy is IOMLstmPolicy:
         stock = stock_twin(model.policy)
     else:
-        stock = MultiInputActorCriticPolicy(model.observation_space, model.action_space, lambda _: 1e-4,
-                                            net_arch=dict(pi=[64], vf=[64]), features_extractor_class=IOMNavExtractor)
+        stock = MultiInputActorCriticPolicy(
+            model.observation_space,
+            model.action_space,
+            lambda _: 1e-4,
+            net_arch=dict(pi=[64], vf=[64]),
+            features_extractor_class=IOMNavExtractor,
+        )
         stock.load_state_dict(model.policy.state_dict())
     obs, _ = env.reset(seed=2)
     vectorized = {key: np.stack([value, value * 0.5]) for key, value in obs.items()}
@@ -692,15 +749,23 @@ def test_fast_predict_matches_sb3(env, algo, policy, sb3_class):
 def test_shared_lstm_critic_sends_no_gradient_into_the_actor_lstm():
     """With shared_lstm the critic reads the actor's LSTM output detached (as the parent does): the value
     alone gives the LSTM no gradient, on a SequenceBatch and on a padded batch."""
-    model = RecurrentPPO(IOMLstmPolicy, make_vec_env(make_env, n_envs=2, seed=0), n_steps=32, batch_size=32,
-                         policy_kwargs=dict(shared_lstm=True, enable_critic_lstm=False), seed=0, device="cpu")
+    model = RecurrentPPO(
+        IOMLstmPolicy,
+        make_vec_env(make_env, n_envs=2, seed=0),
+        n_steps=32,
+        batch_size=32,
+        policy_kwargs=dict(shared_lstm=True, enable_critic_lstm=False),
+        seed=0,
+        device="cpu",
+    )
     model.learn(64, callback=FastSequenceBuffer())
     policy = model.policy
     for sequence_batches in (True, False):
         (data, *_) = minibatches(model.rollout_buffer, 32, sequence_batches)
         policy.zero_grad()
-        values, log_prob, _ = policy.evaluate_actions(data.observations, data.actions.long().flatten(),
-                                                      data.lstm_states, data.episode_starts)
+        values, log_prob, _ = policy.evaluate_actions(
+            data.observations, data.actions.long().flatten(), data.lstm_states, data.episode_starts
+        )
         values.sum().backward()
         assert all(p.grad is None or (p.grad == 0).all() for p in policy.lstm_actor.parameters())
         assert policy.value_net.weight.grad.abs().sum() > 0
@@ -712,15 +777,25 @@ def test_shared_lstm_critic_sends_no_gradient_into_the_actor_lstm():
 def test_same_seed_same_training():
     """Two runs with one seed (RecurrentPPO with our buffer and policy) end with identical weights and
     rollouts; another seed does not (as SB3's test_deterministic)."""
+
     def trained(seed: int) -> RecurrentPPO:
-        model = RecurrentPPO(IOMLstmPolicy, make_vec_env(make_env, n_envs=2, seed=seed), n_steps=32, batch_size=32,
-                             n_epochs=2, seed=seed, device="cpu")
+        model = RecurrentPPO(
+            IOMLstmPolicy,
+            make_vec_env(make_env, n_envs=2, seed=seed),
+            n_steps=32,
+            batch_size=32,
+            n_epochs=2,
+            seed=seed,
+            device="cpu",
+        )
         return model.learn(128, callback=FastSequenceBuffer())
 
     first, second, other = trained(0), trained(0), trained(1)
     for a, b in zip(first.policy.state_dict().values(), second.policy.state_dict().values(), strict=True):
         assert th.equal(a, b)
-    assert not all(th.equal(a, b) for a, b in zip(first.policy.state_dict().values(),
-                                                   other.policy.state_dict().values(), strict=True))
+    assert not all(
+        th.equal(a, b)
+        for a, b in zip(first.policy.state_dict().values(), other.policy.state_dict().values(), strict=True)
+    )
     env = make_env()
     assert rollout_actions(first, env) == rollout_actions(second, env)

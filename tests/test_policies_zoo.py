@@ -27,8 +27,15 @@ iomnav_configs = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(iomnav_configs)
 
 
-MODULES = {"iom": EgocentricIOMEncoder, "iom_paper": IOMEncoder, "grid_map": GridMapEncoder, "ntma": NTMA, "mean": MeanMemory, "tamsa": TAMSA,
-           "none": type(None)}
+MODULES = {
+    "iom": EgocentricIOMEncoder,
+    "iom_paper": IOMEncoder,
+    "grid_map": GridMapEncoder,
+    "ntma": NTMA,
+    "mean": MeanMemory,
+    "tamsa": TAMSA,
+    "none": type(None),
+}
 
 
 def load(path: Path) -> dict:
@@ -88,8 +95,21 @@ def run(*args: str) -> str:
 def test_rl_zoo3_train_and_enjoy_from_the_shipped_yaml(tmp_path):
     common = ["--env", "ObjectNav-IOM-v0", "--gym-packages", "iomnav_sb3", "--num-threads", "1", "-f", str(tmp_path)]
     scenes = ["--env-kwargs", "scenes:['FloorPlan1','FloorPlan201']"]
-    run("rl_zoo3.train", "--algo", "ppo_lstm", *common, "--conf-file", "zoo_configs/ppo_lstm.yml", "-n", "256",
-        "-params", "n_envs:2", "n_steps:64", "batch_size:64", *scenes)
+    run(
+        "rl_zoo3.train",
+        "--algo",
+        "ppo_lstm",
+        *common,
+        "--conf-file",
+        "zoo_configs/ppo_lstm.yml",
+        "-n",
+        "256",
+        "-params",
+        "n_envs:2",
+        "n_steps:64",
+        "batch_size:64",
+        *scenes,
+    )
     (model_path,) = tmp_path.glob("ppo_lstm/ObjectNav-IOM-v0_1/ObjectNav-IOM-v0.zip")
     assert type(RecurrentPPO.load(model_path, device="cpu").policy) is IOMLstmPolicy
     out = run("rl_zoo3.enjoy", "--algo", "ppo_lstm", *common, "-n", "300", "--no-render", *scenes)

@@ -2,31 +2,36 @@
 
 import numpy as np
 import pytest
+from helpers import corridor_env, state_at
 
 from iomnav_sb3.constants import DONE, MOVE_AHEAD, ROTATE_RIGHT
 from iomnav_sb3.envs.metrics import sae, spl, summarize
 from iomnav_sb3.envs.rewards import StepOutcome, iom_reward, sparse_reward
-from helpers import corridor_env, state_at
 
 QUIET = dict(moved=False, collided=False, success=False, target_found=False, approached=False, escaped_obstacle=False)
 
 
-@pytest.mark.parametrize("changes, expected", [
-    ({}, -0.01),  # 1. every step
-    (dict(moved=True), 0.0),  # 2. move forward while the target is not found
-    (dict(moved=True, target_found=True), -0.01),  # ... no exploration bonus once found
-    (dict(target_found=True, approached=True), 0.0),  # 3. approach the found target
-    (dict(approached=True), -0.01),  # ... no approach bonus before it is found
-    (dict(collided=True), -0.02),  # 4. collision
-    (dict(moved=True, escaped_obstacle=True), 0.02),  # 5. get past a known obstacle (+ exploration)
-    (dict(success=True), 4.99),  # 6. success
-])
+@pytest.mark.parametrize(
+    "changes, expected",
+    [
+        ({}, -0.01),  # 1. every step
+        (dict(moved=True), 0.0),  # 2. move forward while the target is not found
+        (dict(moved=True, target_found=True), -0.01),  # ... no exploration bonus once found
+        (dict(target_found=True, approached=True), 0.0),  # 3. approach the found target
+        (dict(approached=True), -0.01),  # ... no approach bonus before it is found
+        (dict(collided=True), -0.02),  # 4. collision
+        (dict(moved=True, escaped_obstacle=True), 0.02),  # 5. get past a known obstacle (+ exploration)
+        (dict(success=True), 4.99),  # 6. success
+    ],
+)
 def test_each_iom_reward_term(changes, expected):
     assert iom_reward(StepOutcome(**{**QUIET, **changes})) == pytest.approx(expected)
 
 
 def test_sparse_reward_ignores_shaping_terms():
-    shaped = StepOutcome(moved=True, collided=False, success=False, target_found=True, approached=True, escaped_obstacle=True)
+    shaped = StepOutcome(
+        moved=True, collided=False, success=False, target_found=True, approached=True, escaped_obstacle=True
+    )
     assert sparse_reward(shaped) == pytest.approx(-0.01)
     assert sparse_reward(StepOutcome(**{**QUIET, "success": True})) == pytest.approx(4.99)
 
@@ -63,7 +68,11 @@ def test_metric_formulas_by_hand():
         dict(success=True, spl=1.0, sae=0.5, optimal_length=2, collisions=0),
     ]
     summary = summarize(episodes)
-    assert summary["sr"] == pytest.approx(2 / 3) and summary["spl"] == pytest.approx(0.5) and summary["sae"] == pytest.approx(0.25)
+    assert (
+        summary["sr"] == pytest.approx(2 / 3)
+        and summary["spl"] == pytest.approx(0.5)
+        and summary["sae"] == pytest.approx(0.25)
+    )
     assert summary["sr_long"] == 1.0 and summary["spl_long"] == 0.5 and summary["episodes_long"] == 1
     assert summary["collisions"] == pytest.approx(2.0)
     assert np.isnan(summarize([])["sr"])

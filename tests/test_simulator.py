@@ -6,6 +6,7 @@ import sys
 
 import numpy as np
 import pytest
+from helpers import NO_NOISE, state_at
 
 from iomnav_sb3.constants import CATEGORY_INDEX, DONE, LOOK_DOWN, MOVE_AHEAD
 from iomnav_sb3.envs import ObjectNavEnv
@@ -16,7 +17,6 @@ from iomnav_sb3.envs.simulator import SimulatorConfig, compile_layout, load_scen
 from iomnav_sb3.envs.simulator.geometry import LOW
 from iomnav_sb3.envs.simulator.layout import Furniture, Layout, Rect, generate_layout
 from iomnav_sb3.envs.simulator.perception import IMAGE_CHANNELS
-from helpers import NO_NOISE, state_at
 
 sys.path.insert(0, "benchmarks")
 from task_difficulty import random_rollouts  # noqa: E402
@@ -53,18 +53,27 @@ def test_a_scene_is_a_pure_function_of_its_name():
     load_scene.cache_clear()
     assert _digest("FloorPlan_Val2_3") == digest
     code = "import sys; sys.path.insert(0, 'tests'); from test_simulator import _digest; print(_digest('FloorPlan_Val2_3'))"
-    other = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env={"PYTHONHASHSEED": "123", "PATH": ""})
+    other = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={"PYTHONHASHSEED": "123", "PATH": ""},
+    )
     assert other.returncode == 0, other.stderr
     assert other.stdout.strip() == digest
     assert _digest("FloorPlan_Val2_4") != digest
 
 
-@pytest.mark.parametrize("room, number, must_have", [
-    ("kitchen", 1, {"Fridge", "StoveBurner", "Sink"}),
-    ("living_room", 201, {"Television"}),
-    ("bedroom", 301, set()),
-    ("bathroom", 401, {"Sink"}),
-])
+@pytest.mark.parametrize(
+    "room, number, must_have",
+    [
+        ("kitchen", 1, {"Fridge", "StoveBurner", "Sink"}),
+        ("living_room", 201, {"Television"}),
+        ("bedroom", 301, set()),
+        ("bathroom", 401, {"Sink"}),
+    ],
+)
 def test_rooms_hold_what_their_type_holds(room, number, must_have):
     for index in range(20):
         layout = generate_layout(f"FloorPlan{number + index}")
@@ -88,7 +97,10 @@ def test_motion_follows_thor_conventions():
         nxt = scene.poses[scene.transition(state, MOVE_AHEAD)]
         if not np.array_equal(nxt, scene.poses[state]):
             dx, dz = nxt[0] - x, nxt[1] - z
-            assert (np.sign(dx), np.sign(dz)) == (np.sign(round(np.sin(np.radians(yaw)), 6)), np.sign(round(np.cos(np.radians(yaw)), 6)))
+            assert (np.sign(dx), np.sign(dz)) == (
+                np.sign(round(np.sin(np.radians(yaw)), 6)),
+                np.sign(round(np.cos(np.radians(yaw)), 6)),
+            )
             assert abs(dx) in (0.0, 0.25) and abs(dz) in (0.0, 0.25)
         assert scene.poses[scene.transition(state, 2)][2] == (yaw + 45) % 360  # RotateRight adds 45
         assert scene.poses[scene.transition(state, 1)][2] == (yaw - 45) % 360
@@ -115,7 +127,7 @@ def test_low_furniture_is_out_of_view_straight_ahead_until_looking_down():
 def test_detector_rates_are_configurable_and_fixed_per_state():
     clean = load_scene("FloorPlan402", SimulatorConfig(miss_rate=0.0, false_positive_rate=0.0))
     noisy = load_scene("FloorPlan402", SimulatorConfig(miss_rate=0.5, false_positive_rate=0.2))
-    detected = lambda s: (s.detections[..., 4] > 0)  # noqa: E731
+    detected = lambda s: s.detections[..., 4] > 0  # noqa: E731
     present = clean.categories_present()
     kept = noisy.detections[..., 4] == clean.detections[..., 4]
     assert kept[detected(clean)].mean() == pytest.approx(0.5, abs=0.15)  # misses at about miss_rate
@@ -147,7 +159,9 @@ def _oracle_rollouts(env, episodes):
 def test_oracle_reaches_sr_and_spl_one_on_test_episodes():
     summary = summarize(_oracle_rollouts(ObjectNavEnv(split="test"), 60))
     assert summary["sr"] == 1.0 and summary["spl"] == 1.0
-    summary = summarize(_oracle_rollouts(ObjectNavEnv(dataset="robothor", split="test", scenes=["FloorPlan_Val1_1"]), 10))
+    summary = summarize(
+        _oracle_rollouts(ObjectNavEnv(dataset="robothor", split="test", scenes=["FloorPlan_Val1_1"]), 10)
+    )
     assert summary["sr"] == 1.0 and summary["spl"] == 1.0
 
 
@@ -179,7 +193,9 @@ def test_compiled_scenes_are_cached_on_disk(tmp_path, monkeypatch):
 
     monkeypatch.setattr(build, "compile_tables", no_compile)
     cached = load_scene("FloorPlan405")
-    assert np.array_equal(cached.detections, compiled.detections) and np.array_equal(cached.optimal_length, compiled.optimal_length)
+    assert np.array_equal(cached.detections, compiled.detections) and np.array_equal(
+        cached.optimal_length, compiled.optimal_length
+    )
     files[0].write_bytes(b"damaged")
     monkeypatch.undo()
     monkeypatch.setenv(cache.CACHE_ENV_VAR, str(tmp_path))

@@ -36,8 +36,14 @@ def home(tmp_path_factory):
 @pytest.fixture(scope="module")
 def options(home, tmp_path_factory):
     player = write_launcher(tmp_path_factory.mktemp("player"))
-    return {"local_executable_path": str(player), "require_display": False, "width": 64, "height": 64,
-            "start_timeout": 30.0, "action_timeout": 30.0}
+    return {
+        "local_executable_path": str(player),
+        "require_display": False,
+        "width": 64,
+        "height": 64,
+        "start_timeout": 30.0,
+        "action_timeout": 30.0,
+    }
 
 
 @pytest.fixture(scope="module")
@@ -97,7 +103,9 @@ def test_optimal_length_follows_get_shortest_path(scene):
     visible = int(np.flatnonzero(procedural.visible[:, sink])[0])
     far = int(np.argmax(procedural.optimal_length[:, sink]))
     assert scene.optimal_length_from(visible, sink) == 1 and scene.optimal_action_from(visible, sink) == DONE
-    assert scene.optimal_length_from(far, sink) > 1 and scene.optimal_action_from(far, sink) in range(NUM_MOTION_ACTIONS)
+    assert scene.optimal_length_from(far, sink) > 1 and scene.optimal_action_from(far, sink) in range(
+        NUM_MOTION_ACTIONS
+    )
     missing = next(c for c in range(22) if c not in set(scene.categories_present()))
     assert scene.optimal_length_from(far, missing) == 0 and len(scene.start_states(missing)) == 0
 
@@ -115,7 +123,11 @@ def test_path_in_states_counts_moves_turns_and_done():
 def test_env_resets_steps_collides_and_ends_on_done(env):
     procedural = load_scene(SCENE)
     sink = CATEGORY_INDEX["Sink"]
-    blocked = next(s for s in range(procedural.num_states) if procedural.next_state[s, MOVE_AHEAD] == s and not procedural.visible[s, sink])
+    blocked = next(
+        s
+        for s in range(procedural.num_states)
+        if procedural.next_state[s, MOVE_AHEAD] == s and not procedural.visible[s, sink]
+    )
     observation, info = env.reset(seed=0, options={"target": "Sink", "start_state": blocked})
     assert info["scene"] == SCENE and observation["image"].shape == (192,)
     _, _, terminated, _, info = env.step(MOVE_AHEAD)
@@ -123,7 +135,9 @@ def test_env_resets_steps_collides_and_ends_on_done(env):
     _, _, terminated, _, info = env.step(DONE)
     assert terminated and not info["is_success"]
     ahead = procedural.next_state[:, MOVE_AHEAD]
-    before = int(np.flatnonzero(~procedural.visible[:, sink] & procedural.visible[ahead, sink])[0])  # one step from seeing it
+    before = int(
+        np.flatnonzero(~procedural.visible[:, sink] & procedural.visible[ahead, sink])[0]
+    )  # one step from seeing it
     seen = int(ahead[before])
     env.reset(seed=1, options={"target": "Sink", "start_state": before})
     _, _, _, _, info = env.step(MOVE_AHEAD)

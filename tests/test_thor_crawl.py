@@ -17,8 +17,23 @@ SCENE = "FloorPlan405"
 def test_crawled_scene_loads_with_the_offline_backend(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("HOME", str(tmp_path))  # ai2thor's ~/.ai2thor (logs); no build there
     player = write_launcher(tmp_path)
-    status = crawl_main(["--scene", SCENE, "--out", str(tmp_path / "data"), "--local-executable-path", str(player),
-                         "--no-display-check", "--width", "64", "--height", "64", "--start-timeout", "30"])
+    status = crawl_main(
+        [
+            "--scene",
+            SCENE,
+            "--out",
+            str(tmp_path / "data"),
+            "--local-executable-path",
+            str(player),
+            "--no-display-check",
+            "--width",
+            "64",
+            "--height",
+            "64",
+            "--start-timeout",
+            "30",
+        ]
+    )
     assert status == 0 and SCENE in capsys.readouterr().out
     crawled, procedural = load_offline_scene(tmp_path / "data" / SCENE), load_scene(SCENE)
     np.testing.assert_allclose(crawled.poses, procedural.poses)

@@ -55,6 +55,7 @@ def test_protocol_figures_for_reference_and_scripted_agents():
 
 def test_imitation_learns_expert_actions():
     from sb3_contrib import RecurrentPPO
+
     from iomnav_sb3.policies import IOMLstmPolicy
 
     env = ObjectNavEnv(scenes=["FloorPlan401"])
@@ -69,8 +70,14 @@ def test_imitation_learns_expert_actions():
 
 
 def test_training_resumes_from_checkpoint_after_interrupt(tmp_path, monkeypatch):
-    settings = TrainSettings(run_dir=str(tmp_path / "run"), conf_file=TINY, timesteps=256, checkpoint_freq=64,
-                             eval_freq=10_000, eval_episodes_per_room_type=1)
+    settings = TrainSettings(
+        run_dir=str(tmp_path / "run"),
+        conf_file=TINY,
+        timesteps=256,
+        checkpoint_freq=64,
+        eval_freq=10_000,
+        eval_episodes_per_room_type=1,
+    )
 
     class StopAt(BaseCallback):
         def _on_step(self):
@@ -95,24 +102,70 @@ def test_training_resumes_from_checkpoint_after_interrupt(tmp_path, monkeypatch)
 
 def test_cli_train_evaluate_plot(tmp_path, capsys):
     run = tmp_path / "run"
-    code = main(["train", "--conf-file", TINY, "--out", str(run), "--timesteps", "128", "--imitation-episodes", "4",
-                 "--imitation-epochs", "1", "--eval-freq", "64", "--eval-episodes", "1", "--evaluate", "1", "--no-progress"])
+    code = main(
+        [
+            "train",
+            "--conf-file",
+            TINY,
+            "--out",
+            str(run),
+            "--timesteps",
+            "128",
+            "--imitation-episodes",
+            "4",
+            "--imitation-epochs",
+            "1",
+            "--eval-freq",
+            "64",
+            "--eval-episodes",
+            "1",
+            "--evaluate",
+            "1",
+            "--no-progress",
+        ]
+    )
     assert code == 0
     output = capsys.readouterr().out
     assert "| run | all |" in output and (run / "evaluation.json").exists() and (run / "imitation.zip").exists()
     assert "| run | all |" in (run / "evaluation.md").read_text()  # the method is named as printed
     assert main(["evaluate", str(run / "model.zip"), "--episodes", "1", "--repeats", "2"]) == 0  # into the run folder
-    assert json.loads((run / "evaluation.json").read_text())["repeats"] == 2 and "0.00 ±" in (run / "evaluation.md").read_text()
-    assert main(["evaluate", str(run), "--episodes", "2", "--repeats", "1", "--split", "val", "--out", str(tmp_path / "ev")]) == 0
+    assert (
+        json.loads((run / "evaluation.json").read_text())["repeats"] == 2
+        and "0.00 ±" in (run / "evaluation.md").read_text()
+    )
+    assert (
+        main(
+            ["evaluate", str(run), "--episodes", "2", "--repeats", "1", "--split", "val", "--out", str(tmp_path / "ev")]
+        )
+        == 0
+    )
     report = json.loads((tmp_path / "ev" / "run.json").read_text())
     assert report["split"] == "val" and len(report["runs"][0]["episodes"]) == 8
     assert main(["evaluate", "oracle", "--episodes", "2", "--repeats", "1", "--out", str(tmp_path / "ev")]) == 0
-    assert main(["plot", "curves", str(run)]) == 0 and (run / "plots" / "learning_curves.png").exists()  # beside the run
+    assert (
+        main(["plot", "curves", str(run)]) == 0 and (run / "plots" / "learning_curves.png").exists()
+    )  # beside the run
     plots = tmp_path / "plots"
     assert main(["plot", "trajectory", "oracle", "--count", "1", "--room-type", "bathroom", "--out", str(plots)]) == 0
     assert main(["plot", "curves", str(run), "--out", str(plots)]) == 0
-    assert main(["plot", "collisions", str(tmp_path / "ev" / "run.json"), str(tmp_path / "ev" / "oracle.json"), "--out", str(plots)]) == 0
+    assert (
+        main(
+            [
+                "plot",
+                "collisions",
+                str(tmp_path / "ev" / "run.json"),
+                str(tmp_path / "ev" / "oracle.json"),
+                "--out",
+                str(plots),
+            ]
+        )
+        == 0
+    )
     assert main(["plot", "attention", str(run), "--count", "3", "--out", str(plots)]) == 0
-    assert {p.name for p in plots.glob("*.png")} >= {"learning_curves.png", "collisions_by_room_type.png", "attention_by_age.png"}
+    assert {p.name for p in plots.glob("*.png")} >= {
+        "learning_curves.png",
+        "collisions_by_room_type.png",
+        "attention_by_age.png",
+    }
     assert any(p.name.startswith("trajectory_FloorPlan4") for p in plots.glob("*.png"))
     assert main(["evaluate", str(tmp_path / "missing")]) == 2

@@ -21,23 +21,43 @@ from iomnav_sb3.cli import main
 from iomnav_sb3.experiments import ablation
 from iomnav_sb3.experiments.ablation import AblationJob, AblationSettings
 from iomnav_sb3.experiments.tuning import (
-    StorageSettings, TuneSettings, enqueue_jobs, load_study, open_storage, run_ablation_worker, take_over_dead_workers,
+    StorageSettings,
+    TuneSettings,
+    enqueue_jobs,
+    load_study,
+    open_storage,
+    run_ablation_worker,
+    take_over_dead_workers,
     trial_train_settings,
 )
 from iomnav_sb3.policies import IOMNavExtractor
 from iomnav_sb3.training.trainer import load_run_model, train
 
 TINY = Path(__file__).parent / "configs" / "tiny.yml"
-FAST = ["--fixed", "n_steps=64", "--fixed", "batch_size=64", "--fixed", "n_epochs=2", "--fixed", "features_dim=64",
-        "--fixed", "lstm_hidden_size=32"]
+FAST = [
+    "--fixed",
+    "n_steps=64",
+    "--fixed",
+    "batch_size=64",
+    "--fixed",
+    "n_epochs=2",
+    "--fixed",
+    "features_dim=64",
+    "--fixed",
+    "lstm_hidden_size=32",
+]
 # `iomnav ablate` with the ablation rows read from argv[1] (tiny rows instead of zoo_configs/ablations).
-ABLATE = ("import sys; from pathlib import Path; import iomnav_sb3.experiments.ablation as a; "
-          "a.ABLATION_DIR = Path(sys.argv[1]); from iomnav_sb3.cli import main; sys.exit(main(sys.argv[2:]))")
+ABLATE = (
+    "import sys; from pathlib import Path; import iomnav_sb3.experiments.ablation as a; "
+    "a.ABLATION_DIR = Path(sys.argv[1]); from iomnav_sb3.cli import main; sys.exit(main(sys.argv[2:]))"
+)
 WORKER_TIMEOUT_S = 240
 
 
 def _pg_bin() -> Path | None:
-    found = shutil.which("initdb") or next(iter(sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb"), reverse=True)), None)
+    found = shutil.which("initdb") or next(
+        iter(sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb"), reverse=True)), None
+    )
     return Path(found).parent if found else None
 
 
@@ -65,12 +85,25 @@ def postgres():
         subprocess.run([*as_user, *command], check=True, capture_output=True, timeout=60)
 
     run(str(bin_dir / "initdb"), "-D", str(data), "-U", "postgres", "--auth=trust", "-E", "UTF8")
-    run(str(bin_dir / "pg_ctl"), "-D", str(data), "-l", str(root / "log"), "-w", "-t", "30", "start",
-        "-o", f"-p {port} -k {root} -c listen_addresses=127.0.0.1 -c fsync=off")
+    run(
+        str(bin_dir / "pg_ctl"),
+        "-D",
+        str(data),
+        "-l",
+        str(root / "log"),
+        "-w",
+        "-t",
+        "30",
+        "start",
+        "-o",
+        f"-p {port} -k {root} -c listen_addresses=127.0.0.1 -c fsync=off",
+    )
     import psycopg2
 
     def create_database(name: str) -> str:
-        connection = psycopg2.connect(host="127.0.0.1", port=port, user="postgres", dbname="postgres", connect_timeout=10)
+        connection = psycopg2.connect(
+            host="127.0.0.1", port=port, user="postgres", dbname="postgres", connect_timeout=10
+        )
         connection.autocommit = True
         connection.cursor().execute(f"CREATE DATABASE {name}")
         connection.close()
@@ -82,7 +115,9 @@ def postgres():
 
 
 def _start(args: list[str], log: Path) -> subprocess.Popen:
-    return subprocess.Popen(args, stdout=log.open("w"), stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    return subprocess.Popen(
+        args, stdout=log.open("w"), stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"}
+    )
 
 
 def _finish(workers: list[subprocess.Popen], logs: list[Path]) -> list[str]:
@@ -98,9 +133,38 @@ def _finish(workers: list[subprocess.Popen], logs: list[Path]) -> list[str]:
 
 
 def _ablate(rows_dir: Path, out: Path, url: str, rows: list[str], seeds: list[str], *extra: str) -> list[str]:
-    return [sys.executable, "-c", ABLATE, str(rows_dir), "ablate", "--rows", *rows, "--seeds", *seeds, "--out", str(out),
-            "--storage", url, "--study-name", "ablation", "--timesteps", "64", "--imitation-episodes", "0",
-            "--split", "val", "--episodes", "1", "--repeats", "1", "--heartbeat-interval", "1", "--grace-period", "3", *extra]
+    return [
+        sys.executable,
+        "-c",
+        ABLATE,
+        str(rows_dir),
+        "ablate",
+        "--rows",
+        *rows,
+        "--seeds",
+        *seeds,
+        "--out",
+        str(out),
+        "--storage",
+        url,
+        "--study-name",
+        "ablation",
+        "--timesteps",
+        "64",
+        "--imitation-episodes",
+        "0",
+        "--split",
+        "val",
+        "--episodes",
+        "1",
+        "--repeats",
+        "1",
+        "--heartbeat-interval",
+        "1",
+        "--grace-period",
+        "3",
+        *extra,
+    ]
 
 
 @pytest.fixture
@@ -109,7 +173,9 @@ def rows_dir(tmp_path):
     base = yaml.safe_load(TINY.read_text())
     entry = base["ObjectNav-IOM-v0"]
     for row, memory in (("tiny_full", "iom"), ("tiny_none", "none")):
-        entry["policy_kwargs"] = f"dict(lstm_hidden_size=32, features_extractor_kwargs=dict(obstacle_memory='{memory}', features_dim=64))"
+        entry["policy_kwargs"] = (
+            f"dict(lstm_hidden_size=32, features_extractor_kwargs=dict(obstacle_memory='{memory}', features_dim=64))"
+        )
         (tmp_path / "rows").mkdir(exist_ok=True)
         (tmp_path / "rows" / f"{row}.yml").write_text(yaml.safe_dump(base))
     return tmp_path / "rows"
@@ -117,9 +183,33 @@ def rows_dir(tmp_path):
 
 def test_two_tune_workers_share_a_study(postgres, tmp_path):
     url = postgres("tune")
-    command = ["iomnav", "tune", "--conf-file", str(TINY), "--timesteps", "64", "--imitation-episodes", "0",
-               "--episodes", "1", "--n-trials", "2", "--n-evaluations", "2", "--metric", "spl", "--out", str(tmp_path / "runs"),
-               "--storage", url, "--study-name", "tiny", "--heartbeat-interval", "5", *FAST]
+    command = [
+        "iomnav",
+        "tune",
+        "--conf-file",
+        str(TINY),
+        "--timesteps",
+        "64",
+        "--imitation-episodes",
+        "0",
+        "--episodes",
+        "1",
+        "--n-trials",
+        "2",
+        "--n-evaluations",
+        "2",
+        "--metric",
+        "spl",
+        "--out",
+        str(tmp_path / "runs"),
+        "--storage",
+        url,
+        "--study-name",
+        "tiny",
+        "--heartbeat-interval",
+        "5",
+        *FAST,
+    ]
     logs = [tmp_path / f"worker{i}.log" for i in range(2)]
     outputs = _finish([_start(command, log) for log in logs], logs)
     assert all("Best trial" in output for output in outputs)
@@ -129,7 +219,9 @@ def test_two_tune_workers_share_a_study(postgres, tmp_path):
     assert len(trials) == 4 and all(t.state == TrialState.COMPLETE for t in trials)
     workers = [t.user_attrs["worker"] for t in trials]
     assert len(set(workers)) == 2 and all(workers.count(w) == 2 for w in workers)  # 2 trials each, none twice
-    assert sorted(t.user_attrs["run_dir"] for t in trials) == sorted(str(tmp_path / "runs" / "tiny" / f"trial_{t.number}") for t in trials)
+    assert sorted(t.user_attrs["run_dir"] for t in trials) == sorted(
+        str(tmp_path / "runs" / "tiny" / f"trial_{t.number}") for t in trials
+    )
     assert all(sorted(t.intermediate_values) == [1, 2] and t.value == t.user_attrs["spl"] for t in trials)
     assert len({t.params["learning_rate"] for t in trials}) == 4 and all(t.params["n_steps"] == 64 for t in trials)
 
@@ -150,7 +242,12 @@ def test_two_ablation_workers_run_each_job_once(postgres, tmp_path, rows_dir, mo
 
     study = load_study(StorageSettings(url, "ablation"))
     done = [t for t in study.get_trials() if t.state == TrialState.COMPLETE]
-    assert sorted(t.user_attrs["job"] for t in done) == ["tiny_full_seed0", "tiny_full_seed1", "tiny_none_seed0", "tiny_none_seed1"]
+    assert sorted(t.user_attrs["job"] for t in done) == [
+        "tiny_full_seed0",
+        "tiny_full_seed1",
+        "tiny_none_seed0",
+        "tiny_none_seed1",
+    ]
     assert not [t for t in study.get_trials() if t.state in (TrialState.FAIL, TrialState.RUNNING, TrialState.WAITING)]
     assert len({t.user_attrs["worker"] for t in done}) == 2  # both workers took jobs
     table = (tmp_path / "out" / "comparison.md").read_text()
@@ -159,7 +256,10 @@ def test_two_ablation_workers_run_each_job_once(postgres, tmp_path, rows_dir, mo
 
     monkeypatch.setattr(ablation, "ABLATION_DIR", rows_dir)  # a rerun, in this process
     settings = AblationSettings(out_dir=str(tmp_path / "out"), timesteps=64, split="val", per_room_type=1, repeats=1)
-    assert run_ablation_worker(settings, ["tiny_full", "tiny_none"], [0, 1], StorageSettings(url, "ablation", 1, 3)) == table
+    assert (
+        run_ablation_worker(settings, ["tiny_full", "tiny_none"], [0, 1], StorageSettings(url, "ablation", 1, 3))
+        == table
+    )
     assert "queued 0 of 4 jobs" in capsys.readouterr().out
     assert len(study.get_trials()) == len(load_study(StorageSettings(url, "ablation")).get_trials())
 
@@ -188,7 +288,9 @@ def test_killed_worker_job_is_retried_by_another(postgres, tmp_path, rows_dir):
     trials = load_study(StorageSettings(url, "ablation")).get_trials()
     [failed] = [t for t in trials if t.state == TrialState.FAIL]
     [done] = [t for t in trials if t.state == TrialState.COMPLETE]
-    assert done.system_attrs["failed_trial"] == failed.number and done.user_attrs["worker"] != failed.user_attrs["worker"]
+    assert (
+        done.system_attrs["failed_trial"] == failed.number and done.user_attrs["worker"] != failed.user_attrs["worker"]
+    )
     # Workers that start at once may both queue the job (one copy yields), or pick just after the queue ran dry.
     others = [t for t in trials if t not in (failed, done)]
     assert all(t.state == TrialState.PRUNED and ("duplicate" in t.user_attrs or "idle" in t.user_attrs) for t in others)
@@ -211,15 +313,21 @@ def test_journal_storage_requeues_jobs_of_dead_local_workers(tmp_path):
     alive.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
     take_over_dead_workers(study, storage)
     states = [(t.state, t.user_attrs["job"]) for t in study.get_trials()]
-    assert states == [(TrialState.FAIL, trial.user_attrs["job"]), (TrialState.RUNNING, alive.user_attrs["job"]),
-                      (TrialState.WAITING, trial.user_attrs["job"])]
+    assert states == [
+        (TrialState.FAIL, trial.user_attrs["job"]),
+        (TrialState.RUNNING, alive.user_attrs["job"]),
+        (TrialState.WAITING, trial.user_attrs["job"]),
+    ]
     assert enqueue_jobs(study, jobs) == []
 
 
 def test_storage_errors_are_clear_and_quick(tmp_path, capsys):
     port = _free_port()
     begin = time.monotonic()
-    with pytest.raises(ValueError, match=rf"Cannot reach the study database postgresql\+psycopg2://u:\*\*\*@127.0.0.1:{port}/db .*createdb"):
+    with pytest.raises(
+        ValueError,
+        match=rf"Cannot reach the study database postgresql\+psycopg2://u:\*\*\*@127.0.0.1:{port}/db .*createdb",
+    ):
         open_storage(StorageSettings(f"postgresql://u:secret@127.0.0.1:{port}/db", "s"))
     assert time.monotonic() - begin < 15
     for bad in ("postgresql:/u@host/db", "nosuchdb://host/db", "postgresql://u@host:port/db"):
@@ -238,16 +346,57 @@ def test_rl_zoo3_optimize_keeps_the_extractor_class_but_not_its_kwargs(tmp_path,
     IOMLstmPolicy defaults give IOM + NTMA even for a row without obstacle memory (see docs/distributed.md)."""
     journal = str(tmp_path / "zoo.log")  # rl_zoo3 takes a journal file by its .log suffix
     study = load_study(StorageSettings(journal, "zoo"))
-    study.enqueue_trial({  # small values, so the trial takes seconds
-        "batch_size_pow": 6, "n_steps_pow": 6, "one_minus_gamma": 0.01, "one_minus_gae_lambda": 0.05, "learning_rate": 3e-4,
-        "ent_coef": 0.01, "clip_range": 0.2, "n_epochs": 1, "max_grad_norm": 0.5, "net_arch": "tiny", "activation_fn": "tanh",
-    })
+    study.enqueue_trial(
+        {  # small values, so the trial takes seconds
+            "batch_size_pow": 6,
+            "n_steps_pow": 6,
+            "one_minus_gamma": 0.01,
+            "one_minus_gae_lambda": 0.05,
+            "learning_rate": 3e-4,
+            "ent_coef": 0.01,
+            "clip_range": 0.2,
+            "n_epochs": 1,
+            "max_grad_norm": 0.5,
+            "net_arch": "tiny",
+            "activation_fn": "tanh",
+        }
+    )
     zoo = subprocess.run(
-        [sys.executable, "-m", "rl_zoo3.train", "--algo", "ppo_lstm", "--env", "ObjectNav-IOM-v0", "--gym-packages", "iomnav_sb3",
-         "--conf-file", str(rows_dir / "tiny_none.yml"), "-optimize", "--storage", journal, "--study-name", "zoo",
-         "--n-trials", "1", "-n", "64", "--n-evaluations", "1", "--eval-episodes", "1", "--num-threads", "1",
-         "--optimization-log-path", str(tmp_path / "trials"), "-f", str(tmp_path / "logs")],
-        capture_output=True, text=True, timeout=WORKER_TIMEOUT_S,
+        [
+            sys.executable,
+            "-m",
+            "rl_zoo3.train",
+            "--algo",
+            "ppo_lstm",
+            "--env",
+            "ObjectNav-IOM-v0",
+            "--gym-packages",
+            "iomnav_sb3",
+            "--conf-file",
+            str(rows_dir / "tiny_none.yml"),
+            "-optimize",
+            "--storage",
+            journal,
+            "--study-name",
+            "zoo",
+            "--n-trials",
+            "1",
+            "-n",
+            "64",
+            "--n-evaluations",
+            "1",
+            "--eval-episodes",
+            "1",
+            "--num-threads",
+            "1",
+            "--optimization-log-path",
+            str(tmp_path / "trials"),
+            "-f",
+            str(tmp_path / "logs"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=WORKER_TIMEOUT_S,
     )
     # rl_zoo3 writes a CSV report at the end, which needs pandas (not a dependency of ours).
     assert zoo.returncode == 0 or "pandas" in zoo.stderr.splitlines()[-1], zoo.stderr[-3000:]

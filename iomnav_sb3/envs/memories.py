@@ -23,7 +23,6 @@ ANGLE_COLUMNS = slice(7, 9)  # yaw, pitch (radians): compared on the circle
 PASSABLE, IMPASSABLE = 1.0, -1.0
 
 
-
 def _check_size(name: str, value: int) -> None:
     if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
         raise ValueError(f"{name} must be a positive integer, got {value!r}.")
@@ -85,7 +84,7 @@ class ImplicitObstacleMap:
         else:
             offsets = self.table[:, NUM_HEADINGS:] - np.array([x, z], dtype=np.float32)
             slot = int(np.argmax(np.einsum("ij,ij->i", offsets, offsets)))
-        self.table[slot:-1] = self.table[slot + 1:].copy()
+        self.table[slot:-1] = self.table[slot + 1 :].copy()
         self.table[-1] = 0.0
         self.mask[len(self._keys) - 1] = 0.0
         del self._keys[slot]
@@ -159,7 +158,7 @@ class TargetMemory:
                 offsets = self.table - entry
                 offsets[:, ANGLE_COLUMNS] = (offsets[:, ANGLE_COLUMNS] + np.pi) % (2 * np.pi) - np.pi
                 slot = int(np.argmax(np.einsum("ij,ij->i", offsets, offsets)))
-            self.table[slot:-1] = self.table[slot + 1:].copy()
+            self.table[slot:-1] = self.table[slot + 1 :].copy()
             self.count -= 1
         self.table[self.count] = entry
         self.mask[self.count] = 1.0

@@ -55,7 +55,9 @@ def summarize(episodes: Iterable[Mapping[str, Any]]) -> dict[str, float]:
     summary["collisions"] = float(np.mean([e["collisions"] for e in episodes])) if episodes else float("nan")
     if episodes and "repeat_collisions" in episodes[0]:
         collisions = sum(e["collisions"] for e in episodes)
-        summary["repeat_collision_share"] = sum(e["repeat_collisions"] for e in episodes) / collisions if collisions else 0.0
+        summary["repeat_collision_share"] = (
+            sum(e["repeat_collisions"] for e in episodes) / collisions if collisions else 0.0
+        )
         for ending in ENDINGS:
             summary[f"ending_{ending}"] = float(np.mean([e["ending"] == ending for e in episodes]))
     return summary

@@ -9,8 +9,16 @@ import numpy as np
 from gymnasium import spaces
 
 from iomnav_sb3.constants import (
-    ACTIONS, CATEGORY_INDEX, CONFIDENCE_THRESHOLD, DONE, IOM_ROWS, MEMORY_SIZE, MOVE_AHEAD,
-    NUM_CATEGORIES, ROTATION_STEP, TARGET_CATEGORIES,
+    ACTIONS,
+    CATEGORY_INDEX,
+    CONFIDENCE_THRESHOLD,
+    DONE,
+    IOM_ROWS,
+    MEMORY_SIZE,
+    MOVE_AHEAD,
+    NUM_CATEGORIES,
+    ROTATION_STEP,
+    TARGET_CATEGORIES,
 )
 from iomnav_sb3.envs.backends import SceneLoader, make_scene_loader
 from iomnav_sb3.envs.memories import IOM_ROW_SIZE, MEMORY_ROW_SIZE, ImplicitObstacleMap, TargetMemory
@@ -25,8 +33,11 @@ DEFAULT_MAX_STEPS, LONG_MAX_STEPS = 100, 200
 
 
 def _box(low: Any, high: Any, shape: tuple[int, ...]) -> spaces.Box:
-    return spaces.Box(np.broadcast_to(np.asarray(low, np.float32), shape).copy(),
-                      np.broadcast_to(np.asarray(high, np.float32), shape).copy(), dtype=np.float32)
+    return spaces.Box(
+        np.broadcast_to(np.asarray(low, np.float32), shape).copy(),
+        np.broadcast_to(np.asarray(high, np.float32), shape).copy(),
+        dtype=np.float32,
+    )
 
 
 class ObjectNavEnv(gym.Env):
@@ -79,7 +90,9 @@ class ObjectNavEnv(gym.Env):
         if reward not in REWARDS:
             raise ValueError(f"Unknown reward {reward!r}; choose from {tuple(REWARDS)}.")
         if render_mode not in (None, *self.metadata["render_modes"]):
-            raise ValueError(f"Unknown render_mode {render_mode!r}; choose from {self.metadata['render_modes']} or None.")
+            raise ValueError(
+                f"Unknown render_mode {render_mode!r}; choose from {self.metadata['render_modes']} or None."
+            )
         if max_steps is not None and (not isinstance(max_steps, (int, np.integer)) or max_steps < 1):
             raise ValueError(f"max_steps must be a positive integer or None, got {max_steps!r}.")
         for name, values in (("room_types", room_types), ("targets", targets)):
@@ -113,16 +126,18 @@ class ObjectNavEnv(gym.Env):
         pose_high = [POSITION_LIMIT, POSITION_LIMIT, 2 * np.pi, np.pi / 2]
         iom_low = [-1.0] * (IOM_ROW_SIZE - 2) + [-POSITION_LIMIT] * 2
         iom_high = [1.0] * (IOM_ROW_SIZE - 2) + [POSITION_LIMIT] * 2
-        self.observation_space = spaces.Dict({
-            "image": _box(0.0, first.image_high, tuple(first.image_shape)),
-            "objects": _box(0.0, 1.0, (NUM_CATEGORIES, 6)),
-            "iom": _box(iom_low, iom_high, (iom_rows, IOM_ROW_SIZE)),
-            "iom_mask": _box(0.0, 1.0, (iom_rows,)),
-            "target_memory": _box([0.0] * 5 + pose_low, [1.0] * 5 + pose_high, (memory_size, MEMORY_ROW_SIZE)),
-            "target_mask": _box(0.0, 1.0, (memory_size,)),
-            "pose": _box(pose_low, pose_high, (4,)),
-            "goal": _box(0.0, 1.0, (NUM_CATEGORIES,)),
-        })
+        self.observation_space = spaces.Dict(
+            {
+                "image": _box(0.0, first.image_high, tuple(first.image_shape)),
+                "objects": _box(0.0, 1.0, (NUM_CATEGORIES, 6)),
+                "iom": _box(iom_low, iom_high, (iom_rows, IOM_ROW_SIZE)),
+                "iom_mask": _box(0.0, 1.0, (iom_rows,)),
+                "target_memory": _box([0.0] * 5 + pose_low, [1.0] * 5 + pose_high, (memory_size, MEMORY_ROW_SIZE)),
+                "target_mask": _box(0.0, 1.0, (memory_size,)),
+                "pose": _box(pose_low, pose_high, (4,)),
+                "goal": _box(0.0, 1.0, (NUM_CATEGORIES,)),
+            }
+        )
         self.scene: Scene = first
         self.state = 0
         self.target = 0
@@ -174,7 +189,9 @@ class ObjectNavEnv(gym.Env):
         self.move_aheads = 0
         self.outcomes: list[str] = []  # per step: "moved", "collided" or "turned" (see metrics.episode_ending)
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         """Start an episode; ``options`` may fix ``scene``, ``target`` (a category name) and ``start_state``."""
         super().reset(seed=seed)
         options = options or {}
@@ -185,8 +202,10 @@ class ObjectNavEnv(gym.Env):
         if "start_state" in options:
             start = int(options["start_state"])
             if not 0 <= start < self.scene.num_states or self.scene.optimal_length_from(start, self.target) == 0:
-                raise ValueError(f"start_state {start} is not a state of {self.scene.name} from which "
-                                 f"{TARGET_CATEGORIES[self.target]} can be reached.")
+                raise ValueError(
+                    f"start_state {start} is not a state of {self.scene.name} from which "
+                    f"{TARGET_CATEGORIES[self.target]} can be reached."
+                )
             self.state = start
         else:
             starts = self.scene.start_states(self.target)
@@ -204,8 +223,12 @@ class ObjectNavEnv(gym.Env):
         self.trajectory = [self.state]
         self._ended = False
         observation = self._observe()
-        return observation, {"is_success": False, "collided": False, "scene": self.scene.name,
-                             "target": TARGET_CATEGORIES[self.target]}
+        return observation, {
+            "is_success": False,
+            "collided": False,
+            "scene": self.scene.name,
+            "target": TARGET_CATEGORIES[self.target],
+        }
 
     def _draw_scene_and_target(self, options: dict[str, Any]) -> tuple[Scene, int]:
         if "scene" in options:
@@ -226,10 +249,14 @@ class ObjectNavEnv(gym.Env):
                 raise ValueError(f"Unknown target {name!r}; choose from {TARGET_CATEGORIES}.")
             if CATEGORY_INDEX[name] not in set(candidates.tolist()):
                 present = [TARGET_CATEGORIES[c] for c in candidates]
-                raise ValueError(f"Target {name!r} is not in scene {scene.name} (or cannot be reached); targets there: {present}.")
+                raise ValueError(
+                    f"Target {name!r} is not in scene {scene.name} (or cannot be reached); targets there: {present}."
+                )
             return scene, CATEGORY_INDEX[name]
         if not len(candidates):
-            raise ValueError(f"No reachable target category in scene(s) {self.scene_names if 'scene' not in options else scene.name}.")
+            raise ValueError(
+                f"No reachable target category in scene(s) {self.scene_names if 'scene' not in options else scene.name}."
+            )
         return scene, int(candidates[self.np_random.integers(len(candidates))])
 
     # ----------------------------------------------------------------------------- stepping
@@ -294,7 +321,9 @@ class ObjectNavEnv(gym.Env):
             action = action.reshape(())[()]
         if isinstance(action, (int, np.integer)) and not isinstance(action, bool) and 0 <= action < len(ACTIONS):
             return int(action)
-        raise ValueError(f"Invalid action {action!r}: expected an integer in 0..{len(ACTIONS) - 1} ({', '.join(ACTIONS)}).")
+        raise ValueError(
+            f"Invalid action {action!r}: expected an integer in 0..{len(ACTIONS) - 1} ({', '.join(ACTIONS)})."
+        )
 
     def episode_metrics(self, success: bool, truncated: bool = False) -> dict[str, Any]:
         """Per-episode figures from which SR, SPL, SAE and the failure figures follow (see ``metrics.summarize``)."""

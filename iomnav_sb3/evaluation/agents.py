@@ -15,11 +15,12 @@ from iomnav_sb3.constants import NUM_HEADINGS, REFERENCE_AGENTS
 from iomnav_sb3.envs import ObjectNavEnv
 
 
-
 class Agent(Protocol):
     name: str
 
-    def act(self, observations: dict[str, np.ndarray], episode_starts: np.ndarray, envs: list[ObjectNavEnv]) -> np.ndarray: ...
+    def act(
+        self, observations: dict[str, np.ndarray], episode_starts: np.ndarray, envs: list[ObjectNavEnv]
+    ) -> np.ndarray: ...
 
 
 class RandomAgent:
@@ -30,7 +31,9 @@ class RandomAgent:
     def __init__(self, seed: int = 0) -> None:
         self.rng = np.random.default_rng(seed)
 
-    def act(self, observations: dict[str, np.ndarray], episode_starts: np.ndarray, envs: list[ObjectNavEnv]) -> np.ndarray:
+    def act(
+        self, observations: dict[str, np.ndarray], episode_starts: np.ndarray, envs: list[ObjectNavEnv]
+    ) -> np.ndarray:
         return self.rng.integers(envs[0].action_space.n, size=len(envs))
 
 
@@ -39,7 +42,9 @@ class OracleAgent:
 
     name = "oracle"
 
-    def act(self, observations: dict[str, np.ndarray], episode_starts: np.ndarray, envs: list[ObjectNavEnv]) -> np.ndarray:
+    def act(
+        self, observations: dict[str, np.ndarray], episode_starts: np.ndarray, envs: list[ObjectNavEnv]
+    ) -> np.ndarray:
         return np.array([env.optimal_action() for env in envs])
 
 
@@ -53,16 +58,21 @@ class ModelAgent:
         its other inputs unchanged, what the model's results owe to what its IOM says.
     """
 
-    def __init__(self, model: BaseAlgorithm, name: str = "model", deterministic: bool = True,
-                 zero_iom_codes: bool = False) -> None:
+    def __init__(
+        self, model: BaseAlgorithm, name: str = "model", deterministic: bool = True, zero_iom_codes: bool = False
+    ) -> None:
         self.model, self.name, self.deterministic, self.zero_iom_codes = model, name, deterministic, zero_iom_codes
         self.state: tuple[np.ndarray, ...] | None = None
 
-    def act(self, observations: dict[str, np.ndarray], episode_starts: np.ndarray, envs: list[ObjectNavEnv]) -> np.ndarray:
+    def act(
+        self, observations: dict[str, np.ndarray], episode_starts: np.ndarray, envs: list[ObjectNavEnv]
+    ) -> np.ndarray:
         if self.zero_iom_codes:
             observations = {**observations, "iom": observations["iom"].copy()}
             observations["iom"][..., :NUM_HEADINGS] = 0.0
-        actions, self.state = self.model.predict(observations, state=self.state, episode_start=episode_starts, deterministic=self.deterministic)
+        actions, self.state = self.model.predict(
+            observations, state=self.state, episode_start=episode_starts, deterministic=self.deterministic
+        )
         return np.asarray(actions).reshape(len(envs))
 
 

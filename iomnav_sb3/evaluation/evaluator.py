@@ -15,7 +15,15 @@ from iomnav_sb3.evaluation.agents import Agent
 from iomnav_sb3.evaluation.episodes import EPISODES_PER_ROOM_TYPE, EpisodeSpec, evaluation_episodes, protocol_env_kwargs
 
 METRIC_KEYS = (
-    "sr", "spl", "sae", "sr_long", "spl_long", "sae_long", "collisions", "seconds_per_episode", "repeat_collision_share",
+    "sr",
+    "spl",
+    "sae",
+    "sr_long",
+    "spl_long",
+    "sae_long",
+    "collisions",
+    "seconds_per_episode",
+    "repeat_collision_share",
     *(f"ending_{ending}" for ending in ENDINGS),
 )
 
@@ -30,7 +38,9 @@ def run_episodes(
     """Play every episode once with ``agent`` (``batch_size`` in-process envs acting together);
     returns each episode's ``episode_metrics`` (plus ``index``, the episode's position in the list)."""
     scenes = sorted({e.scene for e in episodes})
-    envs = [ObjectNavEnv(scenes=scenes, **protocol_env_kwargs(env_kwargs)) for _ in range(min(batch_size, len(episodes)))]
+    envs = [
+        ObjectNavEnv(scenes=scenes, **protocol_env_kwargs(env_kwargs)) for _ in range(min(batch_size, len(episodes)))
+    ]
     queue: Iterator[tuple[int, EpisodeSpec]] = iter(enumerate(episodes))
     assigned: list[int | None] = [None] * len(envs)
     observations: list[dict[str, np.ndarray]] = [{} for _ in envs]
@@ -90,14 +100,20 @@ def evaluate(
         results = run_episodes(agent_factory(), episodes, env_kwargs, batch_size, progress)
         seconds = time.perf_counter() - begin
         room_types = sorted({r["room_type"] for r in results})
-        runs.append({
-            "seed": seed + repeat,
-            "overall": _summary(results, seconds),
-            "room_types": {room: summarize(r for r in results if r["room_type"] == room) for room in room_types},
-            "episodes": results,
-        })
+        runs.append(
+            {
+                "seed": seed + repeat,
+                "overall": _summary(results, seconds),
+                "room_types": {room: summarize(r for r in results if r["room_type"] == room) for room in room_types},
+                "episodes": results,
+            }
+        )
     report: dict[str, Any] = {
-        "split": split, "dataset": (env_kwargs or {}).get("dataset", "ithor"), "per_room_type": per_room_type, "repeats": repeats, "seed": seed,
+        "split": split,
+        "dataset": (env_kwargs or {}).get("dataset", "ithor"),
+        "per_room_type": per_room_type,
+        "repeats": repeats,
+        "seed": seed,
         "runs": runs,
     }
     report.update(_mean_std([run["overall"] for run in runs]))

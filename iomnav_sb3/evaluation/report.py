@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -34,8 +32,10 @@ def markdown_rows(name: str, report: dict[str, Any], per_room_type: bool = True)
     keys = PERCENT_KEYS + ("collisions",)
     spread = report["repeats"] > 1
     groups = [("all", report)] + (list(report["room_types"].items()) if per_room_type else [])
-    return [f"| {name} | {room} | " + " | ".join(_cell(figures["mean"], figures["std"], k, spread) for k in keys) + " |"
-            for room, figures in groups]
+    return [
+        f"| {name} | {room} | " + " | ".join(_cell(figures["mean"], figures["std"], k, spread) for k in keys) + " |"
+        for room, figures in groups
+    ]
 
 
 def markdown_table(reports: dict[str, dict[str, Any]], per_room_type: bool = True) -> str:
@@ -58,15 +58,20 @@ def caption(name: str, report: dict[str, Any]) -> str:
     """
     rooms = len(report["room_types"])
     repeats, seed = report["repeats"], report.get("seed", 0)
-    runs = (f"{repeats} runs on the episode lists of seeds {seed}-{seed + repeats - 1}, mean ± std over runs"
-            if repeats > 1 else f"1 run on the episode list of seed {seed}")
+    runs = (
+        f"{repeats} runs on the episode lists of seeds {seed}-{seed + repeats - 1}, mean ± std over runs"
+        if repeats > 1
+        else f"1 run on the episode list of seed {seed}"
+    )
     actions = "sampled" if not report.get("deterministic", True) else "deterministic"
     if report.get("iom_codes_zeroed"):
         actions += " (IOM heading codes zeroed)"
-    return (f"**{name}** on the {report['split']} split ({report['dataset']}): {report['per_room_type']} episodes per room type "
-            f"x {rooms} room types = {report['per_room_type'] * rooms} episodes per run; {runs}; {actions} actions; "
-            f"{report['mean']['seconds_per_episode']:.3f} s per episode. SR, SPL, SAE in %; L>=5: episodes whose "
-            "shortest path takes 5 or more actions; –: no such episode.")
+    return (
+        f"**{name}** on the {report['split']} split ({report['dataset']}): {report['per_room_type']} episodes per room type "
+        f"x {rooms} room types = {report['per_room_type'] * rooms} episodes per run; {runs}; {actions} actions; "
+        f"{report['mean']['seconds_per_episode']:.3f} s per episode. SR, SPL, SAE in %; L>=5: episodes whose "
+        "shortest path takes 5 or more actions; –: no such episode."
+    )
 
 
 def report_markdown(name: str, report: dict[str, Any]) -> str:

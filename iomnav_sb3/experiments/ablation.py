@@ -81,13 +81,21 @@ class AblationSettings:
         :param job: the (row, seed) to train.
         """
         if job.row not in available_rows():
-            raise ValueError(f"Unknown ablation row {job.row!r}; rows (the files in {ABLATION_DIR}): {available_rows()}.")
+            raise ValueError(
+                f"Unknown ablation row {job.row!r}; rows (the files in {ABLATION_DIR}): {available_rows()}."
+            )
         config = ABLATION_DIR / f"{job.row}.yml"
         return TrainSettings(
-            run_dir=str(Path(self.out_dir) / "runs" / job.name), env_id=self.env_id,
+            run_dir=str(Path(self.out_dir) / "runs" / job.name),
+            env_id=self.env_id,
             conf_file=str(config.relative_to(PACKAGE_CONFIGS)),  # found again from any checkout or install
-            timesteps=self.timesteps, n_envs=self.n_envs, vec_env=self.vec_env, seed=job.seed, imitation=self.imitation,
-            eval_freq=self.eval_freq, checkpoint_freq=self.eval_freq,
+            timesteps=self.timesteps,
+            n_envs=self.n_envs,
+            vec_env=self.vec_env,
+            seed=job.seed,
+            imitation=self.imitation,
+            eval_freq=self.eval_freq,
+            checkpoint_freq=self.eval_freq,
         )
 
 
@@ -109,8 +117,13 @@ def run_job(settings: AblationSettings, job: AblationJob, progress_bar: bool = F
     train_settings = settings.job_settings(job)
     model = train(train_settings, progress_bar=progress_bar)
     env_kwargs = env_kwargs_of(train_settings)
-    report = evaluate(lambda: ModelAgent(model, job.name), settings.split, settings.per_room_type, settings.repeats,
-                      env_kwargs=env_kwargs)
+    report = evaluate(
+        lambda: ModelAgent(model, job.name),
+        settings.split,
+        settings.per_room_type,
+        settings.repeats,
+        env_kwargs=env_kwargs,
+    )
     report["checks"] = run_checks(model, settings.split, settings.per_room_type, env_kwargs)
     run_dir = Path(train_settings.run_dir)
     write_report(report, job.name, run_dir)
@@ -142,18 +155,24 @@ def _check_lines(settings: AblationSettings, rows: list[str], seeds: list[int]) 
         "|---|---|---|---|---|---|",
     ]
     for row in rows:
-        reports = [r for r in (job_result(settings, AblationJob(row, s)) for s in seeds) if r is not None and "checks" in r]
+        reports = [
+            r for r in (job_result(settings, AblationJob(row, s)) for s in seeds) if r is not None and "checks" in r
+        ]
         if not reports:
             continue
 
         mean = functools.partial(_mean_over_seeds, reports)
-        timeouts = " / ".join(f"{100 * mean(f'ending_timeout_{kind}'):.1f}" for kind in ("collision_loop", "spinning", "wandering"))
+        timeouts = " / ".join(
+            f"{100 * mean(f'ending_timeout_{kind}'):.1f}" for kind in ("collision_loop", "spinning", "wandering")
+        )
         sampled = f"{100 * mean('sr', 'sampled'):.2f} / {mean('collisions', 'sampled'):.2f}"
         zeroed = "—"
         if all("iom_zeroed" in r["checks"] for r in reports):
             zeroed = f"{100 * mean('sr', 'iom_zeroed'):.2f} / {mean('collisions', 'iom_zeroed'):.2f}"
-        lines.append(f"| {row} | {100 * mean('repeat_collision_share'):.1f} | {timeouts} | {100 * mean('ending_wrong_done'):.1f} "
-                     f"| {sampled} | {zeroed} |")
+        lines.append(
+            f"| {row} | {100 * mean('repeat_collision_share'):.1f} | {timeouts} | {100 * mean('ending_wrong_done'):.1f} "
+            f"| {sampled} | {zeroed} |"
+        )
     return lines
 
 

@@ -54,7 +54,9 @@ def _name(model: str) -> str:
     return home_of(model).resolve().name
 
 
-def _play(agent: Agent, env: ObjectNavEnv, options: dict, on_step: Callable[[dict, dict, dict], None] | None = None) -> dict:
+def _play(
+    agent: Agent, env: ObjectNavEnv, options: dict, on_step: Callable[[dict, dict, dict], None] | None = None
+) -> dict:
     """Play one episode; ``on_step(observation, next_observation, info)`` after each step, with the
     agent's internals (such as the attention) still those of the step. Returns ``episode_metrics``."""
     observation, _ = env.reset(options=options)
@@ -85,7 +87,7 @@ class EpisodeRecord:
         pose = observation["pose"]
         self.poses.append(np.array([pose[0] + self.origin[0], pose[1] + self.origin[1], pose[2]]))
         rows = observation["iom"][np.any(observation["iom"][:, :NUM_HEADINGS] != 0, axis=1)].copy()
-        rows[:, NUM_HEADINGS:NUM_HEADINGS + 2] += self.origin
+        rows[:, NUM_HEADINGS : NUM_HEADINGS + 2] += self.origin
         self.ioms.append(rows)
         self.collided.append(collided)
 
@@ -113,10 +115,12 @@ def plot_trajectory(args: argparse.Namespace) -> list[Path]:
     wanted = args.episode + args.count
     candidates = evaluation_episodes(args.split, 4 * wanted, args.seed, env_kwargs)
     candidates = [e for e in candidates if args.room_type in (None, e.room_type)]
-    chosen = _long_enough(candidates, env_kwargs, args.min_length)[args.episode:wanted]
+    chosen = _long_enough(candidates, env_kwargs, args.min_length)[args.episode : wanted]
     if not chosen:
-        raise ValueError(f"No episode of the {args.split} split matches --room-type {args.room_type} --min-length {args.min_length} "
-                         f"from --episode {args.episode}: lower --min-length or --episode.")
+        raise ValueError(
+            f"No episode of the {args.split} split matches --room-type {args.room_type} --min-length {args.min_length} "
+            f"from --episode {args.episode}: lower --min-length or --episode."
+        )
     paths = []
     for spec in chosen:
         env = ObjectNavEnv(scenes=[spec.scene], **protocol_env_kwargs(env_kwargs))
@@ -161,12 +165,14 @@ class _Scene:
     title: str
 
     @classmethod
-    def of(cls, env: ObjectNavEnv, spec: EpisodeSpec, metrics: dict, name: str) -> "_Scene":
+    def of(cls, env: ObjectNavEnv, spec: EpisodeSpec, metrics: dict, name: str) -> _Scene:
         layout = env.scene.layout
         outcome = "SUCCESS" if metrics["success"] else "FAILURE"
-        title = (f"{name}: find {spec.target} in {spec.scene} ({spec.room_type.replace('_', ' ')})\n"
-                 f"{outcome} after {metrics['path_length']} steps (shortest {metrics['optimal_length']}), "
-                 f"SPL {metrics['spl']:.2f}, {metrics['collisions']} collisions")
+        title = (
+            f"{name}: find {spec.target} in {spec.scene} ({spec.room_type.replace('_', ' ')})\n"
+            f"{outcome} after {metrics['path_length']} steps (shortest {metrics['optimal_length']}), "
+            f"SPL {metrics['spl']:.2f}, {metrics['collisions']} collisions"
+        )
         if layout is None:  # no room geometry (offline data): the path on white
             return cls(None, None, np.zeros((0, 2)), np.zeros((0, 2)), title)
         colours = np.zeros((max(FLOOR, WALL, TALL, LOW) + 1, 3), dtype=np.uint8)
@@ -179,8 +185,13 @@ class _Scene:
         places = {True: [], False: []}
         for item in layout.layout.items:
             places[item.category == target].append((item.x, item.z))
-        return cls(colours[labels].transpose(1, 0, 2)[::-1], extent, np.array(places[True]).reshape(-1, 2),
-                   np.array(places[False]).reshape(-1, 2), title)
+        return cls(
+            colours[labels].transpose(1, 0, 2)[::-1],
+            extent,
+            np.array(places[True]).reshape(-1, 2),
+            np.array(places[False]).reshape(-1, 2),
+            title,
+        )
 
     def figure(self, record: EpisodeRecord) -> tuple[plt.Figure, plt.Axes]:
         """The room, target, legend, title and scale bar."""
@@ -192,13 +203,23 @@ class _Scene:
             axis.set_xlim(everywhere[:, 0].min() - 0.5, everywhere[:, 0].max() + 0.5)
             axis.set_ylim(everywhere[:, 1].min() - 0.5, everywhere[:, 1].max() + 0.5)
         axis.scatter(self.objects[:, 0], self.objects[:, 1], s=18, color=_rgb("object"), zorder=1)
-        axis.scatter(self.targets[:, 0], self.targets[:, 1], marker="*", s=260, color=_rgb("target"), edgecolors="black", zorder=5)
+        axis.scatter(
+            self.targets[:, 0],
+            self.targets[:, 1],
+            marker="*",
+            s=260,
+            color=_rgb("target"),
+            edgecolors="black",
+            zorder=5,
+        )
         axis.set_title(self.title, fontsize=10)
         axis.set_xticks([])
         axis.set_yticks([])
         axis.set_aspect("equal")
         axis.autoscale(False)
-        axis.add_artist(AnchoredSizeBar(axis.transData, 1.0, "1 m", "lower left", pad=0.4, frameon=True, size_vertical=0.04))
+        axis.add_artist(
+            AnchoredSizeBar(axis.transData, 1.0, "1 m", "lower left", pad=0.4, frameon=True, size_vertical=0.04)
+        )
         axis.legend(handles=LEGEND, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
         figure.tight_layout()
         return figure, axis
@@ -218,8 +239,17 @@ class _Scene:
         hits = [tuple(p[:2]) for p, hit in zip(record.poses[: step + 1], record.collided[: step + 1]) if hit]
         if hits:
             places, counts = np.unique(np.array(hits), axis=0, return_counts=True)
-            artists.append(axis.scatter(places[:, 0], places[:, 1], marker="X", s=60 + 40 * counts, color="#ff7f00",
-                                        edgecolors="black", zorder=6))
+            artists.append(
+                axis.scatter(
+                    places[:, 0],
+                    places[:, 1],
+                    marker="X",
+                    s=60 + 40 * counts,
+                    color="#ff7f00",
+                    edgecolors="black",
+                    zorder=6,
+                )
+            )
         artists += axis.plot(*poses[0, :2], marker="o", color="#1b9e3a", markeredgecolor="black", ms=10, zorder=7)
         x, z, yaw = poses[-1]
         artists += axis.plot(x, z, marker="s", color="black", ms=8, zorder=8)
@@ -242,8 +272,16 @@ class _Scene:
         frames = []
         for step in [len(record.poses) - 1, *range(len(record.poses))]:
             figure.canvas.restore_region(still)
-            label = axis.text(0.99, 0.01, f"step {step} / {len(record.poses) - 1}", transform=axis.transAxes, ha="right",
-                              va="bottom", fontsize=9, bbox=dict(facecolor="white", alpha=0.8, lw=0))
+            label = axis.text(
+                0.99,
+                0.01,
+                f"step {step} / {len(record.poses) - 1}",
+                transform=axis.transAxes,
+                ha="right",
+                va="bottom",
+                fontsize=9,
+                bbox=dict(facecolor="white", alpha=0.8, lw=0),
+            )
             artists = [*self.draw_state(axis, record, step), label]
             for artist in artists:
                 axis.draw_artist(artist)
@@ -305,7 +343,9 @@ def plot_collisions(args: argparse.Namespace) -> list[Path]:
         axis.bar(np.arange(len(rooms)) + i * width, means, width, label=name)
     axis.set_xticks(np.arange(len(rooms)) + width * (len(reports) - 1) / 2, rooms)
     axis.set_ylabel("collisions per episode")
-    splits = sorted({f"{report['split']} split, {report['per_room_type']} episodes per room type" for report in reports.values()})
+    splits = sorted(
+        {f"{report['split']} split, {report['per_room_type']} episodes per room type" for report in reports.values()}
+    )
     axis.set_title(f"Collisions per episode by room type ({'; '.join(splits)})")
     axis.legend()
     return [_save(figure, Path(args.out) / "collisions_by_room_type.png")]
@@ -338,5 +378,8 @@ def _save(figure: plt.Figure, path: Path) -> Path:
 
 
 PLOTS: dict[str, Callable[[argparse.Namespace], list[Path]]] = {
-    "trajectory": plot_trajectory, "attention": plot_attention, "collisions": plot_collisions, "curves": plot_curves,
+    "trajectory": plot_trajectory,
+    "attention": plot_attention,
+    "collisions": plot_collisions,
+    "curves": plot_curves,
 }

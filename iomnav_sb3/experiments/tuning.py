@@ -17,7 +17,6 @@ resumes it from the checkpoints in its run folder (when run folders are on share
 from __future__ import annotations
 
 import functools
-
 import json
 import os
 import re
@@ -38,7 +37,13 @@ from sqlalchemy.engine import make_url
 
 from iomnav_sb3.evaluation import ModelAgent, evaluate
 from iomnav_sb3.experiments.ablation import (
-    EVALUATION_FILE, AblationJob, AblationSettings, job_result, jobs_for, run_job, write_comparison,
+    EVALUATION_FILE,
+    AblationJob,
+    AblationSettings,
+    job_result,
+    jobs_for,
+    run_job,
+    write_comparison,
 )
 from iomnav_sb3.files import plain_name, write_text_atomic
 from iomnav_sb3.training.trainer import TrainSettings, env_kwargs_of, train
@@ -77,16 +82,20 @@ def open_storage(settings: StorageSettings) -> optuna.storages.BaseStorage:
     """
     if not settings.heartbeats:
         if re.match(r"[A-Za-z][\w+.-]+:", settings.storage):
-            raise ValueError(f"Bad storage URL {settings.storage!r}: expected scheme://... such as "
-                             "postgresql://user:password@host:5432/database, or a journal file path.")
+            raise ValueError(
+                f"Bad storage URL {settings.storage!r}: expected scheme://... such as "
+                "postgresql://user:password@host:5432/database, or a journal file path."
+            )
         path = Path(settings.storage)
         path.parent.mkdir(parents=True, exist_ok=True)
         return JournalStorage(JournalFileBackend(str(path)))
     try:
         url = make_url(settings.storage)
     except (sqlalchemy.exc.ArgumentError, ValueError) as error:
-        raise ValueError(f"Bad storage URL {settings.storage!r} ({error}); expected e.g. "
-                         "postgresql://user:password@host:5432/database, or a journal file path.") from None
+        raise ValueError(
+            f"Bad storage URL {settings.storage!r} ({error}); expected e.g. "
+            "postgresql://user:password@host:5432/database, or a journal file path."
+        ) from None
     if url.drivername == "postgresql":  # SQLAlchemy >= 2.1 means psycopg 3 by it; we depend on psycopg2
         url = url.set(drivername="postgresql+psycopg2")
     shown = url.render_as_string(hide_password=True)
@@ -97,8 +106,10 @@ def open_storage(settings: StorageSettings) -> optuna.storages.BaseStorage:
 
         def connect() -> RDBStorage:
             return RDBStorage(
-                url.render_as_string(hide_password=False), engine_kwargs={"pool_pre_ping": True, "connect_args": connect_args},
-                heartbeat_interval=settings.heartbeat_interval, grace_period=settings.grace_period,
+                url.render_as_string(hide_password=False),
+                engine_kwargs={"pool_pre_ping": True, "connect_args": connect_args},
+                heartbeat_interval=settings.heartbeat_interval,
+                grace_period=settings.grace_period,
                 heartbeat_stale_trial_callback=retry,
             )
 
@@ -126,8 +137,13 @@ def _reason(error: sqlalchemy.exc.SQLAlchemyError) -> str:
 
 def load_study(settings: StorageSettings, **kwargs: Any) -> optuna.Study:
     """Create the study, or join it if another worker already has (``maximize``)."""
-    return optuna.create_study(storage=open_storage(settings), study_name=settings.study_name,
-                               load_if_exists=True, direction="maximize", **kwargs)
+    return optuna.create_study(
+        storage=open_storage(settings),
+        study_name=settings.study_name,
+        load_if_exists=True,
+        direction="maximize",
+        **kwargs,
+    )
 
 
 def _worker() -> str:
@@ -157,6 +173,7 @@ def _pid_alive(pid: int) -> bool:
 
 # -- tuning ---------------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class TuneSettings:
     """What every trial of a tuning study shares."""
@@ -180,7 +197,9 @@ class TuneSettings:
         if self.metric not in METRICS:
             raise ValueError(f"Unknown metric {self.metric!r}; choose from {METRICS}.")
         if not 1 <= self.n_evaluations <= self.total_timesteps:
-            raise ValueError(f"Need 1 <= n_evaluations <= timesteps, got {self.n_evaluations} and {self.total_timesteps}.")
+            raise ValueError(
+                f"Need 1 <= n_evaluations <= timesteps, got {self.n_evaluations} and {self.total_timesteps}."
+            )
 
     @property
     def config_file(self) -> str:
@@ -206,7 +225,9 @@ def sample_hyperparameters(trial: optuna.Trial, algo: str) -> tuple[dict[str, An
         "vf_coef": trial.suggest_float("vf_coef", 0.25, 1.0),
         "max_grad_norm": trial.suggest_categorical("max_grad_norm", [0.3, 0.5, 1.0, 2.0]),
     }
-    policy_kwargs: dict[str, Any] = {"features_extractor_kwargs": {"features_dim": trial.suggest_categorical("features_dim", [64, 128, 256])}}
+    policy_kwargs: dict[str, Any] = {
+        "features_extractor_kwargs": {"features_dim": trial.suggest_categorical("features_dim", [64, 128, 256])}
+    }
     if algo == "ppo_lstm":
         policy_kwargs["lstm_hidden_size"] = trial.suggest_categorical("lstm_hidden_size", [32, 64, 128])
     return algo_kwargs, policy_kwargs
@@ -233,9 +254,16 @@ def trial_train_settings(settings: TuneSettings, params: dict[str, Any], run_dir
     """The training run of a trial (or of the best trial's parameters, in another folder)."""
     run_dir = Path(run_dir)
     return TrainSettings(
-        run_dir=str(run_dir), algo=settings.algo, env_id=settings.env_id,
-        conf_file=str(write_trial_config(settings, params, run_dir)), timesteps=settings.total_timesteps,
-        n_envs=settings.n_envs, vec_env=settings.vec_env, seed=settings.seed, imitation=settings.imitation, eval_freq=NO_TRAINER_EVAL,
+        run_dir=str(run_dir),
+        algo=settings.algo,
+        env_id=settings.env_id,
+        conf_file=str(write_trial_config(settings, params, run_dir)),
+        timesteps=settings.total_timesteps,
+        n_envs=settings.n_envs,
+        vec_env=settings.vec_env,
+        seed=settings.seed,
+        imitation=settings.imitation,
+        eval_freq=NO_TRAINER_EVAL,
         eval_episodes_per_room_type=settings.per_room_type,
         checkpoint_freq=settings.total_timesteps // settings.n_evaluations,
     )
@@ -252,8 +280,10 @@ def trial_run_dir(settings: TuneSettings, study_name: str, trial: optuna.Trial) 
     """
     folder = trial.user_attrs.get(RUN_FOLDER_ATTR, f"trial_{trial.number}")
     if not isinstance(folder, str) or not re.fullmatch(r"trial_\d+", folder):
-        raise ValueError(f"Trial {trial.number} of the study storage names the run folder {folder!r}, not trial_<n>: refused "
-                         "(run folders stay inside --out).")
+        raise ValueError(
+            f"Trial {trial.number} of the study storage names the run folder {folder!r}, not trial_<n>: refused "
+            "(run folders stay inside --out)."
+        )
     return Path(settings.out_dir) / plain_name(study_name, "--study-name") / folder
 
 
@@ -272,8 +302,13 @@ def tune_objective(settings: TuneSettings, study_name: str):
         for step in range(1, settings.n_evaluations + 1):
             chunk = replace(train_settings, timesteps=train_settings.timesteps * step // settings.n_evaluations)
             model = train(chunk, progress_bar=False)
-            report = evaluate(functools.partial(ModelAgent, model, run_dir.name), "val", settings.per_room_type,
-                              settings.repeats, env_kwargs=env_kwargs)
+            report = evaluate(
+                functools.partial(ModelAgent, model, run_dir.name),
+                "val",
+                settings.per_room_type,
+                settings.repeats,
+                env_kwargs=env_kwargs,
+            )
             score = report["mean"][settings.metric]
             trial.report(score, step)
             if step < settings.n_evaluations and trial.should_prune():
@@ -285,8 +320,9 @@ def tune_objective(settings: TuneSettings, study_name: str):
     return objective
 
 
-def tune(settings: TuneSettings, storage: StorageSettings, n_trials: int, sampler: str = "tpe",
-         pruner: str = "median") -> optuna.Study:
+def tune(
+    settings: TuneSettings, storage: StorageSettings, n_trials: int, sampler: str = "tpe", pruner: str = "median"
+) -> optuna.Study:
     """Run ``n_trials`` trials of the study in this worker (start as many workers as you like)."""
     samplers = {"tpe": lambda: optuna.samplers.TPESampler(n_startup_trials=5), "random": optuna.samplers.RandomSampler}
     pruners = {"median": lambda: optuna.pruners.MedianPruner(n_startup_trials=5), "none": optuna.pruners.NopPruner}
@@ -303,6 +339,7 @@ def tune(settings: TuneSettings, storage: StorageSettings, n_trials: int, sample
 
 
 # -- distributed ablation -------------------------------------------------------------------------
+
 
 def _job_of(trial: optuna.trial.FrozenTrial | optuna.Trial) -> AblationJob | None:
     attrs = trial.user_attrs
@@ -363,7 +400,11 @@ def run_ablation_worker(settings: AblationSettings, rows: list[str], seeds: list
     print(f"Study {storage.study_name!r}: queued {len(queued)} of {len(jobs)} jobs.")
     objective = ablation_objective(settings, study)
     while True:
-        ours = [t for t in study.get_trials(deepcopy=False, states=(TrialState.WAITING, TrialState.RUNNING)) if _job_of(t) in jobs]
+        ours = [
+            t
+            for t in study.get_trials(deepcopy=False, states=(TrialState.WAITING, TrialState.RUNNING))
+            if _job_of(t) in jobs
+        ]
         if any(t.state == TrialState.WAITING for t in ours):
             study.optimize(objective, n_trials=1, catch=(Exception,))
         elif ours:  # running in other workers: wait, in case one dies
@@ -384,4 +425,7 @@ def _write_missing_results(settings: AblationSettings, study: optuna.Study, jobs
     for trial in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
         job = _job_of(trial)
         if job in jobs and job_result(settings, job) is None and "evaluation" in trial.user_attrs:
-            write_text_atomic(Path(settings.job_settings(job).run_dir) / EVALUATION_FILE, json.dumps(trial.user_attrs["evaluation"], indent=1))
+            write_text_atomic(
+                Path(settings.job_settings(job).run_dir) / EVALUATION_FILE,
+                json.dumps(trial.user_attrs["evaluation"], indent=1),
+            )

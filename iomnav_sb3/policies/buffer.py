@@ -46,8 +46,14 @@ class PaddedDictRolloutBuffer(RecurrentDictRolloutBuffer):
     def like(cls, buffer: RecurrentDictRolloutBuffer, sequence_batches: bool) -> PaddedDictRolloutBuffer:
         """A buffer of ``buffer``'s sizes, spaces, device and GAE settings."""
         return cls(
-            buffer.buffer_size, buffer.observation_space, buffer.action_space, buffer.hidden_state_shape,
-            buffer.device, gae_lambda=buffer.gae_lambda, gamma=buffer.gamma, n_envs=buffer.n_envs,
+            buffer.buffer_size,
+            buffer.observation_space,
+            buffer.action_space,
+            buffer.hidden_state_shape,
+            buffer.device,
+            gae_lambda=buffer.gae_lambda,
+            gamma=buffer.gamma,
+            n_envs=buffer.n_envs,
             sequence_batches=sequence_batches,
         )
 
@@ -58,10 +64,14 @@ class PaddedDictRolloutBuffer(RecurrentDictRolloutBuffer):
     def _padded_sources(self) -> dict[str, th.Tensor]:
         """Observation keys and per-step fields as (steps + 1, ...) float32 tensors, the last row zero."""
         if self._sources is None:
-            arrays = {**{f"obs/{key}": obs for key, obs in self.observations.items()},
-                      **{name: getattr(self, name) for name in self._FIELDS}}
+            arrays = {
+                **{f"obs/{key}": obs for key, obs in self.observations.items()},
+                **{name: getattr(self, name) for name in self._FIELDS},
+            }
             self._sources = {
-                name: th.from_numpy(np.concatenate((array, np.zeros_like(array[:1]))).astype(np.float32, copy=False)).to(self.device)
+                name: th.from_numpy(
+                    np.concatenate((array, np.zeros_like(array[:1]))).astype(np.float32, copy=False)
+                ).to(self.device)
                 for name, array in arrays.items()
             }
         return self._sources

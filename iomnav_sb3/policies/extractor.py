@@ -21,7 +21,6 @@ TARGET_AGGREGATIONS = ("ntma", "mean", "tamsa", "none")
 IOM_ENCODINGS = ("egocentric", "paper")
 
 
-
 class IOMNavExtractor(BaseFeaturesExtractor):
     """Features for the IOM observation Dict (keys image, objects, iom, iom_mask, target_memory, target_mask,
     pose, goal).
@@ -60,7 +59,9 @@ class IOMNavExtractor(BaseFeaturesExtractor):
         self.image = ImageEncoder(observation_space["image"].shape, image_dim)
         self.objects = ObjectAttention(num_categories, observation_space["objects"].shape[1], object_dim)
         self.obstacle_memory = {
-            "iom": lambda: EgocentricIOMEncoder() if iom_encoding == "egocentric" else IOMEncoder(*observation_space["iom"].shape),
+            "iom": lambda: (
+                EgocentricIOMEncoder() if iom_encoding == "egocentric" else IOMEncoder(*observation_space["iom"].shape)
+            ),
             "grid_map": GridMapEncoder,
             "none": lambda: None,
         }[obstacle_memory]()

@@ -29,7 +29,9 @@ def _short_axis_on_cpu(inputs: th.Tensor, dim: int) -> bool:
     return inputs.shape[dim] < _SHORT_AXIS and inputs.ndim > 1 and inputs.device.type == "cpu"
 
 
-def lstm_step(inputs: th.Tensor, states: tuple[th.Tensor, th.Tensor], lstm: nn.LSTM) -> tuple[th.Tensor, tuple[th.Tensor, th.Tensor]]:
+def lstm_step(
+    inputs: th.Tensor, states: tuple[th.Tensor, th.Tensor], lstm: nn.LSTM
+) -> tuple[th.Tensor, tuple[th.Tensor, th.Tensor]]:
     """One time step of ``lstm`` (inputs: (batch, input_size)) with ``th.lstm_cell``, layer by layer: the
     same result as calling ``lstm`` on a length-1 sequence, several times cheaper on CPU (no projections,
     no dropout)."""

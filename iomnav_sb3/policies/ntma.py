@@ -38,7 +38,12 @@ class NTMA(nn.Module):
     """
 
     def __init__(
-        self, num_categories: int, pose_size: int = 4, dim: int = 32, heads: int = 4, semantic_dim: int = 64,
+        self,
+        num_categories: int,
+        pose_size: int = 4,
+        dim: int = 32,
+        heads: int = 4,
+        semantic_dim: int = 64,
         dropout: float = 0.1,
     ) -> None:
         super().__init__()
@@ -72,7 +77,9 @@ class NTMA(nn.Module):
         self.last_attention = weights.new_zeros((batch, size)).index_copy(0, samples, weights)
         return features.new_zeros((batch, features.shape[1])).index_copy(0, samples, features)
 
-    def _aggregate(self, memory: th.Tensor, mask: th.Tensor, pose: th.Tensor, goal: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+    def _aggregate(
+        self, memory: th.Tensor, mask: th.Tensor, pose: th.Tensor, goal: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor]:
         """F_t and the mixed weight map (B, tau) for these memories."""
         t_hat = self.memory(memory, pose)  # (B, tau, dim); empty rows are weighted 0 below
         p_hat = self.query_net(th.cat((self.semantic(goal), pose), -1))

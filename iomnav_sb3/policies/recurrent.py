@@ -88,12 +88,18 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
             latent_vf, states_vf = latent_pi.detach(), (states_pi[0].detach(), states_pi[1].detach())
         else:
             latent_vf, states_vf = self.critic(vf_features), states_pi
-        actions, log_prob = categorical_actions(self.action_net(self.mlp_extractor.forward_actor(latent_pi)), deterministic)
+        actions, log_prob = categorical_actions(
+            self.action_net(self.mlp_extractor.forward_actor(latent_pi)), deterministic
+        )
         values = self.value_net(self.mlp_extractor.forward_critic(latent_vf))
         return actions, values, log_prob, RNNStates(states_pi, states_vf)
 
     def evaluate_actions(  # type: ignore[override]
-        self, obs: dict[str, th.Tensor] | SequenceBatch, actions: th.Tensor, lstm_states: RNNStates, episode_starts: th.Tensor
+        self,
+        obs: dict[str, th.Tensor] | SequenceBatch,
+        actions: th.Tensor,
+        lstm_states: RNNStates,
+        episode_starts: th.Tensor,
     ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         """As the parent. A :class:`SequenceBatch` is computed on its real rows only, the LSTM by length
         buckets; the padding rows get zero values, log-probabilities and entropies (RecurrentPPO masks them
@@ -120,7 +126,10 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
         return buckets.scatter(values), buckets.scatter(log_prob), buckets.scatter(entropy)
 
     def _predict(
-        self, observation: dict[str, th.Tensor], lstm_states: tuple[th.Tensor, th.Tensor], episode_starts: th.Tensor,
+        self,
+        observation: dict[str, th.Tensor],
+        lstm_states: tuple[th.Tensor, th.Tensor],
+        episode_starts: th.Tensor,
         deterministic: bool = False,
     ) -> tuple[th.Tensor, tuple[th.Tensor, ...]]:
         """As the parent (``predict``'s step), without distribution objects for Discrete actions."""
@@ -128,7 +137,9 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
             return super()._predict(observation, lstm_states, episode_starts, deterministic)
         features = self._features(observation)[0]
         latent_pi, lstm_states = self._process_sequence(features, lstm_states, episode_starts, self.lstm_actor)
-        return draw_categorical(self.action_net(self.mlp_extractor.forward_actor(latent_pi)), deterministic), lstm_states
+        return draw_categorical(
+            self.action_net(self.mlp_extractor.forward_actor(latent_pi)), deterministic
+        ), lstm_states
 
     def _features(self, obs: dict[str, th.Tensor]) -> tuple[th.Tensor, th.Tensor]:
         """(actor features, critic features), as ``extract_features`` gives them."""

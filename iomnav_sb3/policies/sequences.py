@@ -58,20 +58,28 @@ class LengthBuckets:
         for sequences in np.split(order, _bucket_starts(lengths[order])):
             length, width = grid_size(int(lengths[sequences[0]])), grid_size(len(sequences))
             members, member_lengths = np.full(width, n_seq), np.zeros(width, lengths.dtype)  # then padding sequences
-            members[:len(sequences)], member_lengths[:len(sequences)] = sequences, lengths[sequences]
+            members[: len(sequences)], member_lengths[: len(sequences)] = sequences, lengths[sequences]
             steps = np.arange(length)[:, None]
             filled = steps < member_lengths  # (length, width)
             count = int(filled.sum())
-            rows.append((sequences[None, :] * max_length + steps)[filled[:, :len(sequences)]])
+            rows.append((sequences[None, :] * max_length + steps)[filled[:, : len(sequences)]])
             cells = np.full(filled.shape, padding_cell)
             cells[filled] = offset + np.arange(count)
-            buckets.append(_Bucket(*(th.from_numpy(array).to(device) for array in (members, cells.ravel())),
-                                   length, th.from_numpy(np.flatnonzero(filled)).to(device)))
+            buckets.append(
+                _Bucket(
+                    *(th.from_numpy(array).to(device) for array in (members, cells.ravel())),
+                    length,
+                    th.from_numpy(np.flatnonzero(filled)).to(device),
+                )
+            )
             offset += count
         return cls(th.from_numpy(np.concatenate(rows)).to(device), real.size, tuple(buckets))
 
     def run_lstm(
-        self, features: th.Tensor, lstm_states: tuple[th.Tensor, th.Tensor], episode_starts: th.Tensor,
+        self,
+        features: th.Tensor,
+        lstm_states: tuple[th.Tensor, th.Tensor],
+        episode_starts: th.Tensor,
         lstm: nn.LSTM,
     ) -> th.Tensor:
         """LSTM outputs for ``features`` (real rows in bucket order), in the same order.
@@ -141,7 +149,8 @@ def _bucket_starts(lengths: np.ndarray) -> list[int]:
     best, start = [0] + [0] * len(distinct), [0] * (len(distinct) + 1)
     for j in range(1, len(distinct) + 1):  # the last group covers distinct lengths [i, j)
         best[j], start[j] = min(
-            (best[i] + CALL_COST_IN_ROWS + grid_size(distinct[i]) * grid_size(ends[j - 1] - first[i]), i) for i in range(j)
+            (best[i] + CALL_COST_IN_ROWS + grid_size(distinct[i]) * grid_size(ends[j - 1] - first[i]), i)
+            for i in range(j)
         )
     starts, j = [], len(distinct)
     while j > 0:

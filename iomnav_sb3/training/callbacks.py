@@ -10,8 +10,8 @@ from typing import Any, TypeVar
 
 from stable_baselines3.common.callbacks import BaseCallback
 
-from iomnav_sb3.evaluation import ModelAgent, evaluation_episodes, run_episodes
 from iomnav_sb3.envs.metrics import summarize
+from iomnav_sb3.evaluation import ModelAgent, evaluation_episodes, run_episodes
 from iomnav_sb3.files import atomic_path, write_text_atomic
 
 T = TypeVar("T")
@@ -46,8 +46,14 @@ class ProtocolEvalCallback(BaseCallback):
     it are done again, not twice) and first does the evaluation that an interruption cut short.
     """
 
-    def __init__(self, eval_freq: int, env_kwargs: dict[str, Any], per_room_type: int = 10,
-                 split: str = "val", log_path: Path | None = None) -> None:
+    def __init__(
+        self,
+        eval_freq: int,
+        env_kwargs: dict[str, Any],
+        per_room_type: int = 10,
+        split: str = "val",
+        log_path: Path | None = None,
+    ) -> None:
         super().__init__()
         self.eval_freq = eval_freq
         self.env_kwargs = env_kwargs
@@ -123,7 +129,7 @@ def save_checkpoint(model: Any, directory: Path, keep: int = 3) -> Path:
 
 
 def _steps(path: Path) -> int:
-    return int(path.stem[len(CHECKPOINT_PREFIX):])
+    return int(path.stem[len(CHECKPOINT_PREFIX) :])
 
 
 def save_model(model: Any, path: Path) -> None:

@@ -61,7 +61,9 @@ class ImitationConfig:
 Episode = tuple[dict[str, np.ndarray], np.ndarray]  # stacked observations (T, ...) and expert labels (T,)
 
 
-def collect_expert_episodes(env: ObjectNavEnv, config: ImitationConfig, progress: Callable[[int], None] | None = None) -> list[Episode]:
+def collect_expert_episodes(
+    env: ObjectNavEnv, config: ImitationConfig, progress: Callable[[int], None] | None = None
+) -> list[Episode]:
     """Roll out the exploring expert for ``config.episodes`` episodes."""
     rng = np.random.default_rng(config.seed)
     episodes = []
@@ -111,11 +113,14 @@ def _log_likelihood(
 ) -> th.Tensor:
     """Log-probabilities of ``labels`` for a padded batch of ``n_seq`` whole episodes (real rows: ``mask``)."""
     if isinstance(policy, RecurrentActorCriticPolicy):
+
         def zeros(lstm: th.nn.LSTM) -> tuple[th.Tensor, th.Tensor]:
             hidden = th.zeros(lstm.num_layers, n_seq, lstm.hidden_size, device=policy.device)
             return hidden, hidden.clone()
 
-        states = RNNStates(zeros(policy.lstm_actor), zeros(policy.lstm_critic if policy.lstm_critic is not None else policy.lstm_actor))
+        states = RNNStates(
+            zeros(policy.lstm_actor), zeros(policy.lstm_critic if policy.lstm_critic is not None else policy.lstm_actor)
+        )
         starts = th.zeros(labels.shape[0], device=policy.device).view(n_seq, -1)
         starts[:, 0] = 1.0
         if isinstance(policy, IOMLstmPolicy):  # its fast pass: the real rows only
@@ -126,8 +131,12 @@ def _log_likelihood(
     return log_prob
 
 
-def pretrain(policy: ActorCriticPolicy, episodes: list[Episode], config: ImitationConfig,
-             progress: Callable[[dict[str, Any]], None] | None = None) -> list[float]:
+def pretrain(
+    policy: ActorCriticPolicy,
+    episodes: list[Episode],
+    config: ImitationConfig,
+    progress: Callable[[dict[str, Any]], None] | None = None,
+) -> list[float]:
     """Cross-entropy training of ``policy`` on expert labels; returns the mean loss of each epoch."""
     rng = np.random.default_rng(config.seed)
     optimizer = th.optim.Adam(policy.parameters(), lr=config.learning_rate)
@@ -137,7 +146,7 @@ def pretrain(policy: ActorCriticPolicy, episodes: list[Episode], config: Imitati
         order = rng.permutation(len(episodes))
         epoch_losses = []
         for start in range(0, len(order), config.batch_episodes):
-            batch = [episodes[i] for i in order[start:start + config.batch_episodes]]
+            batch = [episodes[i] for i in order[start : start + config.batch_episodes]]
             observations, labels, mask = _padded_batch(batch, policy.device)
             log_prob = _log_likelihood(policy, observations, labels, mask, len(batch))
             loss = -(log_prob * mask).sum() / mask.sum()

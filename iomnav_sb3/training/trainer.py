@@ -24,7 +24,12 @@ from iomnav_sb3.envs import ObjectNavEnv
 from iomnav_sb3.envs.options import from_options
 from iomnav_sb3.files import write_text_atomic
 from iomnav_sb3.training.callbacks import (
-    CheckpointEveryCallback, ProtocolEvalCallback, checkpoints_newest_first, load_first_valid, save_checkpoint, save_model,
+    CheckpointEveryCallback,
+    ProtocolEvalCallback,
+    checkpoints_newest_first,
+    load_first_valid,
+    save_checkpoint,
+    save_model,
 )
 from iomnav_sb3.training.imitation import ImitationConfig, collect_expert_episodes, expert_accuracy, pretrain
 from iomnav_sb3.training.zoo_config import load_zoo_config
@@ -87,8 +92,9 @@ def read_settings(run_dir: Path) -> TrainSettings | None:
             raise TypeError(f"expected a JSON object, got {type(stored).__name__}")
         return from_options(TrainSettings, stored, f"{path} field")
     except (json.JSONDecodeError, TypeError) as error:
-        raise ValueError(f"{path} is damaged ({error}); restore it, or delete it to train this folder with the settings "
-                         "given now.") from None
+        raise ValueError(
+            f"{path} is damaged ({error}); restore it, or delete it to train this folder with the settings given now."
+        ) from None
 
 
 def _check_resumable(run_dir: Path, settings: TrainSettings) -> None:
@@ -100,7 +106,9 @@ def _check_resumable(run_dir: Path, settings: TrainSettings) -> None:
         stored.pop(free)
         current.pop(free)
     if stored != current:
-        raise ValueError(f"{run_dir} holds a run with other settings ({run_dir / RUN_FILE}); choose another --out or the same settings to resume.")
+        raise ValueError(
+            f"{run_dir} holds a run with other settings ({run_dir / RUN_FILE}); choose another --out or the same settings to resume."
+        )
 
 
 def train(settings: TrainSettings, progress_bar: bool = True) -> BaseAlgorithm:
@@ -124,7 +132,10 @@ def train(settings: TrainSettings, progress_bar: bool = True) -> BaseAlgorithm:
     n_envs = settings.n_envs or config.n_envs
     total = settings.timesteps if settings.timesteps is not None else config.n_timesteps
     vec_env = make_vec_env(
-        ObjectNavEnv, n_envs=n_envs, seed=settings.seed, env_kwargs=env_kwargs,
+        ObjectNavEnv,
+        n_envs=n_envs,
+        seed=settings.seed,
+        env_kwargs=env_kwargs,
         monitor_kwargs=config.monitor_kwargs or {"info_keywords": ("is_success",)},
         vec_env_cls=VEC_ENVS[settings.vec_env],
     )
@@ -134,15 +145,23 @@ def train(settings: TrainSettings, progress_bar: bool = True) -> BaseAlgorithm:
     try:
         if saved:
             model, resume_from = load_first_valid(
-                saved, lambda path: algo.load(path, env=vec_env, device="cpu", tensorboard_log=str(run_dir / "tensorboard")),
+                saved,
+                lambda path: algo.load(path, env=vec_env, device="cpu", tensorboard_log=str(run_dir / "tensorboard")),
                 f"a checkpoint of {run_dir} to resume from (delete the damaged ones, or choose another --out)",
             )
             print(f"Resuming from {resume_from} ({model.num_timesteps} steps done)")
         else:
             policy_kwargs = {**config.algo_kwargs.get("policy_kwargs", {}), **settings.policy_overrides}
             algo_kwargs = {**config.algo_kwargs, "policy_kwargs": policy_kwargs}
-            model = algo(config.policy, vec_env, seed=settings.seed, device="cpu", verbose=0,
-                         tensorboard_log=str(run_dir / "tensorboard"), **algo_kwargs)
+            model = algo(
+                config.policy,
+                vec_env,
+                seed=settings.seed,
+                device="cpu",
+                verbose=0,
+                tensorboard_log=str(run_dir / "tensorboard"),
+                **algo_kwargs,
+            )
             if (run_dir / IMITATION_CHECKPOINT).exists():
                 model.set_parameters(str(run_dir / IMITATION_CHECKPOINT), device="cpu")
                 print(f"Loaded imitation weights from {run_dir / IMITATION_CHECKPOINT}")
@@ -150,19 +169,34 @@ def train(settings: TrainSettings, progress_bar: bool = True) -> BaseAlgorithm:
                 try:
                     _imitation_phase(model, settings, env_kwargs, run_dir)
                 except KeyboardInterrupt:
-                    print(f"\nInterrupted during imitation pre-training: nothing of it is kept ({IMITATION_CHECKPOINT} is "
-                          "written when it ends); run the same command again to start it over.", file=sys.stderr)
+                    print(
+                        f"\nInterrupted during imitation pre-training: nothing of it is kept ({IMITATION_CHECKPOINT} is "
+                        "written when it ends); run the same command again to start it over.",
+                        file=sys.stderr,
+                    )
                     raise
-        callbacks = CallbackList([
-            *config.callbacks,
-            CheckpointEveryCallback(settings.checkpoint_freq, checkpoints),
-            ProtocolEvalCallback(settings.eval_freq, env_kwargs, settings.eval_episodes_per_room_type,
-                                 log_path=run_dir / "evaluations.jsonl"),
-        ])
+        callbacks = CallbackList(
+            [
+                *config.callbacks,
+                CheckpointEveryCallback(settings.checkpoint_freq, checkpoints),
+                ProtocolEvalCallback(
+                    settings.eval_freq,
+                    env_kwargs,
+                    settings.eval_episodes_per_room_type,
+                    log_path=run_dir / "evaluations.jsonl",
+                ),
+            ]
+        )
         remaining = max(total - model.num_timesteps, 0)
         try:
             if remaining:
-                model.learn(remaining, callback=callbacks, reset_num_timesteps=False, progress_bar=progress_bar, tb_log_name="run")
+                model.learn(
+                    remaining,
+                    callback=callbacks,
+                    reset_num_timesteps=False,
+                    progress_bar=progress_bar,
+                    tb_log_name="run",
+                )
             save_model(model, run_dir / FINAL_MODEL)
         except KeyboardInterrupt:
             path = save_checkpoint(model, checkpoints)
@@ -180,14 +214,23 @@ def _imitation_phase(model: BaseAlgorithm, settings: TrainSettings, env_kwargs: 
     with tqdm(total=config.episodes, desc="expert episodes") as bar:
         episodes = collect_expert_episodes(env, config, progress=bar.update)
     with tqdm(total=config.epochs, desc="imitation epochs") as bar:
+
         def report(info: dict[str, Any]) -> None:
             bar.set_postfix(loss=f"{info['loss']:.3f}")
             bar.update(1)
+
         losses = pretrain(model.policy, episodes, config, progress=report)
-    held_out = collect_expert_episodes(env, ImitationConfig(**{**asdict(config), "episodes": 100, "seed": config.seed + 1}))
+    held_out = collect_expert_episodes(
+        env, ImitationConfig(**{**asdict(config), "episodes": 100, "seed": config.seed + 1})
+    )
     accuracy = expert_accuracy(model.policy, held_out)
-    print(f"Imitation: losses per epoch {[round(loss, 3) for loss in losses]}, accuracy on 100 held-out episodes {accuracy:.3f}")
-    write_text_atomic(run_dir / "imitation.json", json.dumps({"losses": losses, "held_out_accuracy": accuracy, "config": asdict(config)}, indent=1))
+    print(
+        f"Imitation: losses per epoch {[round(loss, 3) for loss in losses]}, accuracy on 100 held-out episodes {accuracy:.3f}"
+    )
+    write_text_atomic(
+        run_dir / "imitation.json",
+        json.dumps({"losses": losses, "held_out_accuracy": accuracy, "config": asdict(config)}, indent=1),
+    )
     save_model(model, run_dir / IMITATION_CHECKPOINT)
 
 
@@ -215,6 +258,9 @@ def load_run_model(path: str | Path) -> tuple[BaseAlgorithm, dict[str, Any], str
     else:
         algo, env_id = "ppo_lstm", "ObjectNav-IOM-v0"
         env_kwargs = dict(ENV_IDS[env_id])
-    model, _ = load_first_valid(candidates, lambda candidate: ALGOS[algo].load(candidate, device="cpu"),
-                                f"a {ALGOS[algo].__name__} model (a damaged file, or a model of another algo)")
+    model, _ = load_first_valid(
+        candidates,
+        lambda candidate: ALGOS[algo].load(candidate, device="cpu"),
+        f"a {ALGOS[algo].__name__} model (a damaged file, or a model of another algo)",
+    )
     return model, env_kwargs, env_id

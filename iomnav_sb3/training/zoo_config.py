@@ -15,7 +15,10 @@ from rl_zoo3.utils import get_class_by_name
 
 _PACKAGE = Path(__file__).resolve().parents[1]
 # An installed package holds a copy of the top-level zoo_configs/ (setup.py); a checkout has only that.
-PACKAGE_CONFIGS = next((p for p in (_PACKAGE / "zoo_configs", _PACKAGE.parent / "zoo_configs") if p.is_dir()), _PACKAGE.parent / "zoo_configs")
+PACKAGE_CONFIGS = next(
+    (p for p in (_PACKAGE / "zoo_configs", _PACKAGE.parent / "zoo_configs") if p.is_dir()),
+    _PACKAGE.parent / "zoo_configs",
+)
 
 
 @dataclass

@@ -13,8 +13,7 @@ def write_launcher(folder: Path) -> Path:
     """An executable that ai2thor can start as ``local_executable_path``: runs the stand-in with this Python."""
     launcher = Path(folder) / "stand-in-player"
     launcher.write_text(
-        "#!/bin/sh\n"
-        f'PYTHONPATH="{REPOSITORY}${{PYTHONPATH:+:$PYTHONPATH}}" exec "{sys.executable}" "{PLAYER}" "$@"\n'
+        f'#!/bin/sh\nPYTHONPATH="{REPOSITORY}${{PYTHONPATH:+:$PYTHONPATH}}" exec "{sys.executable}" "{PLAYER}" "$@"\n'
     )
     launcher.chmod(0o755)
     return launcher

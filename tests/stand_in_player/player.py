@@ -28,7 +28,7 @@ from iomnav_sb3.envs.offline.export import procedural_objects
 from iomnav_sb3.envs.offline.format import grid_key, object_id
 from iomnav_sb3.envs.scenes import DATASETS, SPLITS, split_scenes
 from iomnav_sb3.envs.simulator import SimulatorConfig, load_scene
-from iomnav_sb3.envs.simulator.perception import project_item, line_of_sight
+from iomnav_sb3.envs.simulator.perception import line_of_sight, project_item
 
 HEADER = "!BI"
 AGENT_Y = 0.9
@@ -56,11 +56,17 @@ class World:
         for number, (item, (identifier, seen)) in enumerate(zip(_unique_items(layout.layout.items), visible.items())):
             view = project_item(item, self.positions, config)
             in_frame = view["in_view"] & line_of_sight(self.positions, item, layout.raster, config)[:, None, None]
-            self.objects.append({
-                "id": identifier, "type": item.category, "position": (item.x, item.y, item.z), "visible": seen,
-                "in_frame": in_frame.reshape(-1), "box": view["box"].reshape(-1, 4),
-                "color": [(37 * (number + 1)) % 256, (91 * (number + 1)) % 256, (53 * (number + 1) + 1) % 256],
-            })
+            self.objects.append(
+                {
+                    "id": identifier,
+                    "type": item.category,
+                    "position": (item.x, item.y, item.z),
+                    "visible": seen,
+                    "in_frame": in_frame.reshape(-1),
+                    "box": view["box"].reshape(-1, 4),
+                    "color": [(37 * (number + 1)) % 256, (91 * (number + 1)) % 256, (53 * (number + 1) + 1) % 256],
+                }
+            )
         self.state = 0
         self.drift = np.zeros(2)
 
@@ -102,8 +108,12 @@ class Player:
 
     # --------------------------------------------------------------------------- answers
     def metadata(self, action: dict, success: bool = True, error: str = "", code: str = "", value=None) -> dict:
-        agent = {"position": {"x": 0.0, "y": AGENT_Y, "z": 0.0}, "rotation": {"x": 0.0, "y": 0.0, "z": 0.0},
-                 "cameraHorizon": 0.0, "isStanding": True}
+        agent = {
+            "position": {"x": 0.0, "y": AGENT_Y, "z": 0.0},
+            "rotation": {"x": 0.0, "y": 0.0, "z": 0.0},
+            "cameraHorizon": 0.0,
+            "isStanding": True,
+        }
         objects, colors = [], []
         world = self.world
         if world is not None:
@@ -112,17 +122,33 @@ class Player:
             agent["rotation"]["y"], agent["cameraHorizon"] = yaw, horizon
             for obj in world.objects:
                 ox, oy, oz = obj["position"]
-                objects.append({
-                    "objectId": obj["id"], "objectType": obj["type"], "name": obj["id"], "visible": bool(obj["visible"][world.state]),
-                    "position": {"x": ox, "y": oy, "z": oz}, "rotation": {"x": 0.0, "y": 0.0, "z": 0.0},
-                    "distance": float(np.sqrt((ox - x) ** 2 + (oy - AGENT_Y) ** 2 + (oz - z) ** 2)),
-                })
+                objects.append(
+                    {
+                        "objectId": obj["id"],
+                        "objectType": obj["type"],
+                        "name": obj["id"],
+                        "visible": bool(obj["visible"][world.state]),
+                        "position": {"x": ox, "y": oy, "z": oz},
+                        "rotation": {"x": 0.0, "y": 0.0, "z": 0.0},
+                        "distance": float(np.sqrt((ox - x) ** 2 + (oy - AGENT_Y) ** 2 + (oz - z) ** 2)),
+                    }
+                )
                 colors.append({"name": obj["id"], "color": obj["color"]})
         return {
-            "screenWidth": self.width, "screenHeight": self.height, "sceneName": world.name if world else "",
-            "lastAction": action.get("action", ""), "lastActionSuccess": success, "errorMessage": error, "errorCode": code,
-            "actionReturn": value, "agent": agent, "objects": objects, "colors": colors, "thirdPartyCameras": [],
-            "depthFormat": "Meters", "fov": self.world.config.field_of_view if world else 90.0,
+            "screenWidth": self.width,
+            "screenHeight": self.height,
+            "sceneName": world.name if world else "",
+            "lastAction": action.get("action", ""),
+            "lastActionSuccess": success,
+            "errorMessage": error,
+            "errorCode": code,
+            "actionReturn": value,
+            "agent": agent,
+            "objects": objects,
+            "colors": colors,
+            "thirdPartyCameras": [],
+            "depthFormat": "Meters",
+            "fov": self.world.config.field_of_view if world else 90.0,
         }
 
     def frames(self) -> dict[FieldType, bytes]:
@@ -133,7 +159,14 @@ class Player:
             image = world.scene.image_features(world.state).reshape(4, -1)  # depth, wall, tall, low per ray
             columns = np.minimum((np.arange(self.width) * image.shape[1]) // self.width, image.shape[1] - 1)
             shade = (255 * (1.0 - image[0, columns])).astype(np.uint8)
-            rgb[:] = np.stack([shade, (shade * (1 - 0.5 * image[2, columns])).astype(np.uint8), (shade * (1 - 0.5 * image[3, columns])).astype(np.uint8)], axis=1)[None]
+            rgb[:] = np.stack(
+                [
+                    shade,
+                    (shade * (1 - 0.5 * image[2, columns])).astype(np.uint8),
+                    (shade * (1 - 0.5 * image[3, columns])).astype(np.uint8),
+                ],
+                axis=1,
+            )[None]
             x, z = world.scene.poses[world.state, :2]
             order = sorted(world.objects, key=lambda o: -np.hypot(o["position"][0] - x, o["position"][2] - z))
             for obj in order:  # far to near: nearer objects cover farther ones
@@ -161,11 +194,18 @@ class Player:
         if name == "Initialize":
             self.settings.update(action)
             if action.get("snapToGrid", True) and action.get("rotateStepDegrees", 90) % 90:
-                return self.metadata(action, False, "Invalid combination: snapToGrid=True needs rotateStepDegrees of 90.", "InvalidArgument")
+                return self.metadata(
+                    action,
+                    False,
+                    "Invalid combination: snapToGrid=True needs rotateStepDegrees of 90.",
+                    "InvalidArgument",
+                )
             if abs(action.get("gridSize", 0.25) - 0.25) > 1e-9:
                 return self.metadata(action, False, "The stand-in player only has a 0.25 m grid.", "InvalidArgument")
             if world is not None and world.config.visibility_distance != action.get("visibilityDistance", 1.5):
-                self.world = World(world.name, SimulatorConfig(visibility_distance=action.get("visibilityDistance", 1.5)))
+                self.world = World(
+                    world.name, SimulatorConfig(visibility_distance=action.get("visibilityDistance", 1.5))
+                )
             return self.metadata(action, value={"cameraNearPlane": 0.1, "cameraFarPlane": 20.0})
         if name == "ChangeResolution":
             self.width, self.height = int(action["x"]), int(action["y"])
@@ -175,11 +215,18 @@ class Player:
         if name == "Pass":
             return self.metadata(action)
         if name == "GetReachablePositions":
-            return self.metadata(action, value=[{"x": float(x), "y": AGENT_Y, "z": float(z)} for x, z in world.positions])
+            return self.metadata(
+                action, value=[{"x": float(x), "y": AGENT_Y, "z": float(z)} for x, z in world.positions]
+            )
         if name in ("Teleport", "TeleportFull"):
             pose = world.scene.poses[world.state]
             position = action.get("position", {"x": pose[0], "z": pose[1]})
-            target = world.find(position["x"], position["z"], action.get("rotation", {}).get("y", pose[2]), action.get("horizon", pose[3]))
+            target = world.find(
+                position["x"],
+                position["z"],
+                action.get("rotation", {}).get("y", pose[2]),
+                action.get("horizon", pose[3]),
+            )
             if target is None:
                 return self.metadata(action, False, f"Teleport: {position} is not a reachable pose.")
             world.state, world.drift = target, np.zeros(2)
@@ -189,7 +236,9 @@ class Player:
             diagonal = int(yaw) % 90 != 0
             expected = 0.25 * (np.sqrt(2) if diagonal else 1.0)
             if abs(action.get("moveMagnitude", 0.25) - expected) > 1e-3:
-                return self.metadata(action, False, f"moveMagnitude {action.get('moveMagnitude')} would leave the grid.")
+                return self.metadata(
+                    action, False, f"moveMagnitude {action.get('moveMagnitude')} would leave the grid."
+                )
             target = int(world.scene.next_state[world.state, MOVE_AHEAD])
             if target == world.state:
                 return self.metadata(action, False, "Collided with an obstacle.")

@@ -42,7 +42,7 @@ from iomnav_sb3.envs.offline.format import (
 from iomnav_sb3.envs.scene_graph import SceneGraph
 from iomnav_sb3.envs.simulator import SimulatorConfig, load_scene
 from iomnav_sb3.envs.simulator.geometry import SceneGeometry
-from iomnav_sb3.envs.simulator.perception import project_item, line_of_sight
+from iomnav_sb3.envs.simulator.perception import line_of_sight, project_item
 
 AGENT_Y = 0.9  # height of reachable points in grid.json (AI2-THOR's agent position y)
 _COMPRESSION = {"compression": "gzip", "compression_opts": 1}
@@ -54,7 +54,9 @@ def resnet_embedding(features: np.ndarray) -> np.ndarray:
     if vector.size == np.prod(RESNET_SHAPE):
         return vector.reshape(RESNET_SHAPE)
     if vector.size > RESNET_SHAPE[0]:
-        raise ValueError(f"cannot embed {vector.size} image values in a {RESNET_SHAPE} map (at most {RESNET_SHAPE[0]}, or exactly the map size)")
+        raise ValueError(
+            f"cannot embed {vector.size} image values in a {RESNET_SHAPE} map (at most {RESNET_SHAPE[0]}, or exactly the map size)"
+        )
     out = np.zeros(RESNET_SHAPE, dtype=np.float32)
     out[: vector.size] = vector[:, None, None]
     return out
@@ -87,7 +89,11 @@ def write_offline_scene(scene: SceneGraph, out_dir: str | Path, objects: dict[st
         graph.add_edges_from((keys[state], keys[int(s)]) for s in successors if s != state)
     positions = np.unique(scene.poses[:, :2], axis=0)
     optimal = {
-        key: {TARGET_CATEGORIES[c]: ACTIONS[scene.optimal_action[state, c]] for c in range(NUM_CATEGORIES) if scene.optimal_action[state, c] >= 0}
+        key: {
+            TARGET_CATEGORIES[c]: ACTIONS[scene.optimal_action[state, c]]
+            for c in range(NUM_CATEGORIES)
+            if scene.optimal_action[state, c] >= 0
+        }
         for state, key in enumerate(keys)
     }
     documents = {
@@ -124,13 +130,17 @@ def export_scene(scene: SceneGraph | str, out_dir: str | Path, config: Simulator
     config = config or SimulatorConfig()
     graph = load_scene(scene, config) if isinstance(scene, str) else scene
     if not isinstance(graph.layout, SceneGeometry):
-        raise ValueError(f"Scene {graph.name} has no procedural layout; write other scenes with write_offline_scene(scene, out_dir, objects).")
+        raise ValueError(
+            f"Scene {graph.name} has no procedural layout; write other scenes with write_offline_scene(scene, out_dir, objects)."
+        )
     objects = procedural_objects(graph, config)
     by_category = np.zeros_like(graph.visible)
     for identifier, seen in objects.items():
         by_category[:, TARGET_CATEGORIES.index(identifier.split("|")[0])] |= seen
     if not np.array_equal(by_category, graph.visible):
-        raise ValueError(f"Scene {graph.name}: its visibility does not match config {config}; pass the config it was built with.")
+        raise ValueError(
+            f"Scene {graph.name}: its visibility does not match config {config}; pass the config it was built with."
+        )
     return write_offline_scene(graph, out_dir, objects)
 
 

@@ -17,7 +17,15 @@ import networkx as nx
 import numpy as np
 
 from iomnav_sb3.constants import (
-    GRID_SIZE, HEADING_STEPS, HORIZON_STEP, LOOK_DOWN, LOOK_UP, MOVE_AHEAD, NUM_CATEGORIES, ROTATE_LEFT, ROTATE_RIGHT,
+    GRID_SIZE,
+    HEADING_STEPS,
+    HORIZON_STEP,
+    LOOK_DOWN,
+    LOOK_UP,
+    MOVE_AHEAD,
+    NUM_CATEGORIES,
+    ROTATE_LEFT,
+    ROTATE_RIGHT,
     ROTATION_STEP,
 )
 
@@ -115,7 +123,12 @@ def next_pose(pose: np.ndarray | tuple[float, ...], action: int) -> tuple[float,
 
 def grid_key(pose: np.ndarray | tuple[float, ...]) -> tuple[int, int, int, int]:
     """A hashable pose: x, z in centimetres, yaw modulo 360 and horizon in whole degrees."""
-    return int(round(float(pose[0]) * 100)), int(round(float(pose[1]) * 100)), int(round(float(pose[2]))) % 360, int(round(float(pose[3])))
+    return (
+        int(round(float(pose[0]) * 100)),
+        int(round(float(pose[1]) * 100)),
+        int(round(float(pose[2]))) % 360,
+        int(round(float(pose[3]))),
+    )
 
 
 def parse_state_key(key: str) -> tuple[float, float, int, int]:

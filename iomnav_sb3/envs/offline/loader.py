@@ -38,8 +38,8 @@ from iomnav_sb3.envs.offline.format import (
     GRAPH_FILE,
     OLD_DETECTION_FILE,
     OLD_METADATA_FILE,
-    RESNET_FILE,
     REFERENCE_LABEL_BASE,
+    RESNET_FILE,
     RESNET_SHAPE,
     VISIBLE_MAP_FILE,
     OfflineDataError,
@@ -51,11 +51,15 @@ from iomnav_sb3.envs.offline.format import (
     parse_state_key,
 )
 from iomnav_sb3.envs.offline.tables import (
-    MAP_CACHE_MIB, RESNET_FEATURE_HIGH, DetectionTable, MapCache, ResNetFeatureTable, image_shape,
+    MAP_CACHE_MIB,
+    RESNET_FEATURE_HIGH,
+    DetectionTable,
+    MapCache,
+    ResNetFeatureTable,
+    image_shape,
 )
 from iomnav_sb3.envs.scene_graph import SceneGraph
 from iomnav_sb3.envs.scenes import parse_scene
-
 
 __all__ = ["OfflineDataError", "load_offline_scene", "make_offline_loader"]
 
@@ -64,7 +68,9 @@ def _require(scene: str, folder: Path, *names: str) -> Path:
     for name in names:
         if (folder / name).is_file():
             return folder / name
-    raise OfflineDataError(scene, folder / names[0], "missing" + (f" (nor {', '.join(names[1:])})" if names[1:] else ""))
+    raise OfflineDataError(
+        scene, folder / names[0], "missing" + (f" (nor {', '.join(names[1:])})" if names[1:] else "")
+    )
 
 
 def _read_json(scene: str, path: Path) -> Any:
@@ -73,7 +79,9 @@ def _read_json(scene: str, path: Path) -> Any:
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
         raise OfflineDataError(scene, path, f"not readable JSON: {error}") from error
     except RecursionError as error:
-        raise OfflineDataError(scene, path, "not readable JSON: nested too deeply to parse (a damaged file?)") from error
+        raise OfflineDataError(
+            scene, path, "not readable JSON: nested too deeply to parse (a damaged file?)"
+        ) from error
 
 
 def _open_hdf5(scene: str, path: Path) -> h5py.File:
@@ -112,11 +120,17 @@ def _check_file(scene: str, path: Path, keys: list[str], shape: tuple[int, ...] 
             raise OfflineDataError(scene, path, f"not a readable HDF5 file (damaged metadata?): {error}") from error
         missing = [key for key in keys if key not in stored]
         if missing:
-            raise OfflineDataError(scene, path, f"{len(missing)} state(s) of {GRAPH_FILE} are missing, e.g. {missing[0]!r}")
+            raise OfflineDataError(
+                scene, path, f"{len(missing)} state(s) of {GRAPH_FILE} are missing, e.g. {missing[0]!r}"
+            )
         if shape is not None and actual != shape:
             raise OfflineDataError(scene, path, f"state {keys[0]!r} has shape {actual}, expected {shape}")
         if shape is None and (len(actual) != 2 or actual[1] not in DETECTION_LAYOUTS):
-            raise OfflineDataError(scene, path, f"state {keys[0]!r} has shape {actual}, expected (rows, w) with w in {sorted(DETECTION_LAYOUTS)}")
+            raise OfflineDataError(
+                scene,
+                path,
+                f"state {keys[0]!r} has shape {actual}, expected (rows, w) with w in {sorted(DETECTION_LAYOUTS)}",
+            )
 
 
 def _visible_objects(scene: str, folder: Path) -> tuple[Path, dict[str, list[str]]]:
@@ -151,7 +165,9 @@ def _visibility(scene: str, folder: Path, keys: list[str], poses: np.ndarray) ->
         if category is None:
             continue
         if not isinstance(visible_from, list):
-            raise OfflineDataError(scene, path, f"{identifier!r} maps to {type(visible_from).__name__}, expected a list of state keys")
+            raise OfflineDataError(
+                scene, path, f"{identifier!r} maps to {type(visible_from).__name__}, expected a list of state keys"
+            )
         _parse_keys(scene, path, visible_from)  # format check; states outside the graph are ignored
         states = [state_of[key] for key in visible_from if key in state_of]
         visible[states, category] = True
@@ -185,7 +201,9 @@ def load_offline_scene(
     try:
         graph = graph_from_json(_read_json(scene, graph_path))
     except (KeyError, TypeError, AttributeError) as error:
-        raise OfflineDataError(scene, graph_path, f"not a networkx node-link graph with 'nodes' and 'links': {error!r}") from error
+        raise OfflineDataError(
+            scene, graph_path, f"not a networkx node-link graph with 'nodes' and 'links': {error!r}"
+        ) from error
     keys = list(graph.nodes)
     if not keys:
         raise OfflineDataError(scene, graph_path, "the graph has no states")
@@ -209,13 +227,15 @@ def load_offline_scene(
     )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _cached_scene(root: Path, image: str, label_base: int, map_cache: MapCache, name: str) -> SceneGraph:
     return load_offline_scene(root / name, image, label_base, map_cache)
 
 
 def make_offline_loader(
-    data_dir: str | Path | None = None, image: str = "pooled", label_base: int = REFERENCE_LABEL_BASE,
+    data_dir: str | Path | None = None,
+    image: str = "pooled",
+    label_base: int = REFERENCE_LABEL_BASE,
     map_cache_mib: float = MAP_CACHE_MIB,
 ) -> Callable[[str], SceneGraph]:
     """Scene name -> scene read (once per process) from ``data_dir/<name>``; picklable.
@@ -227,7 +247,9 @@ def make_offline_loader(
         process; the least recently used are read again from the file beyond it
     """
     if data_dir is None:
-        raise ValueError("The offline backend needs data_dir=<path to AI2Thor_offline_data_2.0.2> (one folder per scene).")
+        raise ValueError(
+            "The offline backend needs data_dir=<path to AI2Thor_offline_data_2.0.2> (one folder per scene)."
+        )
     root = Path(data_dir).expanduser().resolve()
     if not root.is_dir():
         raise FileNotFoundError(f"Offline data directory {root} does not exist.")

@@ -20,7 +20,12 @@ from h5py import h5d, h5s
 
 from iomnav_sb3.constants import IMAGE_SIZE, NUM_CATEGORIES
 from iomnav_sb3.envs.offline.format import (
-    DETECTION_LAYOUTS, LABEL_BASES, REFERENCE_LABEL_BASE, RESNET_SHAPE, OfflineDataError, check_label_base,
+    DETECTION_LAYOUTS,
+    LABEL_BASES,
+    REFERENCE_LABEL_BASE,
+    RESNET_SHAPE,
+    OfflineDataError,
+    check_label_base,
 )
 
 IMAGE_MODES = ("pooled", "map")
@@ -28,11 +33,18 @@ IMAGE_MODES = ("pooled", "map")
 # weights, stay far below this (an infinite bound would trip gymnasium's checker).
 RESNET_FEATURE_HIGH = 1000.0
 MAP_CACHE_MIB = 1024.0  # default memory for full maps, per loader and process (about 10,700 maps)
-_POOL = np.full(RESNET_SHAPE[1] * RESNET_SHAPE[2], 1.0 / (RESNET_SHAPE[1] * RESNET_SHAPE[2]), dtype=np.float32)  # 7 x 7 mean
-_CATEGORY_LABELS = {base: np.arange(base, base + NUM_CATEGORIES, dtype=np.float32)[:, None] for base in LABEL_BASES}  # (22, 1)
+_POOL = np.full(
+    RESNET_SHAPE[1] * RESNET_SHAPE[2], 1.0 / (RESNET_SHAPE[1] * RESNET_SHAPE[2]), dtype=np.float32
+)  # 7 x 7 mean
+_CATEGORY_LABELS = {
+    base: np.arange(base, base + NUM_CATEGORIES, dtype=np.float32)[:, None] for base in LABEL_BASES
+}  # (22, 1)
 #: by the number of columns read (score to bbox end): the label column and the bbox columns among them
 _READ_COLUMNS = {
-    layout.read.stop - layout.read.start: (layout.label - layout.score, slice(layout.bbox.start - layout.score, layout.bbox.stop - layout.score))
+    layout.read.stop - layout.read.start: (
+        layout.label - layout.score,
+        slice(layout.bbox.start - layout.score, layout.bbox.stop - layout.score),
+    )
     for layout in DETECTION_LAYOUTS.values()
 }
 
@@ -44,7 +56,9 @@ def image_shape(mode: str) -> tuple[int, ...]:
     return (RESNET_SHAPE[0],) if mode == "pooled" else (int(np.prod(RESNET_SHAPE)),)
 
 
-def best_per_category(score: np.ndarray, label: np.ndarray, bbox: np.ndarray, label_base: int = REFERENCE_LABEL_BASE) -> np.ndarray:
+def best_per_category(
+    score: np.ndarray, label: np.ndarray, bbox: np.ndarray, label_base: int = REFERENCE_LABEL_BASE
+) -> np.ndarray:
     """(22, 5) table from detector rows: per category its highest-scoring row (the first of equal
     scores), bbox clipped to the 300 x 300 frame and divided by 300, then the score; zeros elsewhere.
 
@@ -136,7 +150,9 @@ class _StateTable:
         except OfflineDataError:
             raise
         except (OSError, KeyError, RuntimeError, ValueError) as error:  # what h5py raises for damaged data
-            raise OSError(f"Offline scene {self.scene}: {self.path.name} ({self.path}): cannot read state {key!r}: {error}") from error
+            raise OSError(
+                f"Offline scene {self.scene}: {self.path.name} ({self.path}): cannot read state {key!r}: {error}"
+            ) from error
         value = self._convert(raw, key)
         value.flags.writeable = False  # shared by every later read
         self._cache[(self._tag, state)] = value
@@ -153,7 +169,9 @@ class ResNetFeatureTable(_StateTable):
     :param map_cache: where full maps are kept (``map`` mode; a cache of :data:`MAP_CACHE_MIB` when None)
     """
 
-    def __init__(self, scene: str, path: Path, keys: list[str], mode: str = "pooled", map_cache: MapCache | None = None):
+    def __init__(
+        self, scene: str, path: Path, keys: list[str], mode: str = "pooled", map_cache: MapCache | None = None
+    ):
         self.mode, self.shape = mode, image_shape(mode)
         if mode == "map" and map_cache is None:
             map_cache = MapCache()
@@ -173,9 +191,16 @@ class ResNetFeatureTable(_StateTable):
             value = raw.reshape(self.shape)
         low, high = value.min(), value.max()  # NaN anywhere in the map makes both NaN
         if not (0.0 <= low and high <= RESNET_FEATURE_HIGH):
-            problem = "non-finite values (NaN or infinity)" if not np.isfinite([low, high]).all() else f"values in [{low:g}, {high:g}]"
-            raise self._error(key, f"holds {problem}; ResNet18 features are finite and within [0, {RESNET_FEATURE_HIGH:g}]: "
-                                   "the file is damaged or holds other features (extract them again)")
+            problem = (
+                "non-finite values (NaN or infinity)"
+                if not np.isfinite([low, high]).all()
+                else f"values in [{low:g}, {high:g}]"
+            )
+            raise self._error(
+                key,
+                f"holds {problem}; ResNet18 features are finite and within [0, {RESNET_FEATURE_HIGH:g}]: "
+                "the file is damaged or holds other features (extract them again)",
+            )
         return value
 
 
@@ -199,7 +224,9 @@ class DetectionTable(_StateTable):
         shape = dataset.shape
         layout = DETECTION_LAYOUTS.get(shape[-1]) if len(shape) == 2 and shape[0] > 0 else None
         if layout is None:
-            raise self._error(key, f"has shape {shape}, expected (rows, w) with rows > 0 and w in {sorted(DETECTION_LAYOUTS)}")
+            raise self._error(
+                key, f"has shape {shape}, expected (rows, w) with rows > 0 and w in {sorted(DETECTION_LAYOUTS)}"
+            )
         if self._whole_rows is None:  # decided once per file, from its first dataset
             self._whole_rows = dataset.get_create_plist().get_layout() != h5d.CHUNKED
         if self._whole_rows:  # one contiguous read beats a strided one
@@ -214,9 +241,14 @@ class DetectionTable(_StateTable):
 
     def _convert(self, raw: np.ndarray, key: str) -> np.ndarray:
         if not np.isfinite(raw).all():
-            raise self._error(key, "holds non-finite scores, labels or boxes (NaN or infinity): the file is damaged (extract the detections again)")
+            raise self._error(
+                key,
+                "holds non-finite scores, labels or boxes (NaN or infinity): the file is damaged (extract the detections again)",
+            )
         label, bbox = _READ_COLUMNS[raw.shape[1]]
         score = raw[:, 0]
         if not (0.0 <= score.min() and score.max() <= 1.0):
-            raise self._error(key, f"holds scores in [{score.min():g}, {score.max():g}]; detection confidences are within [0, 1]")
+            raise self._error(
+                key, f"holds scores in [{score.min():g}, {score.max():g}]; detection confidences are within [0, 1]"
+            )
         return best_per_category(score, raw[:, label], raw[:, bbox], self.label_base)

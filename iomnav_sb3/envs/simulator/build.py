@@ -6,7 +6,16 @@ from functools import lru_cache
 
 import numpy as np
 
-from iomnav_sb3.constants import LOOK_DOWN, LOOK_UP, MOVE_AHEAD, NUM_HEADINGS, NUM_MOTION_ACTIONS, ROTATE_LEFT, ROTATE_RIGHT, ROTATION_STEP
+from iomnav_sb3.constants import (
+    LOOK_DOWN,
+    LOOK_UP,
+    MOVE_AHEAD,
+    NUM_HEADINGS,
+    NUM_MOTION_ACTIONS,
+    ROTATE_LEFT,
+    ROTATE_RIGHT,
+    ROTATION_STEP,
+)
 from iomnav_sb3.envs.scene_graph import SceneGraph
 from iomnav_sb3.envs.simulator.cache import read_tables, write_tables
 from iomnav_sb3.envs.simulator.config import SimulatorConfig

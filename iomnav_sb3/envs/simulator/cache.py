@@ -78,8 +78,11 @@ def read_tables(name: str, config: SimulatorConfig) -> dict[str, np.ndarray] | N
         if stored == _digest(folder, name, tables):
             return tables
         reason = "its content does not match its checksum (another scene's tables, or edited)"
-    warnings.warn(f"Scene cache file {path} is unusable ({reason}); compiling {name} again and rewriting it.",
-                  RuntimeWarning, stacklevel=2)
+    warnings.warn(
+        f"Scene cache file {path} is unusable ({reason}); compiling {name} again and rewriting it.",
+        RuntimeWarning,
+        stacklevel=2,
+    )
     return None
 
 
@@ -96,6 +99,8 @@ def write_tables(name: str, config: SimulatorConfig, tables: dict[str, np.ndarra
         return
     try:
         with atomic_path(folder / f"{name}.npz") as partial:
-            np.savez(partial, **{key: tables[key] for key in TABLES}, **{DIGEST_KEY: np.array(_digest(folder, name, tables))})
+            np.savez(
+                partial, **{key: tables[key] for key in TABLES}, **{DIGEST_KEY: np.array(_digest(folder, name, tables))}
+            )
     except OSError:
         return

@@ -44,15 +44,21 @@ class SimulatorConfig:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}.")
-        if isinstance(self.image_rays, bool) or not isinstance(self.image_rays, (int, np.integer)) or self.image_rays < 1:
+        if (
+            isinstance(self.image_rays, bool)
+            or not isinstance(self.image_rays, (int, np.integer))
+            or self.image_rays < 1
+        ):
             raise ValueError(f"image_rays must be a whole number of at least 1, got {self.image_rays!r}.")
         if not self.confidence_noise >= 0.0:
-            raise ValueError(f"confidence_noise is a standard deviation and must be >= 0, got {self.confidence_noise!r}.")
+            raise ValueError(
+                f"confidence_noise is a standard deviation and must be >= 0, got {self.confidence_noise!r}."
+            )
         for name in ("miss_rate", "false_positive_rate"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be a probability in [0, 1], got {getattr(self, name)!r}.")
 
     @classmethod
-    def from_options(cls, options: dict[str, Any]) -> "SimulatorConfig":
+    def from_options(cls, options: dict[str, Any]) -> SimulatorConfig:
         """Build from keyword options, rejecting unknown names with the list of known ones."""
         return from_options(cls, options, "simulator")

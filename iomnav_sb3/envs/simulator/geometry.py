@@ -55,7 +55,10 @@ def rasterize(layout: Layout) -> FloorRaster:
         zs = (centres_z >= rect.z0) & (centres_z <= rect.z1)
         return xs[:, None] & zs[None, :], xs
 
-    outside = ~(((centres_x > 0) & (centres_x < layout.width))[:, None] & ((centres_z > 0) & (centres_z < layout.depth))[None, :])
+    outside = ~(
+        ((centres_x > 0) & (centres_x < layout.width))[:, None]
+        & ((centres_z > 0) & (centres_z < layout.depth))[None, :]
+    )
     labels[outside], heights[outside] = WALL, WALL_HEIGHT
     for wall in layout.walls:
         mask, _ = cover(wall)
@@ -95,7 +98,9 @@ class ReachableGrid:
 
 def reachable_grid(layout: Layout, raster: FloorRaster) -> ReachableGrid:
     """The largest connected set of collision-free grid points and the moves between them."""
-    gx, gz = np.meshgrid(np.arange(1, int(layout.width / GRID_SIZE)), np.arange(1, int(layout.depth / GRID_SIZE)), indexing="ij")
+    gx, gz = np.meshgrid(
+        np.arange(1, int(layout.width / GRID_SIZE)), np.arange(1, int(layout.depth / GRID_SIZE)), indexing="ij"
+    )
     gx, gz = gx.ravel(), gz.ravel()
     free = disc_clear(raster, gx * GRID_SIZE, gz * GRID_SIZE)
     gx, gz = gx[free], gz[free]

@@ -32,10 +32,12 @@ class Rect:
     x1: float
     z1: float
 
-    def overlaps(self, other: "Rect", margin: float = 0.0) -> bool:
+    def overlaps(self, other: Rect, margin: float = 0.0) -> bool:
         return not (
-            self.x1 + margin <= other.x0 or other.x1 + margin <= self.x0
-            or self.z1 + margin <= other.z0 or other.z1 + margin <= self.z0
+            self.x1 + margin <= other.x0
+            or other.x1 + margin <= self.x0
+            or self.z1 + margin <= other.z0
+            or other.z1 + margin <= self.z0
         )
 
     @property
@@ -119,8 +121,15 @@ _WALL_UNITS: dict[str, list[_Spec]] = {
     ],
 }
 _MIDDLE_UNITS: dict[str, list[_Spec]] = {
-    "kitchen": [("DiningTable", 1.2, 0.8, 0.75, None, True, 0.6, (1, 1)), ("KitchenIsland", 1.6, 0.9, 0.9, None, True, 0.5, (1, 1))],
-    "living_room": [("CoffeeTable", 1.1, 0.6, 0.45, None, True, 1.0, (1, 1)), ("DiningTable", 1.2, 0.8, 0.75, None, True, 0.5, (1, 1)), ("Ottoman", 0.6, 0.6, 0.4, None, False, 0.6, (1, 2))],
+    "kitchen": [
+        ("DiningTable", 1.2, 0.8, 0.75, None, True, 0.6, (1, 1)),
+        ("KitchenIsland", 1.6, 0.9, 0.9, None, True, 0.5, (1, 1)),
+    ],
+    "living_room": [
+        ("CoffeeTable", 1.1, 0.6, 0.45, None, True, 1.0, (1, 1)),
+        ("DiningTable", 1.2, 0.8, 0.75, None, True, 0.5, (1, 1)),
+        ("Ottoman", 0.6, 0.6, 0.4, None, False, 0.6, (1, 2)),
+    ],
     "bedroom": [("Ottoman", 0.6, 0.5, 0.4, None, False, 0.5, (1, 1))],
     "bathroom": [],
 }
@@ -149,13 +158,34 @@ _SURFACE_ITEMS: dict[str, tuple[float, float, tuple[str, ...]]] = {
 }
 # Room type -> (category, probability, count range) of small objects to place.
 _ITEMS: dict[str, list[tuple[str, float, tuple[int, int]]]] = {
-    "kitchen": [("StoveBurner", 1.0, (2, 4)), ("Sink", 1.0, (1, 1)), ("Toaster", 0.8, (1, 1)),
-                ("CoffeeMachine", 0.8, (1, 1)), ("Microwave", 0.8, (1, 1)), ("Kettle", 0.6, (1, 1)),
-                ("Pan", 0.7, (1, 1)), ("Pot", 0.7, (1, 2)), ("Bowl", 0.7, (1, 2)), ("Plate", 0.6, (1, 2))],
-    "living_room": [("Television", 1.0, (1, 1)), ("RemoteControl", 0.9, (1, 1)), ("Laptop", 0.6, (1, 1)),
-                    ("Book", 0.8, (1, 3)), ("Bowl", 0.4, (1, 1)), ("CellPhone", 0.4, (1, 1))],
-    "bedroom": [("AlarmClock", 0.9, (1, 1)), ("Book", 0.9, (1, 2)), ("CellPhone", 0.8, (1, 1)),
-                ("Laptop", 0.7, (1, 1)), ("DeskLamp", 0.8, (1, 1)), ("Television", 0.3, (1, 1))],
+    "kitchen": [
+        ("StoveBurner", 1.0, (2, 4)),
+        ("Sink", 1.0, (1, 1)),
+        ("Toaster", 0.8, (1, 1)),
+        ("CoffeeMachine", 0.8, (1, 1)),
+        ("Microwave", 0.8, (1, 1)),
+        ("Kettle", 0.6, (1, 1)),
+        ("Pan", 0.7, (1, 1)),
+        ("Pot", 0.7, (1, 2)),
+        ("Bowl", 0.7, (1, 2)),
+        ("Plate", 0.6, (1, 2)),
+    ],
+    "living_room": [
+        ("Television", 1.0, (1, 1)),
+        ("RemoteControl", 0.9, (1, 1)),
+        ("Laptop", 0.6, (1, 1)),
+        ("Book", 0.8, (1, 3)),
+        ("Bowl", 0.4, (1, 1)),
+        ("CellPhone", 0.4, (1, 1)),
+    ],
+    "bedroom": [
+        ("AlarmClock", 0.9, (1, 1)),
+        ("Book", 0.9, (1, 2)),
+        ("CellPhone", 0.8, (1, 1)),
+        ("Laptop", 0.7, (1, 1)),
+        ("DeskLamp", 0.8, (1, 1)),
+        ("Television", 0.3, (1, 1)),
+    ],
     "bathroom": [("Sink", 1.0, (1, 2)), ("CellPhone", 0.3, (1, 1))],
 }
 _ROOM_SIZES = {  # (width range, depth range) in metres
@@ -185,10 +215,17 @@ class _Placer:
         self.keep_clear = keep_clear
 
     def _free(self, rect: Rect, margin: float) -> bool:
-        inside = (rect.x0 >= self.room.x0 - 1e-6 and rect.x1 <= self.room.x1 + 1e-6
-                  and rect.z0 >= self.room.z0 - 1e-6 and rect.z1 <= self.room.z1 + 1e-6)
-        return inside and not any(rect.overlaps(f.rect, margin) for f in self.layout.furniture) and not any(
-            rect.overlaps(zone) for zone in self.keep_clear)
+        inside = (
+            rect.x0 >= self.room.x0 - 1e-6
+            and rect.x1 <= self.room.x1 + 1e-6
+            and rect.z0 >= self.room.z0 - 1e-6
+            and rect.z1 <= self.room.z1 + 1e-6
+        )
+        return (
+            inside
+            and not any(rect.overlaps(f.rect, margin) for f in self.layout.furniture)
+            and not any(rect.overlaps(zone) for zone in self.keep_clear)
+        )
 
     def _add(self, spec: _Spec, rect: Rect) -> int:
         kind, _, _, height, category, surface, _, _ = spec
@@ -224,8 +261,16 @@ class _Placer:
         for _ in range(30):
             if self.rng.random() < 0.5:
                 width, depth = depth, width
-            x0 = self.rng.uniform(room.x0 + CLEARANCE, room.x1 - CLEARANCE - width) if room.x1 - room.x0 > width + 2 * CLEARANCE else None
-            z0 = self.rng.uniform(room.z0 + CLEARANCE, room.z1 - CLEARANCE - depth) if room.z1 - room.z0 > depth + 2 * CLEARANCE else None
+            x0 = (
+                self.rng.uniform(room.x0 + CLEARANCE, room.x1 - CLEARANCE - width)
+                if room.x1 - room.x0 > width + 2 * CLEARANCE
+                else None
+            )
+            z0 = (
+                self.rng.uniform(room.z0 + CLEARANCE, room.z1 - CLEARANCE - depth)
+                if room.z1 - room.z0 > depth + 2 * CLEARANCE
+                else None
+            )
             if x0 is None or z0 is None:
                 return None
             rect = Rect(x0, z0, x0 + width, z0 + depth)
@@ -237,8 +282,12 @@ class _Placer:
         rect = self.layout.furniture[table].rect
         cx, cz = rect.center
         size = _CHAIR[1]
-        spots = [(cx - size / 2, rect.z0 - size - 0.05), (cx - size / 2, rect.z1 + 0.05),
-                 (rect.x0 - size - 0.05, cz - size / 2), (rect.x1 + 0.05, cz - size / 2)]
+        spots = [
+            (cx - size / 2, rect.z0 - size - 0.05),
+            (cx - size / 2, rect.z1 + 0.05),
+            (rect.x0 - size - 0.05, cz - size / 2),
+            (rect.x1 + 0.05, cz - size / 2),
+        ]
         for index in self.rng.permutation(len(spots))[: int(self.rng.integers(1, 4))]:
             x0, z0 = spots[index]
             chair = Rect(x0, z0, x0 + size, z0 + size)
@@ -246,7 +295,10 @@ class _Placer:
                 self._add(_CHAIR, chair)
 
     def place_furniture(self) -> None:
-        for specs, place in ((_WALL_UNITS[self.room_type], self.against_wall), (_MIDDLE_UNITS[self.room_type], self.in_middle)):
+        for specs, place in (
+            (_WALL_UNITS[self.room_type], self.against_wall),
+            (_MIDDLE_UNITS[self.room_type], self.in_middle),
+        ):
             for spec in specs:
                 probability, (low, high) = spec[6], spec[7]
                 if self.rng.random() >= probability:
@@ -322,14 +374,20 @@ def _apartment(name: str, rng: np.random.Generator) -> Layout:
     split_x = _snap(rng.uniform(0.4, 0.6) * width)
     half = WALL_THICKNESS / 2
     door_z = _snap(rng.uniform(0.5, depth - DOOR_WIDTH - 0.5))
-    layout.walls += [Rect(split_x - half, 0.0, split_x + half, door_z), Rect(split_x - half, door_z + DOOR_WIDTH, split_x + half, depth)]
+    layout.walls += [
+        Rect(split_x - half, 0.0, split_x + half, door_z),
+        Rect(split_x - half, door_z + DOOR_WIDTH, split_x + half, depth),
+    ]
     doors = [Rect(split_x - 0.8, door_z, split_x + 0.8, door_z + DOOR_WIDTH)]
     rooms = [Rect(0.0, 0.0, split_x - half, depth)]
     right = Rect(split_x + half, 0.0, width, depth)
     if rng.random() < 0.6:  # split the right part again along z
         split_z = _snap(rng.uniform(0.4, 0.6) * depth)
         door_x = _snap(rng.uniform(right.x0 + 0.3, width - DOOR_WIDTH - 0.3))
-        layout.walls += [Rect(right.x0, split_z - half, door_x, split_z + half), Rect(door_x + DOOR_WIDTH, split_z - half, width, split_z + half)]
+        layout.walls += [
+            Rect(right.x0, split_z - half, door_x, split_z + half),
+            Rect(door_x + DOOR_WIDTH, split_z - half, width, split_z + half),
+        ]
         doors.append(Rect(door_x, split_z - 0.8, door_x + DOOR_WIDTH, split_z + 0.8))
         rooms += [Rect(right.x0, 0.0, width, split_z - half), Rect(right.x0, split_z + half, width, depth)]
     else:

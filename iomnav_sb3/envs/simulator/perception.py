@@ -53,7 +53,7 @@ def image_features(positions: np.ndarray, raster: FloorRaster, config: Simulator
     limits = _view_limits(config)
     out = np.zeros((len(positions), NUM_HEADINGS, len(config.horizons), IMAGE_CHANNELS, rays), dtype=np.float32)
     for start in range(0, len(positions), _POSITION_BLOCK):
-        block = positions[start:start + _POSITION_BLOCK].astype(np.float64)
+        block = positions[start : start + _POSITION_BLOCK].astype(np.float64)
         ix, iz = raster.cells(block[:, 0, None, None, None] + dx, block[:, 1, None, None, None] + dz)
         labels = raster.labels[ix, iz]
         drop = config.camera_height - raster.heights[ix, iz]  # how far below the camera an obstacle's top is
@@ -63,9 +63,9 @@ def image_features(positions: np.ndarray, raster: FloorRaster, config: Simulator
             first = seen.argmax(axis=-1)
             depth = np.where(hit, distances[first] / config.max_depth, 1.0)
             label = np.where(hit, np.take_along_axis(labels, first[..., None], axis=-1)[..., 0], 0)
-            out[start:start + len(block), :, h, 0] = depth
+            out[start : start + len(block), :, h, 0] = depth
             for channel, value in enumerate((WALL, TALL, LOW), start=1):
-                out[start:start + len(block), :, h, channel] = label == value
+                out[start : start + len(block), :, h, channel] = label == value
     return out.reshape(len(positions), NUM_HEADINGS, len(config.horizons), IMAGE_CHANNELS * rays)
 
 
@@ -115,7 +115,9 @@ def project_item(item: Item, positions: np.ndarray, config: SimulatorConfig) -> 
     }
 
 
-def perceive(name: str, layout: Layout, positions: np.ndarray, raster: FloorRaster, config: SimulatorConfig) -> StatePerception:
+def perceive(
+    name: str, layout: Layout, positions: np.ndarray, raster: FloorRaster, config: SimulatorConfig
+) -> StatePerception:
     """Image features, visibility, detections and target distances of every state."""
     num_positions, num_horizons = len(positions), len(config.horizons)
     shape = (num_positions, NUM_HEADINGS, num_horizons)
@@ -141,7 +143,9 @@ def perceive(name: str, layout: Layout, positions: np.ndarray, raster: FloorRast
         detections[better, category, :4] = view["box"].reshape(-1, 4)[better]
         detections[better, category, 4] = confidence[better]
         distance = np.hypot(positions[:, 0] - item.x, positions[:, 1] - item.z)
-        target_distance[:, category] = np.minimum(target_distance[:, category], np.repeat(distance, NUM_HEADINGS * num_horizons))
+        target_distance[:, category] = np.minimum(
+            target_distance[:, category], np.repeat(distance, NUM_HEADINGS * num_horizons)
+        )
     _add_false_positives(detections, rng, config)
     return StatePerception(image, detections, visible, target_distance)
 

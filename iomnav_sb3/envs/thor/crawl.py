@@ -47,7 +47,9 @@ def crawl_scene(scene: ThorScene) -> tuple[SceneGraph, dict[str, np.ndarray]]:
         image_high=scene.image_high,
         detections=np.stack([p.detection for p in perception]),
         visible=np.stack([p.visible for p in perception]),
-        target_distance=np.array([[scene.distance_to(s, c) for c in range(NUM_CATEGORIES)] for s in range(count)], dtype=np.float32),
+        target_distance=np.array(
+            [[scene.distance_to(s, c) for c in range(NUM_CATEGORIES)] for s in range(count)], dtype=np.float32
+        ),
     )
     return graph, objects
 
@@ -65,24 +67,38 @@ def crawl(name: str, out_dir: str | Path, config: ThorConfig) -> Path:
 def main(argv: Sequence[str] | None = None) -> int:
     """``iomnav crawl-thor --scene FloorPlan1 [...] --out DIR [--local-executable-path PLAYER ...]``."""
     parser = argparse.ArgumentParser(prog="iomnav crawl-thor", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--scene", nargs="+", required=True, help="AI2-THOR scene name(s), e.g. FloorPlan1 or FloorPlan_Train1_1")
+    parser.add_argument(
+        "--scene", nargs="+", required=True, help="AI2-THOR scene name(s), e.g. FloorPlan1 or FloorPlan_Train1_1"
+    )
     parser.add_argument("--out", required=True, type=Path, help="output directory (one folder per scene)")
     parser.add_argument("--local-executable-path", help="Unity player to run (otherwise a build already in ~/.ai2thor)")
     parser.add_argument("--platform", choices=("Linux64", "CloudRendering"), help="platform of the cached build")
     parser.add_argument("--x-display", help="X display for Linux64, e.g. :0 (default $DISPLAY)")
-    parser.add_argument("--no-display-check", action="store_true", help="skip the X display check (players that need none)")
+    parser.add_argument(
+        "--no-display-check", action="store_true", help="skip the X display check (players that need none)"
+    )
     parser.add_argument("--encoder", choices=("fallback", "resnet18"), default="fallback")
     parser.add_argument("--resnet-weights", help="local ResNet18 state-dict file for --encoder resnet18")
-    parser.add_argument("--image", choices=("pooled", "map"), default="map", help="ResNet18 output to store (map keeps 512x7x7)")
+    parser.add_argument(
+        "--image", choices=("pooled", "map"), default="map", help="ResNet18 output to store (map keeps 512x7x7)"
+    )
     parser.add_argument("--width", type=int, default=ThorConfig.width, help="frame width in pixels")
     parser.add_argument("--height", type=int, default=ThorConfig.height, help="frame height in pixels")
     parser.add_argument("--start-timeout", type=float, default=ThorConfig.start_timeout)
     parser.add_argument("--action-timeout", type=float, default=ThorConfig.action_timeout)
     args = parser.parse_args(argv)
     config = ThorConfig(
-        local_executable_path=args.local_executable_path, platform=args.platform, x_display=args.x_display,
-        require_display=not args.no_display_check, width=args.width, height=args.height, encoder=args.encoder, resnet_weights=args.resnet_weights,
-        image=args.image, start_timeout=args.start_timeout, action_timeout=args.action_timeout,
+        local_executable_path=args.local_executable_path,
+        platform=args.platform,
+        x_display=args.x_display,
+        require_display=not args.no_display_check,
+        width=args.width,
+        height=args.height,
+        encoder=args.encoder,
+        resnet_weights=args.resnet_weights,
+        image=args.image,
+        start_timeout=args.start_timeout,
+        action_timeout=args.action_timeout,
     )
     for name in args.scene:
         print(f"{name}: wrote {crawl(name, args.out, config)}")

@@ -46,10 +46,14 @@ class ResNet18Encoder:
             import torch
             import torchvision
         except ImportError as error:
-            raise ThorSetupError("encoder='resnet18' needs torchvision (pip install torchvision); use encoder='fallback' without it.") from error
+            raise ThorSetupError(
+                "encoder='resnet18' needs torchvision (pip install torchvision); use encoder='fallback' without it."
+            ) from error
         path = Path(weights).expanduser()
         if not path.is_file():
-            raise ThorSetupError(f"ResNet18 weights {path} do not exist; pass resnet_weights=<local resnet18 state-dict file> (never downloaded).")
+            raise ThorSetupError(
+                f"ResNet18 weights {path} do not exist; pass resnet_weights=<local resnet18 state-dict file> (never downloaded)."
+            )
         model = torchvision.models.resnet18(weights=None)
         model.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
         self._torch = torch
@@ -75,6 +79,8 @@ def make_encoder(config: ThorConfig) -> FrameEncoder:
         return MeanColourEncoder()
     if config.encoder == "resnet18":
         if config.resnet_weights is None:
-            raise ThorSetupError("encoder='resnet18' needs resnet_weights=<local resnet18 state-dict file>; it is never downloaded.")
+            raise ThorSetupError(
+                "encoder='resnet18' needs resnet_weights=<local resnet18 state-dict file>; it is never downloaded."
+            )
         return ResNet18Encoder(config.resnet_weights, config.image)
     raise ValueError(f"Unknown encoder {config.encoder!r}; choose from {ENCODERS}.")

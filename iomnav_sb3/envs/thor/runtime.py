@@ -74,7 +74,7 @@ class ThorConfig:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}.")
 
     @classmethod
-    def from_options(cls, options: dict[str, Any]) -> "ThorConfig":
+    def from_options(cls, options: dict[str, Any]) -> ThorConfig:
         """Build from keyword options, rejecting unknown names with the list of known ones."""
         return from_options(cls, options, "thor backend")
 
@@ -114,7 +114,7 @@ def _cached_build(platform: str | None) -> dict[str, Any]:
     raise ThorSetupError(
         f"No AI2-THOR build for ai2thor's commit {commit} ({wanted}) in {releases}; this backend never downloads one. "
         "Either pass local_executable_path=<path to a Unity player>, or fetch the build once on a machine with internet "
-        "(python -c \"from ai2thor.controller import Controller; Controller(download_only=True, platform=...)\") and copy "
+        '(python -c "from ai2thor.controller import Controller; Controller(download_only=True, platform=...)") and copy '
         f"its folder thor-<platform>-{commit} to {releases}."
     )
 
@@ -133,9 +133,15 @@ def _check_display(config: ThorConfig) -> str:
     from ai2thor.platform import Linux64
 
     display = display if ":" in display else f":{display}"
-    errors = _bounded(lambda: Linux64._validate_screen(display, config.width, config.height), config.check_timeout, f"Connecting to X display {display}")
+    errors = _bounded(
+        lambda: Linux64._validate_screen(display, config.width, config.height),
+        config.check_timeout,
+        f"Connecting to X display {display}",
+    )
     if errors:
-        raise ThorSetupError(f"X display {display} cannot run AI2-THOR: {'; '.join(errors)}. Start Xvfb or Xorg with GLX and 24-bit colour.")
+        raise ThorSetupError(
+            f"X display {display} cannot run AI2-THOR: {'; '.join(errors)}. Start Xvfb or Xorg with GLX and 24-bit colour."
+        )
     return display
 
 
@@ -144,13 +150,17 @@ def controller_arguments(config: ThorConfig, scene: str) -> dict[str, Any]:
     if config.local_executable_path:
         player = Path(config.local_executable_path).expanduser()
         if not player.is_file():
-            raise ThorSetupError(f"local_executable_path {player} does not exist; point it at an AI2-THOR Unity player.")
+            raise ThorSetupError(
+                f"local_executable_path {player} does not exist; point it at an AI2-THOR Unity player."
+            )
         if not os.access(player, os.X_OK):
             raise ThorSetupError(f"local_executable_path {player} is not executable (chmod +x {player}).")
         build: dict[str, Any] = {"local_executable_path": str(player)}
         platform = "Linux64"
     else:
-        build = _bounded(lambda: _cached_build(config.platform), config.check_timeout, "Looking up cached AI2-THOR builds")
+        build = _bounded(
+            lambda: _cached_build(config.platform), config.check_timeout, "Looking up cached AI2-THOR builds"
+        )
         platform = build["platform"].name()
     if platform == "CloudRendering":
         if _bounded(lambda: ctypes.util.find_library("vulkan"), config.check_timeout, "Looking for Vulkan") is None:
@@ -231,8 +241,10 @@ class _StartWatch:
                 process.kill()
                 self.killed = True
             if late or (process is not None and process.poll() is not None):
-                for attribute, path, mode in (("server_pipe", server.server_pipe_path, os.O_WRONLY),
-                                              ("client_pipe", server.client_pipe_path, os.O_RDONLY)):
+                for attribute, path, mode in (
+                    ("server_pipe", server.server_pipe_path, os.O_WRONLY),
+                    ("client_pipe", server.client_pipe_path, os.O_RDONLY),
+                ):
                     if getattr(server, attribute) is None:
                         try:
                             os.close(os.open(path, mode | os.O_NONBLOCK))
@@ -255,9 +267,18 @@ def start_controller(config: ThorConfig, scene: str) -> Any:
 
     class GuardedController(Controller):
         def _build_server(self, host: str, port: int, width: int, height: int) -> None:
-            if self.server is None and self.server_class is FifoServer and FifoServer.server_type in self._build.server_types:
-                self.server = server_class(width=width, height=height, timeout=self.server_timeout,
-                                           depth_format=self.depth_format, add_depth_noise=self.add_depth_noise)
+            if (
+                self.server is None
+                and self.server_class is FifoServer
+                and FifoServer.server_type in self._build.server_types
+            ):
+                self.server = server_class(
+                    width=width,
+                    height=height,
+                    timeout=self.server_timeout,
+                    depth_format=self.depth_format,
+                    add_depth_noise=self.add_depth_noise,
+                )
                 watch.start(self.server)
             super()._build_server(host, port, width, height)
 
@@ -275,11 +296,17 @@ def start_controller(config: ThorConfig, scene: str) -> Any:
             server.stop()
         logs = f"See {Path(controller.log_dir) / 'unity.log'} and {PLAYER_LOG.expanduser()}."
         if watch.killed:
-            raise ThorSetupError(f"The AI2-THOR player did not start scene {scene} within start_timeout={config.start_timeout:g} s "
-                                 f"and was stopped; raise start_timeout if it is only slow. {logs}") from error
+            raise ThorSetupError(
+                f"The AI2-THOR player did not start scene {scene} within start_timeout={config.start_timeout:g} s "
+                f"and was stopped; raise start_timeout if it is only slow. {logs}"
+            ) from error
         if process is not None and process.poll() is not None:
-            raise ThorSetupError(f"The AI2-THOR player exited with code {process.returncode} while starting scene {scene}. {logs}") from error
-        raise ThorSetupError(f"The AI2-THOR player failed to start scene {scene} ({type(error).__name__}: {error}). {logs}") from error
+            raise ThorSetupError(
+                f"The AI2-THOR player exited with code {process.returncode} while starting scene {scene}. {logs}"
+            ) from error
+        raise ThorSetupError(
+            f"The AI2-THOR player failed to start scene {scene} ({type(error).__name__}: {error}). {logs}"
+        ) from error
     finally:
         watch.done.set()
     return controller

@@ -27,8 +27,20 @@ from typing import Any
 import numpy as np
 
 from iomnav_sb3.constants import (
-    ACTIONS, CATEGORY_INDEX, DONE, GRID_SIZE, HORIZON_STEP, LOOK_DOWN, LOOK_UP, MOVE_AHEAD, NUM_CATEGORIES, NUM_HEADINGS,
-    ROTATE_LEFT, ROTATE_RIGHT, ROTATION_STEP, TARGET_CATEGORIES,
+    ACTIONS,
+    CATEGORY_INDEX,
+    DONE,
+    GRID_SIZE,
+    HORIZON_STEP,
+    LOOK_DOWN,
+    LOOK_UP,
+    MOVE_AHEAD,
+    NUM_CATEGORIES,
+    NUM_HEADINGS,
+    ROTATE_LEFT,
+    ROTATE_RIGHT,
+    ROTATION_STEP,
+    TARGET_CATEGORIES,
 )
 from iomnav_sb3.envs.offline.format import grid_key, next_pose
 from iomnav_sb3.envs.scene_graph import UNREACHABLE
@@ -147,14 +159,18 @@ class ThorScene:
         positions: dict[int, list[tuple[float, float]]] = {}
         for obj in session.controller.last_event.metadata["objects"]:
             if obj["objectType"] in CATEGORY_INDEX:
-                positions.setdefault(CATEGORY_INDEX[obj["objectType"]], []).append((obj["position"]["x"], obj["position"]["z"]))
+                positions.setdefault(CATEGORY_INDEX[obj["objectType"]], []).append(
+                    (obj["position"]["x"], obj["position"]["z"])
+                )
         self._targets = {category: np.array(points, dtype=np.float64) for category, points in positions.items()}
         points = self.session.step("GetReachablePositions").metadata["actionReturn"] or []
         if not points:
             raise ThorError(f"Scene {name}: GetReachablePositions returned no position.")
         points = sorted(points, key=lambda p: (p["x"], p["z"]))
         self._heights = np.repeat([p["y"] for p in points], NUM_HEADINGS * len(config.horizons))
-        poses = [(p["x"], p["z"], h * ROTATION_STEP, v) for p in points for h in range(NUM_HEADINGS) for v in config.horizons]
+        poses = [
+            (p["x"], p["z"], h * ROTATION_STEP, v) for p in points for h in range(NUM_HEADINGS) for v in config.horizons
+        ]
         self.poses = np.array(poses, dtype=np.float32)
         self._index = {grid_key(pose): state for state, pose in enumerate(poses)}
         self._perception: dict[int, Perception] = {}
@@ -173,10 +189,16 @@ class ThorScene:
 
     def _teleport(self, state: int) -> Any:
         x, z, yaw, horizon = (float(v) for v in self.poses[state])
-        event = self.session.step("Teleport", position={"x": x, "y": float(self._heights[state]), "z": z},
-                                  rotation={"x": 0.0, "y": yaw, "z": 0.0}, horizon=horizon)
+        event = self.session.step(
+            "Teleport",
+            position={"x": x, "y": float(self._heights[state]), "z": z},
+            rotation={"x": 0.0, "y": yaw, "z": 0.0},
+            horizon=horizon,
+        )
         if not event.metadata["lastActionSuccess"]:
-            raise ThorError(f"Scene {self.name}: teleport to reachable pose {(x, z, yaw, horizon)} failed: {event.metadata['errorMessage']}")
+            raise ThorError(
+                f"Scene {self.name}: teleport to reachable pose {(x, z, yaw, horizon)} failed: {event.metadata['errorMessage']}"
+            )
         self._record(state, event)
         return event
 
@@ -204,7 +226,9 @@ class ThorScene:
             self._current = state
             return state
         agent = event.metadata["agent"]
-        landed = np.array([agent["position"]["x"], agent["position"]["z"], agent["rotation"]["y"] % 360, agent["cameraHorizon"]])
+        landed = np.array(
+            [agent["position"]["x"], agent["position"]["z"], agent["rotation"]["y"] % 360, agent["cameraHorizon"]]
+        )
         error = np.abs(landed - self.poses[target])
         error[2] = min(error[2], 360 - error[2])
         if error[:2].max() > POSITION_TOLERANCE or error[2:].max() > ANGLE_TOLERANCE:
@@ -222,7 +246,9 @@ class ThorScene:
         detection = np.zeros((NUM_CATEGORIES, 5), dtype=np.float32)
         boxes = event.instance_detections2D
         if boxes is None:
-            raise ThorError(f"Scene {self.name}: no instance segmentation in the player's answer (renderInstanceSegmentation).")
+            raise ThorError(
+                f"Scene {self.name}: no instance segmentation in the player's answer (renderInstanceSegmentation)."
+            )
         if event.frame is None:
             raise ThorError(f"Scene {self.name}: no RGB frame in the player's answer (is it running headless?).")
         size = np.array([event.screen_width, event.screen_height] * 2, dtype=np.float32)
@@ -280,12 +306,17 @@ class ThorScene:
                 x, z, yaw, _ = (float(v) for v in self.poses[state])
                 try:
                     corners = get_shortest_path_to_object_type(
-                        self.session.controller, TARGET_CATEGORIES[category], {"x": x, "y": float(self._heights[state]), "z": z},
-                        {"x": 0.0, "y": yaw, "z": 0.0})
+                        self.session.controller,
+                        TARGET_CATEGORIES[category],
+                        {"x": x, "y": float(self._heights[state]), "z": z},
+                        {"x": 0.0, "y": yaw, "z": 0.0},
+                    )
                 except ValueError:
                     self._paths[key] = (UNREACHABLE, -1)
                 else:
-                    self._paths[key] = path_in_states(corners, yaw, self._targets[category], self.session.config.visibility_distance)
+                    self._paths[key] = path_in_states(
+                        corners, yaw, self._targets[category], self.session.config.visibility_distance
+                    )
         return self._paths[key]
 
     def optimal_length_from(self, state: int, category: int) -> int:
@@ -334,5 +365,3 @@ class ThorSceneLoader:
 def make_thor_loader(**options: Any) -> ThorSceneLoader:
     """The loader of ``backend="thor"``; ``options`` are :class:`ThorConfig` fields."""
     return ThorSceneLoader(ThorConfig.from_options(options))
-
-
