@@ -125,7 +125,8 @@ def test_target_memory_fills_from_the_target_category(folder):
     while not done:
         observation, _, terminated, truncated, _ = env.step(env.optimal_action())
         done = terminated or truncated
-        seen += int(observation["objects"][CATEGORY_INDEX["Toaster"], 4] > 0.8)
+        if not terminated:  # Done ends the episode: its observation enters no memory
+            seen += int(observation["objects"][CATEGORY_INDEX["Toaster"], 4] > 0.8)
     assert seen > 0 and len(env.target_memory) == seen
     np.testing.assert_allclose(env.target_memory.table[:seen, 4], 0.9, rtol=1e-6)
 

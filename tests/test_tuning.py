@@ -405,5 +405,5 @@ def test_rl_zoo3_optimize_keeps_the_extractor_class_but_not_its_kwargs(tmp_path,
 
     policy = RecurrentPPO.load(tmp_path / "trials" / "trial_0" / "best_model.zip", device="cpu").policy
     assert isinstance(policy.features_extractor, IOMNavExtractor)
-    assert type(policy.features_extractor.obstacle_memory).__name__ == "IOMEncoder"  # the row asked for none
+    assert type(policy.features_extractor.obstacle_memory).__name__ == "EgocentricIOMEncoder"  # the row asked for none
     assert policy.lstm_actor.hidden_size == 64 and policy.net_arch == {"pi": [64], "vf": [64]}  # not the row's 32

@@ -88,7 +88,7 @@ class AblationSettings:
         return TrainSettings(
             run_dir=str(Path(self.out_dir) / "runs" / job.name),
             env_id=self.env_id,
-            conf_file=str(config.relative_to(PACKAGE_CONFIGS)),  # found again from any checkout or install
+            conf_file=_config_name(config),
             timesteps=self.timesteps,
             n_envs=self.n_envs,
             vec_env=self.vec_env,
@@ -97,6 +97,12 @@ class AblationSettings:
             eval_freq=self.eval_freq,
             checkpoint_freq=self.eval_freq,
         )
+
+
+def _config_name(config: Path) -> str:
+    """``config`` relative to the shipped configs where it is one of them (found again from any checkout
+    or install), else as it is."""
+    return str(config.relative_to(PACKAGE_CONFIGS)) if config.is_relative_to(PACKAGE_CONFIGS) else str(config)
 
 
 def jobs_for(rows: list[str], seeds: list[int]) -> list[AblationJob]:
