@@ -799,3 +799,16 @@ def test_same_seed_same_training():
     )
     env = make_env()
     assert rollout_actions(first, env) == rollout_actions(second, env)
+
+
+@pytest.mark.parametrize("key", ["image", "target_memory", "pose"])
+def test_non_finite_observations_are_named(env, batch, key):
+    extractor = IOMNavExtractor(env.observation_space)
+    spoiled = {**batch, key: batch[key].clone()}
+    spoiled[key].view(-1)[-1] = float("nan")
+    with pytest.raises(ValueError, match=f"Observation key\\(s\\) \\['{key}'\\] hold NaN"):
+        extractor(spoiled)
+    with th.no_grad():
+        extractor.fuse.weight.fill_(float("inf"))
+    with pytest.raises(ValueError, match="parameters have diverged"):
+        extractor(batch)
