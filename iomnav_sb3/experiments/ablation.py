@@ -145,6 +145,12 @@ def run_ablation(settings: AblationSettings, rows: list[str], seeds: list[int], 
     return write_comparison(settings, rows, seeds)
 
 
+def _spread(values: list[float], scale: float = 1.0) -> str:
+    """Mean ± std of ``values`` (times ``scale``); the value alone for one seed."""
+    mean = f"{scale * np.mean(values):.2f}"
+    return mean if len(values) == 1 else f"{mean} ± {scale * np.std(values):.2f}"
+
+
 def _mean_over_seeds(reports: list[dict[str, Any]], key: str, check: str | None = None) -> float:
     """Mean of ``key`` over the seeds' reports: of the protocol's mean, or of a check's figures."""
     return float(np.mean([(report["checks"][check] if check else report["mean"])[key] for report in reports]))
@@ -188,8 +194,8 @@ def write_comparison(settings: AblationSettings, rows: list[str], seeds: list[in
     lines = [
         f"{settings.split} split, {settings.per_room_type} episodes per room type x {settings.repeats} runs per seed; "
         "mean ± std over seeds; paper figures (AI2-THOR) in brackets.\n",
-        "| row | seeds | SR | SPL | SAE | SR L>=5 | SPL L>=5 | SAE L>=5 | collisions/ep |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| row | seeds | SR | SPL | SAE | SR L>=5 | SPL L>=5 | SAE L>=5 | collisions/ep | SR per seed |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     table: dict[str, Any] = {}
     for row in rows:
@@ -201,9 +207,9 @@ def write_comparison(settings: AblationSettings, rows: list[str], seeds: list[in
         paper = PAPER_RESULTS.get(row.removesuffix("_paper"))  # the paper reports its own encoding
         cells = []
         for i, key in enumerate(PERCENT_KEYS):
-            cell = f"{100 * np.mean(figures[key]):.2f} ± {100 * np.std(figures[key]):.2f}"
-            cells.append(cell + (f" [{paper[i]:.2f}]" if paper else ""))
-        cells.append(f"{np.mean(figures['collisions']):.2f} ± {np.std(figures['collisions']):.2f}")
+            cells.append(_spread(figures[key], 100) + (f" [{paper[i]:.2f}]" if paper else ""))
+        cells.append(_spread(figures["collisions"]))
+        cells.append(", ".join(f"{100 * sr:.2f}" for sr in figures["sr"]))
         lines.append(f"| {row} | {len(reports)} | " + " | ".join(cells) + " |")
     lines += _check_lines(settings, rows, seeds)
     out = Path(settings.out_dir)
