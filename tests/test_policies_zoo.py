@@ -65,7 +65,10 @@ def test_python_config_matches_ppo_lstm_yml():
 
 @pytest.mark.parametrize("row", sorted(iomnav_configs.ABLATIONS))
 def test_ablation_file_matches_its_row_and_builds(row):
-    (entry,) = load(CONFIGS / "ablations" / f"{row}.yml").values()
+    config = load(CONFIGS / "ablations" / f"{row}.yml")
+    assert set(config) == set(iomnav_configs.ENV_IDS)
+    assert config["ObjectNav-IOM-v0"] == config["ObjectNav-IOM-RoboTHOR-v0"]  # one row for both datasets
+    entry = config["ObjectNav-IOM-v0"]
     expected = iomnav_configs.recurrent(**iomnav_configs.ABLATIONS[row])
     assert settings(entry) == iomnav_configs.PPO_SETTINGS
     assert entry["callback"] == expected["callback"]

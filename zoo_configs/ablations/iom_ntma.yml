@@ -1,7 +1,7 @@
 # Ablation row "iom_ntma": obstacle_memory=iom, target_aggregation=ntma, reward=sparse.
 #   python -m rl_zoo3.train --algo ppo_lstm --env ObjectNav-IOM-v0 --gym-packages iomnav_sb3 \
 #     --conf-file zoo_configs/ablations/iom_ntma.yml --num-threads 1
-ObjectNav-IOM-v0:
+ObjectNav-IOM-v0: &row
   policy: iomnav_sb3.policies.IOMLstmPolicy
   callback: iomnav_sb3.policies.FastSequenceBuffer
   policy_kwargs: "dict(features_extractor_kwargs=dict(obstacle_memory='iom', target_aggregation='ntma'))"
@@ -20,3 +20,5 @@ ObjectNav-IOM-v0:
   ent_coef: 0.01
   vf_coef: 0.5
   max_grad_norm: 0.5
+
+ObjectNav-IOM-RoboTHOR-v0: *row  # the same row on the RoboTHOR-like apartments
