@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from iomnav_sb3 import ENV_IDS
 from iomnav_sb3.evaluation import ModelAgent, evaluate, write_report
 from iomnav_sb3.evaluation.checks import run_checks
 from iomnav_sb3.evaluation.report import PERCENT_KEYS
@@ -38,6 +39,8 @@ PAPER_RESULTS: dict[str, tuple[float, ...]] = {
     "grid_map": (76.07, 43.99, 28.34, 66.62, 42.61, 31.62),
     "tamsa": (79.22, 46.48, 30.21, 72.65, 46.53, 34.62),
 }
+# The paper's RoboTHOR figures (Table 1: its full model only), in the same order.
+PAPER_RESULTS_ROBOTHOR: dict[str, tuple[float, ...]] = {"full": (42.07, 27.47, 24.42, 37.26, 22.23, 25.04)}
 EVALUATION_FILE = "evaluation.json"
 
 
@@ -190,10 +193,12 @@ def _check_lines(settings: AblationSettings, rows: list[str], seeds: list[int]) 
 
 def write_comparison(settings: AblationSettings, rows: list[str], seeds: list[int]) -> str:
     """``comparison.md`` / ``.json``: per row, mean ± std over seeds of each seed's protocol mean,
-    beside the paper's figures."""
+    beside the paper's figures for the same dataset."""
+    robothor = ENV_IDS[settings.env_id].get("dataset") == "robothor"
+    dataset, papers = ("RoboTHOR", PAPER_RESULTS_ROBOTHOR) if robothor else ("AI2-THOR", PAPER_RESULTS)
     lines = [
         f"{settings.split} split, {settings.per_room_type} episodes per room type x {settings.repeats} runs per seed; "
-        "mean ± std over seeds; paper figures (AI2-THOR) in brackets.\n",
+        f"mean ± std over seeds; paper figures ({dataset}) in brackets.\n",
         "| row | seeds | SR | SPL | SAE | SR L>=5 | SPL L>=5 | SAE L>=5 | collisions/ep | SR per seed |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
@@ -204,7 +209,7 @@ def write_comparison(settings: AblationSettings, rows: list[str], seeds: list[in
             continue
         figures = {k: [r["mean"][k] for r in reports] for k in PERCENT_KEYS + ("collisions",)}
         table[row] = {k: {"mean": float(np.mean(v)), "std": float(np.std(v))} for k, v in figures.items()}
-        paper = PAPER_RESULTS.get(row.removesuffix("_paper"))  # the paper reports its own encoding
+        paper = papers.get(row.removesuffix("_paper"))  # the paper reports its own encoding
         cells = []
         for i, key in enumerate(PERCENT_KEYS):
             cells.append(_spread(figures[key], 100) + (f" [{paper[i]:.2f}]" if paper else ""))
