@@ -13,7 +13,14 @@ from iomnav_sb3.envs import ObjectNavEnv
 from iomnav_sb3.evaluation import evaluate, evaluation_episodes, reference_agent, run_episodes
 from iomnav_sb3.training import trainer
 from iomnav_sb3.training.callbacks import checkpoints_newest_first
-from iomnav_sb3.training.imitation import ImitationConfig, collect_expert_episodes, expert_accuracy, pretrain
+from iomnav_sb3.training.imitation import (
+    ImitationConfig,
+    collect_expert_episodes,
+    collect_learner_episodes,
+    dagger,
+    expert_accuracy,
+    pretrain,
+)
 from iomnav_sb3.training.trainer import TrainSettings, train
 
 TINY = str(Path(__file__).parent / "configs" / "tiny.yml")
@@ -169,3 +176,50 @@ def test_cli_train_evaluate_plot(tmp_path, capsys):
     }
     assert any(p.name.startswith("trajectory_FloorPlan4") for p in plots.glob("*.png"))
     assert main(["evaluate", str(tmp_path / "missing")]) == 2
+
+
+def test_learner_episodes_are_the_policys_own_labelled_by_the_expert():
+    from sb3_contrib import RecurrentPPO
+
+    from iomnav_sb3.policies import IOMLstmPolicy
+
+    envs = [ObjectNavEnv(scenes=["FloorPlan401", "FloorPlan1"]) for _ in range(3)]
+    model = RecurrentPPO(IOMLstmPolicy, envs[0], seed=0, device="cpu")
+    episodes = collect_learner_episodes(model.policy, envs, 5, seed=100)
+    assert len(episodes) == 5
+    replay = ObjectNavEnv(scenes=["FloorPlan401", "FloorPlan1"])
+    for i, (observations, labels) in enumerate(episodes):  # alone, episode i plays the same steps
+        observation, _ = replay.reset(seed=100 + i)
+        state, start = None, np.ones(1, dtype=bool)
+        for step, label in enumerate(labels):
+            assert np.array_equal(observation["pose"], observations["pose"][step])
+            assert label == replay.optimal_action()
+            batch = {key: value[None] for key, value in observation.items()}
+            action, state = model.policy.predict(batch, state=state, episode_start=start, deterministic=True)
+            observation, _, terminated, truncated, _ = replay.step(int(action[0]))
+            start[:] = False
+        assert terminated or truncated
+
+
+def test_dagger_adds_learner_episodes_and_fits_them():
+    from sb3_contrib import RecurrentPPO
+
+    from iomnav_sb3.policies import IOMLstmPolicy
+
+    envs = [ObjectNavEnv(scenes=["FloorPlan401"]) for _ in range(4)]
+    config = ImitationConfig(
+        episodes=30, epochs=5, learning_rate=3e-3, dagger_rounds=2, dagger_episodes=8, dagger_epochs=10
+    )
+    episodes = collect_expert_episodes(envs[0], config)
+    model = RecurrentPPO(IOMLstmPolicy, envs[0], seed=0, device="cpu")
+    pretrain(model.policy, episodes, config)
+    losses = dagger(model.policy, envs, episodes, config)
+    assert len(losses) == 2 and len(episodes) == 30 + 2 * 8
+    learner_episodes = episodes[30:]
+    assert expert_accuracy(model.policy, learner_episodes) > 0.4  # 0.01 before the rounds
+
+
+def test_imitation_settings_are_checked():
+    for bad in ({"dagger_rounds": -1}, {"dagger_episodes": 0}, {"dagger_epochs": 0}, {"bump": 1.0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            ImitationConfig(**bad)

@@ -7,12 +7,18 @@ path, and that facing an obstacle the expert bumps into it (a blocked MoveAhead)
 step is labelled with the optimal action from where the agent is (never the bump itself).
 The policy (features extractor, LSTM, actor) is then trained with cross-entropy over whole
 sequences, and the weights stay in the model handed to RecurrentPPO.
+
+Optionally, DAgger rounds follow (``dagger_rounds``): the trained policy plays episodes of its own
+(most likely actions, as the evaluation protocol plays), every state it reaches is labelled with
+the optimal action, and the policy is trained again on all episodes so far. Its own states include
+the loops a deterministic policy falls into (pushing into an obstacle, turning left and right in
+place), which the expert's episodes never hold.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -38,6 +44,9 @@ class ImitationConfig:
     :param batch_episodes: episodes per gradient step (padded to the longest).
     :param learning_rate: Adam learning rate.
     :param seed: seed of the episodes and the exploration.
+    :param dagger_rounds: rounds of learner episodes labelled by the expert after the first training (0: none).
+    :param dagger_episodes: learner episodes collected per round.
+    :param dagger_epochs: passes over all episodes so far after each round.
     """
 
     episodes: int = 3000
@@ -47,13 +56,18 @@ class ImitationConfig:
     batch_episodes: int = 32
     learning_rate: float = 1e-3
     seed: int = 0
+    dagger_rounds: int = 0
+    dagger_episodes: int = 1000
+    dagger_epochs: int = 5
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.exploration < 1.0:
             raise ValueError(f"exploration must be in [0, 1), got {self.exploration}.")
         if not 0.0 <= self.bump < 1.0:
             raise ValueError(f"bump must be in [0, 1), got {self.bump}.")
-        for name in ("episodes", "epochs", "batch_episodes"):
+        if self.dagger_rounds < 0:
+            raise ValueError(f"dagger_rounds must be at least 0, got {self.dagger_rounds}.")
+        for name in ("episodes", "epochs", "batch_episodes", "dagger_episodes", "dagger_epochs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}.")
 
@@ -88,6 +102,75 @@ def collect_expert_episodes(
         if progress is not None:
             progress(1)
     return episodes
+
+
+def collect_learner_episodes(
+    policy: ActorCriticPolicy,
+    envs: list[ObjectNavEnv],
+    episodes: int,
+    seed: int,
+    progress: Callable[[int], None] | None = None,
+) -> list[Episode]:
+    """Roll out ``policy``'s most likely actions for ``episodes`` episodes (``envs`` acting as one batch),
+    every step labelled with the optimal action; episode ``i`` is reset with seed ``seed + i`` and is
+    the ``i``-th of the list returned."""
+    envs = envs[:episodes]
+    collected: dict[int, Episode] = {}
+    index = [0] * len(envs)
+    observations: list[dict[str, np.ndarray]] = [{} for _ in envs]
+    steps: list[list[dict[str, np.ndarray]]] = [[] for _ in envs]
+    labels: list[list[int]] = [[] for _ in envs]
+    active = [False] * len(envs)
+    started = 0
+    starts = np.ones(len(envs), dtype=bool)
+    for slot, env in enumerate(envs):
+        observations[slot], _ = env.reset(seed=seed + started)
+        index[slot], active[slot], started = started, True, started + 1
+    state = None
+    while any(active):
+        batch = {key: np.stack([obs[key] for obs in observations]) for key in observations[0]}
+        actions, state = policy.predict(batch, state=state, episode_start=starts.copy(), deterministic=True)
+        starts[:] = False
+        for slot, env in enumerate(envs):
+            if not active[slot]:
+                continue  # idle slot: its observation only pads the batch
+            steps[slot].append(observations[slot])
+            labels[slot].append(env.optimal_action())
+            observations[slot], _, terminated, truncated, _ = env.step(int(actions[slot]))
+            if not (terminated or truncated):
+                continue
+            stacked = {key: np.stack([o[key] for o in steps[slot]]) for key in steps[slot][0]}
+            collected[index[slot]] = (stacked, np.array(labels[slot]))
+            steps[slot], labels[slot] = [], []
+            if progress is not None:
+                progress(1)
+            if started < episodes:
+                observations[slot], _ = env.reset(seed=seed + started)
+                index[slot], starts[slot], started = started, True, started + 1
+            else:
+                active[slot] = False
+    return [collected[i] for i in range(episodes)]
+
+
+def dagger(
+    policy: ActorCriticPolicy,
+    envs: list[ObjectNavEnv],
+    episodes: list[Episode],
+    config: ImitationConfig,
+    progress: Callable[[dict[str, Any]], None] | None = None,
+) -> list[float]:
+    """``config.dagger_rounds`` rounds: collect learner episodes labelled by the expert, add them to
+    ``episodes`` (extended in place), train ``config.dagger_epochs`` passes over all of them. Learner
+    episodes are seeded after the expert's (no episode repeats). Returns each round's last epoch loss."""
+    losses = []
+    for round_index in range(config.dagger_rounds):
+        first_seed = config.seed * 1_000_003 + config.episodes + round_index * config.dagger_episodes
+        episodes.extend(collect_learner_episodes(policy, envs, config.dagger_episodes, first_seed))
+        round_config = replace(config, epochs=config.dagger_epochs, seed=config.seed + round_index + 1)
+        losses.append(pretrain(policy, episodes, round_config)[-1])
+        if progress is not None:
+            progress({"round": round_index + 1, "loss": losses[-1], "episodes": len(episodes)})
+    return losses
 
 
 def _padded_batch(episodes: list[Episode], device: th.device) -> tuple[dict[str, th.Tensor], th.Tensor, th.Tensor]:

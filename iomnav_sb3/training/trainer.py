@@ -31,13 +31,20 @@ from iomnav_sb3.training.callbacks import (
     save_checkpoint,
     save_model,
 )
-from iomnav_sb3.training.imitation import ImitationConfig, collect_expert_episodes, expert_accuracy, pretrain
+from iomnav_sb3.training.imitation import (
+    ImitationConfig,
+    collect_expert_episodes,
+    dagger,
+    expert_accuracy,
+    pretrain,
+)
 from iomnav_sb3.training.zoo_config import load_zoo_config
 
 ALGOS: dict[str, type[BaseAlgorithm]] = {"ppo_lstm": RecurrentPPO, "ppo": PPO}
 VEC_ENVS = {"dummy": DummyVecEnv, "subproc": SubprocVecEnv}
 RUN_FILE = "run.json"
 IMITATION_CHECKPOINT = "imitation.zip"
+DAGGER_ENVS = 16  # learner episodes played together in DAgger rounds
 FINAL_MODEL = "model.zip"
 
 
@@ -220,6 +227,16 @@ def _imitation_phase(model: BaseAlgorithm, settings: TrainSettings, env_kwargs: 
             bar.update(1)
 
         losses = pretrain(model.policy, episodes, config, progress=report)
+    dagger_losses: list[float] = []
+    if config.dagger_rounds:
+        learner_envs = [ObjectNavEnv(**env_kwargs) for _ in range(DAGGER_ENVS)]
+        with tqdm(total=config.dagger_rounds, desc="DAgger rounds") as bar:
+
+            def report_round(info: dict[str, Any]) -> None:
+                bar.set_postfix(loss=f"{info['loss']:.3f}", episodes=info["episodes"])
+                bar.update(1)
+
+            dagger_losses = dagger(model.policy, learner_envs, episodes, config, progress=report_round)
     held_out = collect_expert_episodes(
         env, ImitationConfig(**{**asdict(config), "episodes": 100, "seed": config.seed + 1})
     )
@@ -229,7 +246,10 @@ def _imitation_phase(model: BaseAlgorithm, settings: TrainSettings, env_kwargs: 
     )
     write_text_atomic(
         run_dir / "imitation.json",
-        json.dumps({"losses": losses, "held_out_accuracy": accuracy, "config": asdict(config)}, indent=1),
+        json.dumps(
+            {"losses": losses, "dagger_losses": dagger_losses, "held_out_accuracy": accuracy, "config": asdict(config)},
+            indent=1,
+        ),
     )
     save_model(model, run_dir / IMITATION_CHECKPOINT)
 
