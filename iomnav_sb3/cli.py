@@ -85,7 +85,12 @@ def _key_values(pairs: list[str] | None) -> dict[str, Any]:
 def _imitation(args: argparse.Namespace) -> dict[str, Any] | None:
     if args.imitation_episodes == 0:
         return None
-    return {"episodes": args.imitation_episodes, "epochs": args.imitation_epochs, "exploration": args.exploration}
+    imitation = {"episodes": args.imitation_episodes, "epochs": args.imitation_epochs, "exploration": args.exploration}
+    if args.dagger_rounds:  # only then: the settings of runs without DAgger stay as they were (and resume)
+        imitation.update(
+            dagger_rounds=args.dagger_rounds, dagger_episodes=args.dagger_episodes, dagger_epochs=args.dagger_epochs
+        )
+    return imitation
 
 
 def home_of(model: str) -> Path:
@@ -139,6 +144,24 @@ def _add_training_arguments(parser: argparse.ArgumentParser) -> None:
         type=share,
         default=ImitationConfig.exploration,
         help="share of random motion actions in expert episodes, in [0, 1)",
+    )
+    parser.add_argument(
+        "--dagger-rounds",
+        type=whole_number(0, "0: no DAgger"),
+        default=ImitationConfig.dagger_rounds,
+        help="after imitation, rounds of the policy's own episodes labelled by the expert and trained on (0: none)",
+    )
+    parser.add_argument(
+        "--dagger-episodes",
+        type=POSITIVE,
+        default=ImitationConfig.dagger_episodes,
+        help="the policy's episodes per DAgger round",
+    )
+    parser.add_argument(
+        "--dagger-epochs",
+        type=POSITIVE,
+        default=ImitationConfig.dagger_epochs,
+        help="passes over all episodes so far after each DAgger round",
     )
 
 
@@ -582,6 +605,8 @@ def _check(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
         parser.error(
             "--timesteps 0 with --imitation-episodes 0 trains nothing: give --timesteps N or --imitation-episodes N above 0"
         )
+    if getattr(args, "dagger_rounds", 0) and args.imitation_episodes == 0:
+        parser.error("--dagger-rounds needs imitation: give --imitation-episodes N above 0, or --dagger-rounds 0")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -29,6 +29,8 @@ def in_tmp(tmp_path, monkeypatch):
         (["train", "--imitation-episodes", "-1"], "--imitation-episodes"),
         (["train", "--imitation-epochs", "0"], "--imitation-epochs"),
         (["train", "--exploration", "1.5"], "--exploration"),
+        (["train", "--dagger-rounds", "-1"], "--dagger-rounds"),
+        (["ablate", "--dagger-episodes", "0"], "--dagger-episodes"),
         (["train", "--n-envs", "0"], "--n-envs"),
         (["train", "--checkpoint-freq", "0"], "--checkpoint-freq"),
         (["train", "--torch-threads", "0"], "--torch-threads"),
@@ -56,6 +58,12 @@ def test_training_nothing_is_refused(in_tmp, capsys):
     with pytest.raises(SystemExit):
         main(["train", "--timesteps", "0", "--imitation-episodes", "0"])
     assert "--imitation-episodes N above 0" in capsys.readouterr().err and not any(in_tmp.iterdir())
+
+
+def test_dagger_without_imitation_is_refused(in_tmp, capsys):
+    with pytest.raises(SystemExit):
+        main(["ablate", "--imitation-episodes", "0", "--dagger-rounds", "2"])
+    assert "--dagger-rounds needs imitation" in capsys.readouterr().err and not any(in_tmp.iterdir())
 
 
 def test_every_option_explains_itself_and_shows_its_default():

@@ -122,6 +122,12 @@ def test_cli_train_evaluate_plot(tmp_path, capsys):
             "4",
             "--imitation-epochs",
             "1",
+            "--dagger-rounds",
+            "1",
+            "--dagger-episodes",
+            "2",
+            "--dagger-epochs",
+            "1",
             "--eval-freq",
             "64",
             "--eval-episodes",
@@ -135,6 +141,8 @@ def test_cli_train_evaluate_plot(tmp_path, capsys):
     output = capsys.readouterr().out
     assert "| run | all |" in output and (run / "evaluation.json").exists() and (run / "imitation.zip").exists()
     assert "| run | all |" in (run / "evaluation.md").read_text()  # the method is named as printed
+    imitation = json.loads((run / "imitation.json").read_text())
+    assert len(imitation["dagger_losses"]) == 1 and imitation["config"]["dagger_episodes"] == 2
     assert main(["evaluate", str(run / "model.zip"), "--episodes", "1", "--repeats", "2"]) == 0  # into the run folder
     assert (
         json.loads((run / "evaluation.json").read_text())["repeats"] == 2
