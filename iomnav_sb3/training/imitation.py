@@ -75,6 +75,11 @@ class ImitationConfig:
 Episode = tuple[dict[str, np.ndarray], np.ndarray]  # stacked observations (T, ...) and expert labels (T,)
 
 
+def episode_seed(config: ImitationConfig, index: int) -> int:
+    """The reset seed of a run's ``index``-th imitation episode (expert episodes first, then DAgger's)."""
+    return config.seed * 1_000_003 + index
+
+
 def collect_expert_episodes(
     env: ObjectNavEnv, config: ImitationConfig, progress: Callable[[int], None] | None = None
 ) -> list[Episode]:
@@ -82,7 +87,7 @@ def collect_expert_episodes(
     rng = np.random.default_rng(config.seed)
     episodes = []
     for index in range(config.episodes):
-        observation, _ = env.reset(seed=config.seed * 1_000_003 + index)
+        observation, _ = env.reset(seed=episode_seed(config, index))
         observations, labels = [], []
         while True:
             label = env.optimal_action()
@@ -105,34 +110,25 @@ def collect_expert_episodes(
 
 
 def collect_learner_episodes(
-    policy: ActorCriticPolicy,
-    envs: list[ObjectNavEnv],
-    episodes: int,
-    seed: int,
-    progress: Callable[[int], None] | None = None,
+    policy: ActorCriticPolicy, envs: list[ObjectNavEnv], episodes: int, seed: int
 ) -> list[Episode]:
     """Roll out ``policy``'s most likely actions for ``episodes`` episodes (``envs`` acting as one batch),
     every step labelled with the optimal action; episode ``i`` is reset with seed ``seed + i`` and is
     the ``i``-th of the list returned."""
     envs = envs[:episodes]
     collected: dict[int, Episode] = {}
-    index = [0] * len(envs)
-    observations: list[dict[str, np.ndarray]] = [{} for _ in envs]
+    assigned: list[int | None] = list(range(len(envs)))  # the episode each env plays; None: idle
+    observations = [env.reset(seed=seed + i)[0] for i, env in enumerate(envs)]
     steps: list[list[dict[str, np.ndarray]]] = [[] for _ in envs]
     labels: list[list[int]] = [[] for _ in envs]
-    active = [False] * len(envs)
-    started = 0
     starts = np.ones(len(envs), dtype=bool)
-    for slot, env in enumerate(envs):
-        observations[slot], _ = env.reset(seed=seed + started)
-        index[slot], active[slot], started = started, True, started + 1
-    state = None
-    while any(active):
+    started, state = len(envs), None
+    while any(index is not None for index in assigned):
         batch = {key: np.stack([obs[key] for obs in observations]) for key in observations[0]}
         actions, state = policy.predict(batch, state=state, episode_start=starts.copy(), deterministic=True)
         starts[:] = False
         for slot, env in enumerate(envs):
-            if not active[slot]:
+            if assigned[slot] is None:
                 continue  # idle slot: its observation only pads the batch
             steps[slot].append(observations[slot])
             labels[slot].append(env.optimal_action())
@@ -140,15 +136,12 @@ def collect_learner_episodes(
             if not (terminated or truncated):
                 continue
             stacked = {key: np.stack([o[key] for o in steps[slot]]) for key in steps[slot][0]}
-            collected[index[slot]] = (stacked, np.array(labels[slot]))
+            collected[assigned[slot]] = (stacked, np.array(labels[slot]))
             steps[slot], labels[slot] = [], []
-            if progress is not None:
-                progress(1)
-            if started < episodes:
+            assigned[slot] = started if started < episodes else None
+            if assigned[slot] is not None:
                 observations[slot], _ = env.reset(seed=seed + started)
-                index[slot], starts[slot], started = started, True, started + 1
-            else:
-                active[slot] = False
+                starts[slot], started = True, started + 1
     return [collected[i] for i in range(episodes)]
 
 
@@ -164,7 +157,7 @@ def dagger(
     episodes are seeded after the expert's (no episode repeats). Returns each round's last epoch loss."""
     losses = []
     for round_index in range(config.dagger_rounds):
-        first_seed = config.seed * 1_000_003 + config.episodes + round_index * config.dagger_episodes
+        first_seed = episode_seed(config, config.episodes + round_index * config.dagger_episodes)
         episodes.extend(collect_learner_episodes(policy, envs, config.dagger_episodes, first_seed))
         round_config = replace(config, epochs=config.dagger_epochs, seed=config.seed + round_index + 1)
         losses.append(pretrain(policy, episodes, round_config)[-1])
