@@ -42,6 +42,11 @@ DEFAULT_HORIZONS: tuple[int, ...] = (0, 30)
 # Unit grid step (dx, dz) of MoveAhead for each heading: yaw 0 faces +z, yaw 90 faces +x.
 HEADING_STEPS: tuple[tuple[int, int], ...] = ((0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1), (-1, 0), (-1, 1))
 
+# An IOM row: one code per world heading (+1 passable, -1 impassable, 0 unknown), then the cell's x, z.
+IOM_CODES = slice(0, NUM_HEADINGS)
+IOM_POSITION = slice(NUM_HEADINGS, NUM_HEADINGS + 2)
+IOM_ROW_SIZE = NUM_HEADINGS + 2
+
 IMAGE_SIZE = 300  # detector frame, pixels
 CONFIDENCE_THRESHOLD = 0.4  # C: a detection enters the target memory above this
 VISIBILITY_DISTANCE = 1.5  # metres, AI2-THOR's default

@@ -1,13 +1,19 @@
-"""Hand-made scenes shared by the tests."""
+"""Hand-made scenes, the policy tests' env and observation batch, and the env checker shared by the tests."""
 
 from __future__ import annotations
 
 import warnings
 
+import gymnasium as gym
+import numpy as np
+import torch as th
+
+import iomnav_sb3  # noqa: F401  (registers the envs)
 from iomnav_sb3.envs import ObjectNavEnv
 from iomnav_sb3.envs.scene_graph import SceneGraph
 from iomnav_sb3.envs.simulator import SimulatorConfig, compile_layout
 from iomnav_sb3.envs.simulator.layout import Item, Layout
+from iomnav_sb3.policies import PaddedDictRolloutBuffer
 
 NO_NOISE = SimulatorConfig(miss_rate=0.0, false_positive_rate=0.0, confidence_noise=0.0)
 
@@ -50,3 +56,35 @@ def check_env_allowing_2d_keys(env) -> None:
     assert unexpected == []
     flagged = {str(w.message).split()[2] for w in caught if EXPECTED_WARNING in str(w.message)}
     assert flagged <= TWO_D_KEYS
+
+
+ENV_ID = "ObjectNav-IOM-v0"
+
+
+ENV_KWARGS = dict(scenes=["FloorPlan1", "FloorPlan201"])  # two scenes: compiled once, fast resets
+
+
+def make_env() -> gym.Env:
+    return gym.make(ENV_ID, **ENV_KWARGS)
+
+
+def random_motion_batch(env: gym.Env) -> dict[str, th.Tensor]:
+    """32 observations of one episode of random motion (no Done): memories from empty to well filled."""
+    obs, _ = env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    frames = [obs]
+    while len(frames) < 32:
+        obs, _, terminated, truncated, _ = env.step(int(rng.integers(5)))
+        frames.append(env.reset()[0] if terminated or truncated else obs)
+    return {key: th.as_tensor(np.stack([frame[key] for frame in frames])) for key in obs}
+
+
+def zeros_like(batch: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
+    return {key: th.zeros_like(value) for key, value in batch.items()}
+
+
+def minibatches(buffer: PaddedDictRolloutBuffer, batch_size: int, bucketed: bool) -> list:
+    """The buffer's minibatches for one seed, with padded observations or sequence batches."""
+    buffer.sequence_batches = bucketed
+    np.random.seed(0)
+    return list(buffer.get(batch_size))

@@ -1,90 +1,51 @@
-"""The shipped rl_zoo3 configs: consistent with zoo_configs/iomnav_configs.py, buildable, and runnable."""
+"""The shipped rl_zoo3 configs: generated from the row table, buildable, and runnable."""
 
 from __future__ import annotations
 
-import importlib.util
 import subprocess
 import sys
 from pathlib import Path
 
 import gymnasium as gym
 import pytest
-import yaml
 from sb3_contrib import RecurrentPPO
 
 import iomnav_sb3  # noqa: F401  (registers the envs)
-from iomnav_sb3.policies import IOMLstmPolicy
-from iomnav_sb3.policies.grid_map import GridMapEncoder
-from iomnav_sb3.policies.iom import EgocentricIOMEncoder, IOMEncoder
-from iomnav_sb3.policies.mean_memory import MeanMemory
-from iomnav_sb3.policies.ntma import NTMA
-from iomnav_sb3.policies.tamsa import TAMSA
+from iomnav_sb3.experiments.rows import ROWS
+from iomnav_sb3.experiments.zoo_files import write_zoo_files, zoo_files
+from iomnav_sb3.policies import OBSTACLE_MEMORIES, TARGET_AGGREGATIONS, IOMLstmPolicy
+from iomnav_sb3.training.zoo_config import load_zoo_config
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "zoo_configs"
-spec = importlib.util.spec_from_file_location("iomnav_configs", CONFIGS / "iomnav_configs.py")
-iomnav_configs = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(iomnav_configs)
 
 
-MODULES = {
-    "iom": EgocentricIOMEncoder,
-    "iom_paper": IOMEncoder,
-    "grid_map": GridMapEncoder,
-    "ntma": NTMA,
-    "mean": MeanMemory,
-    "tamsa": TAMSA,
-    "none": type(None),
-}
+def test_committed_zoo_files_are_the_generated_ones():
+    generated = zoo_files()
+    committed = {str(path.relative_to(CONFIGS)): path.read_text() for path in CONFIGS.rglob("*.yml")}
+    assert committed == generated, "zoo_configs/ is stale: run `python -m iomnav_sb3.experiments.zoo_files`"
 
 
-def load(path: Path) -> dict:
-    return yaml.safe_load(path.read_text())
+def test_generator_refuses_a_file_of_no_row(tmp_path):
+    (tmp_path / "ablations").mkdir()
+    (tmp_path / "ablations" / "removed_row.yml").write_text("{}")
+    with pytest.raises(ValueError, match="removed_row.yml"):
+        write_zoo_files(tmp_path)
 
 
-def settings(entry: dict) -> dict:
-    """An entry's PPO settings, with rl_zoo3's string forms evaluated."""
-    return {key: eval(entry[key]) if key == "monitor_kwargs" else entry[key] for key in iomnav_configs.PPO_SETTINGS}
-
-
-@pytest.mark.parametrize("name", ["ppo_lstm.yml", "ppo.yml"])
-def test_main_configs_cover_both_envs_with_the_shared_settings(name):
-    config = load(CONFIGS / name)
-    assert set(config) == set(iomnav_configs.ENV_IDS)
-    for entry in config.values():
-        assert settings(entry) == iomnav_configs.PPO_SETTINGS
-        assert entry["policy"].startswith("iomnav_sb3.policies.")
-
-
-def test_python_config_matches_ppo_lstm_yml():
-    expected = load(CONFIGS / "ppo_lstm.yml")
-    for env_id, entry in iomnav_configs.hyperparams.items():
-        assert (entry["policy"], entry["callback"]) == (expected[env_id]["policy"], expected[env_id]["callback"])
-        assert {key: entry[key] for key in iomnav_configs.PPO_SETTINGS} == settings(expected[env_id])
-
-
-@pytest.mark.parametrize("row", sorted(iomnav_configs.ABLATIONS))
-def test_ablation_file_matches_its_row_and_builds(row):
-    config = load(CONFIGS / "ablations" / f"{row}.yml")
-    assert set(config) == set(iomnav_configs.ENV_IDS)
-    assert config["ObjectNav-IOM-v0"] == config["ObjectNav-IOM-RoboTHOR-v0"]  # one row for both datasets
-    entry = config["ObjectNav-IOM-v0"]
-    expected = iomnav_configs.recurrent(**iomnav_configs.ABLATIONS[row])
-    assert settings(entry) == iomnav_configs.PPO_SETTINGS
-    assert entry["callback"] == expected["callback"]
-    assert eval(entry["policy_kwargs"]) == expected["policy_kwargs"]
-    assert entry["env_kwargs"] == expected["env_kwargs"]
-    env = gym.make("ObjectNav-IOM-v0", scenes=["FloorPlan1"], **entry["env_kwargs"])
-    model = RecurrentPPO(IOMLstmPolicy, env, n_steps=8, batch_size=8, policy_kwargs=eval(entry["policy_kwargs"]))
-    extractor, variant = model.policy.features_extractor, iomnav_configs.ABLATIONS[row]
-    paper = variant.get("iom_encoding") == "paper"
-    assert type(extractor.obstacle_memory) is MODULES[variant["obstacle_memory"] + ("_paper" if paper else "")]
-    assert type(extractor.target_memory) is MODULES[variant["target_aggregation"]]
-    assert env.unwrapped.reward_name == variant["reward"]
-
-
-def test_ablation_files_are_one_per_row():
-    assert {path.stem for path in (CONFIGS / "ablations").glob("*.yml")} == set(iomnav_configs.ABLATIONS)
+@pytest.mark.parametrize("row", sorted(ROWS))
+def test_each_row_file_builds_its_row_on_both_datasets(row):
+    spec = ROWS[row]
+    configs = [load_zoo_config(f"ablations/{row}.yml", env_id) for env_id in iomnav_sb3.ENV_IDS]
+    config = configs[0]
+    assert all(other.raw == config.raw for other in configs)  # one row for both datasets
+    assert config.env_kwargs == spec.env
+    env = gym.make("ObjectNav-IOM-v0", scenes=["FloorPlan1"], **config.env_kwargs)
+    model = RecurrentPPO(IOMLstmPolicy, env, n_steps=8, batch_size=8, policy_kwargs=config.algo_kwargs["policy_kwargs"])
+    extractor, kwargs = model.policy.features_extractor, spec.extractor
+    assert type(extractor.obstacle_memory) is (OBSTACLE_MEMORIES[kwargs["obstacle_memory"]] or type(None))
+    assert type(extractor.target_memory) is (TARGET_AGGREGATIONS[kwargs["target_aggregation"]] or type(None))
+    assert env.unwrapped.reward_name == spec.env["reward"]
 
 
 def run(*args: str) -> str:

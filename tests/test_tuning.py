@@ -18,7 +18,7 @@ import yaml
 from optuna.trial import TrialState
 
 from iomnav_sb3.cli import main
-from iomnav_sb3.experiments import ablation
+from iomnav_sb3.experiments import ablation, rows
 from iomnav_sb3.experiments.ablation import AblationJob, AblationSettings
 from iomnav_sb3.experiments.tuning import (
     StorageSettings,
@@ -46,9 +46,11 @@ FAST = [
     "--fixed",
     "lstm_hidden_size=32",
 ]
-# `iomnav ablate` with the ablation rows read from argv[1] (tiny rows instead of zoo_configs/ablations).
+TINY_ROWS = ("tiny_full", "tiny_none")
+# `iomnav ablate` with the tiny rows, their files read from argv[1] (instead of zoo_configs/ablations).
 ABLATE = (
-    "import sys; from pathlib import Path; import iomnav_sb3.experiments.ablation as a; "
+    "import sys; from pathlib import Path; import iomnav_sb3.experiments.ablation as a; import iomnav_sb3.experiments.rows as r; "
+    f"r.ROWS.update(dict.fromkeys({TINY_ROWS}, r.Row('tiny'))); "
     "a.ABLATION_DIR = Path(sys.argv[1]); from iomnav_sb3.cli import main; sys.exit(main(sys.argv[2:]))"
 )
 WORKER_TIMEOUT_S = 240
@@ -168,11 +170,13 @@ def _ablate(rows_dir: Path, out: Path, url: str, rows: list[str], seeds: list[st
 
 
 @pytest.fixture
-def rows_dir(tmp_path):
-    """Two tiny ablation rows: IOM + NTMA, and no obstacle memory."""
+def rows_dir(tmp_path, monkeypatch):
+    """Two tiny ablation rows (in the row table of this process, their files in the folder returned):
+    IOM + NTMA, and no obstacle memory."""
     base = yaml.safe_load(TINY.read_text())
     entry = base["ObjectNav-IOM-v0"]
-    for row, memory in (("tiny_full", "iom"), ("tiny_none", "none")):
+    for row, memory in zip(TINY_ROWS, ("iom", "none")):
+        monkeypatch.setitem(rows.ROWS, row, rows.Row("tiny"))
         entry["policy_kwargs"] = (
             f"dict(lstm_hidden_size=32, features_extractor_kwargs=dict(obstacle_memory='{memory}', features_dim=64))"
         )

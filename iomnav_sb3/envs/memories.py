@@ -13,11 +13,18 @@ from __future__ import annotations
 import numpy as np
 
 from iomnav_sb3.checks import check_choice
-from iomnav_sb3.constants import CONFIDENCE_THRESHOLD, GRID_SIZE, IOM_ROWS, MEMORY_SIZE, NUM_HEADINGS
+from iomnav_sb3.constants import (
+    CONFIDENCE_THRESHOLD,
+    GRID_SIZE,
+    IOM_CODES,
+    IOM_POSITION,
+    IOM_ROW_SIZE,
+    IOM_ROWS,
+    MEMORY_SIZE,
+)
 
 IOM_RETENTIONS = ("nearest", "recent")
 MEMORY_EVICTIONS = ("farthest", "fifo")
-IOM_ROW_SIZE = NUM_HEADINGS + 2  # 8 heading codes, then x, z
 MEMORY_ROW_SIZE = 9  # bbox x1, y1, x2, y2 (/300), confidence, x, z, yaw, pitch
 ANGLE_COLUMNS = slice(7, 9)  # yaw, pitch (radians): compared on the circle
 PASSABLE, IMPASSABLE = 1.0, -1.0
@@ -71,9 +78,8 @@ class ImplicitObstacleMap:
         if len(self._keys) == self.rows:
             self._evict(x, z)
         slot = len(self._keys)
-        self.table[slot, :NUM_HEADINGS] = 0.0
-        self.table[slot, NUM_HEADINGS] = x
-        self.table[slot, NUM_HEADINGS + 1] = z
+        self.table[slot, IOM_CODES] = 0.0
+        self.table[slot, IOM_POSITION] = x, z
         self._keys.append(key)
         self._index[key] = slot
         self.mask[slot] = 1.0
@@ -82,7 +88,7 @@ class ImplicitObstacleMap:
         if self.retention == "recent":
             slot = 0
         else:
-            offsets = self.table[:, NUM_HEADINGS:] - np.array([x, z], dtype=np.float32)
+            offsets = self.table[:, IOM_POSITION] - np.array([x, z], dtype=np.float32)
             slot = int(np.argmax(np.einsum("ij,ij->i", offsets, offsets)))
         self.table[slot:-1] = self.table[slot + 1 :].copy()
         self.table[-1] = 0.0
@@ -104,7 +110,7 @@ class ImplicitObstacleMap:
     def has_impassable(self, x: float, z: float) -> bool:
         """Whether the row of (x, z) holds an impassable heading."""
         slot = self._index.get(self._key(x, z))
-        return slot is not None and bool((self.table[slot, :NUM_HEADINGS] == IMPASSABLE).any())
+        return slot is not None and bool((self.table[slot, IOM_CODES] == IMPASSABLE).any())
 
     def is_impassable(self, x: float, z: float, heading: int) -> bool:
         """Whether the row of (x, z) marks world ``heading`` impassable."""
@@ -114,7 +120,7 @@ class ImplicitObstacleMap:
     def codes(self, x: float, z: float) -> np.ndarray | None:
         """The 8 heading codes of (x, z), or None if the position has no row."""
         slot = self._index.get(self._key(x, z))
-        return None if slot is None else self.table[slot, :NUM_HEADINGS].copy()
+        return None if slot is None else self.table[slot, IOM_CODES].copy()
 
 
 class TargetMemory:

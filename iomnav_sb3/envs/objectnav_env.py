@@ -13,15 +13,17 @@ from iomnav_sb3.constants import (
     CATEGORY_INDEX,
     CONFIDENCE_THRESHOLD,
     DONE,
+    IOM_ROW_SIZE,
     IOM_ROWS,
     MEMORY_SIZE,
     MOVE_AHEAD,
     NUM_CATEGORIES,
+    NUM_HEADINGS,
     ROTATION_STEP,
     TARGET_CATEGORIES,
 )
 from iomnav_sb3.envs.backends import SceneLoader, make_scene_loader
-from iomnav_sb3.envs.memories import IOM_ROW_SIZE, MEMORY_ROW_SIZE, ImplicitObstacleMap, TargetMemory
+from iomnav_sb3.envs.memories import MEMORY_ROW_SIZE, ImplicitObstacleMap, TargetMemory
 from iomnav_sb3.envs.metrics import episode_ending, sae, spl
 from iomnav_sb3.envs.rewards import REWARDS, StepOutcome
 from iomnav_sb3.envs.scene_graph import Scene
@@ -124,8 +126,8 @@ class ObjectNavEnv(gym.Env):
         self.action_space = spaces.Discrete(len(ACTIONS))
         pose_low = [-POSITION_LIMIT, -POSITION_LIMIT, 0.0, -np.pi / 2]
         pose_high = [POSITION_LIMIT, POSITION_LIMIT, 2 * np.pi, np.pi / 2]
-        iom_low = [-1.0] * (IOM_ROW_SIZE - 2) + [-POSITION_LIMIT] * 2
-        iom_high = [1.0] * (IOM_ROW_SIZE - 2) + [POSITION_LIMIT] * 2
+        iom_low = [-1.0] * NUM_HEADINGS + [-POSITION_LIMIT] * 2
+        iom_high = [1.0] * NUM_HEADINGS + [POSITION_LIMIT] * 2
         self.observation_space = spaces.Dict(
             {
                 "image": _box(0.0, first.image_high, tuple(first.image_shape)),
@@ -291,7 +293,7 @@ class ObjectNavEnv(gym.Env):
             if action == MOVE_AHEAD:
                 self.move_aheads += 1
                 x, z = float(self._pose[0]), float(self._pose[1])
-                heading = int(round(float(self.scene.pose(previous)[2]) / ROTATION_STEP)) % 8
+                heading = int(round(float(self.scene.pose(previous)[2]) / ROTATION_STEP)) % NUM_HEADINGS
                 moved = self.state != previous
                 collided = not moved
                 escaped = moved and self.iom.has_impassable(x, z)
@@ -343,10 +345,9 @@ class ObjectNavEnv(gym.Env):
         }
 
     def _remember_target(self) -> None:
-        """Store the current state's target detection D_t (with the pose) if confident enough."""
-        target = self.scene.detection(self.state)[self.target]
-        if target[4] > self.target_memory.threshold:
-            self.target_memory.add(np.concatenate([target, self._pose]))
+        """Offer the current state's target detection D_t (with the pose) to the target memory, which keeps it if
+        it is confident enough."""
+        self.target_memory.add(np.concatenate([self.scene.detection(self.state)[self.target], self._pose]))
 
     def _observe(self) -> dict[str, np.ndarray]:
         """The observation of the current state; the memories are already updated (in ``reset``/``step``)."""

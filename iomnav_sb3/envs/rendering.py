@@ -6,7 +6,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from iomnav_sb3.constants import HEADING_STEPS, NUM_HEADINGS, TARGET_CATEGORIES
+from iomnav_sb3.constants import HEADING_STEPS, IOM_CODES, IOM_POSITION, TARGET_CATEGORIES
 from iomnav_sb3.envs.memories import IMPASSABLE, PASSABLE
 
 if TYPE_CHECKING:
@@ -100,8 +100,8 @@ def render_top_down(env: ObjectNavEnv) -> np.ndarray:
     )
     origin = env._origin
     for row in env.iom.table[: len(env.iom)]:
-        x, z = float(row[NUM_HEADINGS] + origin[0]), float(row[NUM_HEADINGS + 1] + origin[1])
-        for heading, code in enumerate(row[:NUM_HEADINGS]):
+        x, z = (float(v) for v in row[IOM_POSITION] + origin)
+        for heading, code in enumerate(row[IOM_CODES]):
             if code in (PASSABLE, IMPASSABLE):
                 dx, dz = HEADING_STEPS[heading]
                 tip = (x + 0.15 * dx, z + 0.15 * dz)

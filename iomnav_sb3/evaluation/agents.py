@@ -11,7 +11,7 @@ from typing import Protocol
 import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 
-from iomnav_sb3.constants import NUM_HEADINGS, REFERENCE_AGENTS
+from iomnav_sb3.constants import IOM_CODES, REFERENCE_AGENTS
 from iomnav_sb3.envs import ObjectNavEnv
 
 
@@ -69,7 +69,7 @@ class ModelAgent:
     ) -> np.ndarray:
         if self.zero_iom_codes:
             observations = {**observations, "iom": observations["iom"].copy()}
-            observations["iom"][..., :NUM_HEADINGS] = 0.0
+            observations["iom"][..., IOM_CODES] = 0.0
         actions, self.state = self.model.predict(
             observations, state=self.state, episode_start=episode_starts, deterministic=self.deterministic
         )

@@ -2,8 +2,8 @@
 +RM and their combinations) and the comparisons of Tables 3-4 (grid map, TAMSA), over seeds, and
 write one table beside the paper's numbers.
 
-A row is a file ``zoo_configs/ablations/<row>.yml`` (the same files rl_zoo3 trains from). Each
-(row, seed) is a job whose run folder holds its checkpoints and its evaluation: a rerun resumes
+The rows are :data:`~iomnav_sb3.experiments.rows.ROWS`; each trains from its generated rl_zoo3 file
+``zoo_configs/ablations/<row>.yml`` (the file rl_zoo3 users train it from). Each (row, seed) is a job whose run folder holds its checkpoints and its evaluation: a rerun resumes
 unfinished jobs and skips finished ones.
 """
 
@@ -21,12 +21,14 @@ from iomnav_sb3 import ENV_IDS
 from iomnav_sb3.evaluation import ModelAgent, evaluate, write_report
 from iomnav_sb3.evaluation.checks import run_checks
 from iomnav_sb3.evaluation.report import PERCENT_KEYS
+from iomnav_sb3.experiments.rows import ROWS
 from iomnav_sb3.files import write_text_atomic
 from iomnav_sb3.training.trainer import TrainSettings, env_kwargs_of, train
 from iomnav_sb3.training.zoo_config import PACKAGE_CONFIGS
 
 ABLATION_DIR = PACKAGE_CONFIGS / "ablations"
-# The paper's AI2-THOR figures (%): SR, SPL, SAE, then the same for L* >= 5. Tables 2, 3 and 4.
+# The paper's AI2-THOR figures (%): SR, SPL, SAE, then the same for L* >= 5. Tables 2, 3 and 4; a row's
+# ``paper`` key names its figures.
 PAPER_RESULTS: dict[str, tuple[float, ...]] = {
     "baseline": (78.51, 46.50, 30.09, 71.45, 46.42, 34.07),
     "iom": (81.04, 46.61, 31.58, 74.25, 46.88, 35.43),
@@ -45,9 +47,8 @@ EVALUATION_FILE = "evaluation.json"
 
 
 def available_rows() -> list[str]:
-    """Row names: the ablation config files, in the paper's order."""
-    found = {path.stem for path in ABLATION_DIR.glob("*.yml")}
-    return [row for row in PAPER_RESULTS if row in found] + sorted(found - set(PAPER_RESULTS))
+    """Row names, in the order of :data:`~iomnav_sb3.experiments.rows.ROWS`."""
+    return list(ROWS)
 
 
 @dataclass(frozen=True)
@@ -84,9 +85,7 @@ class AblationSettings:
         :param job: the (row, seed) to train.
         """
         if job.row not in available_rows():
-            raise ValueError(
-                f"Unknown ablation row {job.row!r}; rows (the files in {ABLATION_DIR}): {available_rows()}."
-            )
+            raise ValueError(f"Unknown ablation row {job.row!r}; rows: {available_rows()}.")
         config = ABLATION_DIR / f"{job.row}.yml"
         return TrainSettings(
             run_dir=str(Path(self.out_dir) / "runs" / job.name),
@@ -209,7 +208,7 @@ def write_comparison(settings: AblationSettings, rows: list[str], seeds: list[in
             continue
         figures = {k: [r["mean"][k] for r in reports] for k in PERCENT_KEYS + ("collisions",)}
         table[row] = {k: {"mean": float(np.mean(v)), "std": float(np.std(v))} for k, v in figures.items()}
-        paper = papers.get(row.removesuffix("_paper"))  # the paper reports its own encoding
+        paper = papers.get(ROWS[row].paper) if row in ROWS else None
         cells = []
         for i, key in enumerate(PERCENT_KEYS):
             cells.append(_spread(figures[key], 100) + (f" [{paper[i]:.2f}]" if paper else ""))

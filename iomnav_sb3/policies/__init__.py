@@ -1,13 +1,14 @@
 """SB3 policies for IOM navigation: the IOM + NTMA features extractor, its ablations, and the policies."""
 
 from iomnav_sb3.policies.buffer import FastSequenceBuffer, PaddedDictRolloutBuffer
-from iomnav_sb3.policies.extractor import IOM_ENCODINGS, OBSTACLE_MEMORIES, TARGET_AGGREGATIONS, IOMNavExtractor
+from iomnav_sb3.policies.extractor import OBSTACLE_MEMORIES, TARGET_AGGREGATIONS, IOMNavExtractor
 from iomnav_sb3.policies.feedforward import IOMMultiInputPolicy
+from iomnav_sb3.policies.parts import ExtractorPart
 from iomnav_sb3.policies.recurrent import IOMLstmPolicy
 from iomnav_sb3.policies.sequences import SequenceBatch
 
 __all__ = [
-    "IOM_ENCODINGS",
+    "ExtractorPart",
     "OBSTACLE_MEMORIES",
     "TARGET_AGGREGATIONS",
     "FastSequenceBuffer",

@@ -1,4 +1,10 @@
-"""IOMNavExtractor: s_t = ReLU(cat(image, weighted objects, M_t, F_t) W_a) for the IOM observation Dict."""
+"""IOMNavExtractor: s_t = ReLU(cat(its parts' outputs) W_a) for the IOM observation Dict, and the
+registries of the parts it can use.
+
+A part is an :class:`~iomnav_sb3.policies.parts.ExtractorPart`: built from the observation space, it
+reads its own observation keys. A new obstacle memory or target aggregation is one module and one line
+in :data:`OBSTACLE_MEMORIES` or :data:`TARGET_AGGREGATIONS` (``"none"`` leaves that part out).
+"""
 
 from __future__ import annotations
 
@@ -14,28 +20,47 @@ from iomnav_sb3.policies.iom import EgocentricIOMEncoder, IOMEncoder
 from iomnav_sb3.policies.mean_memory import MeanMemory
 from iomnav_sb3.policies.ntma import NTMA
 from iomnav_sb3.policies.objects import ObjectAttention
+from iomnav_sb3.policies.parts import ExtractorPart, HeadingFeatures
 from iomnav_sb3.policies.tamsa import TAMSA
 
-OBSTACLE_MEMORIES = ("iom", "grid_map", "none")
-TARGET_AGGREGATIONS = ("ntma", "mean", "tamsa", "none")
-IOM_ENCODINGS = ("egocentric", "paper")
+# M_t: what the agent has learnt by trial and error about where it can move.
+OBSTACLE_MEMORIES: dict[str, type[ExtractorPart] | None] = {
+    "iom": EgocentricIOMEncoder,  # ours: rows in the agent's frame, order-free pooling, the current cell's codes
+    "iom_paper": IOMEncoder,  # the paper's eqs. 4-5: world-frame codes pooled by row slot
+    "grid_map": GridMapEncoder,  # Table 3: the IOM's data rasterised into a grid, then a CNN
+    "none": None,
+}
+# F_t: the target memory, aggregated.
+TARGET_AGGREGATIONS: dict[str, type[ExtractorPart] | None] = {
+    "ntma": NTMA,  # the paper's formula 9
+    "mean": MeanMemory,  # the baseline
+    "tamsa": TAMSA,  # Table 4
+    "none": None,
+}
+
+
+def build_part(table: dict[str, type[ExtractorPart] | None], name: str, observation_space: spaces.Dict, option: str):
+    """The part registered as ``name`` in ``table`` for ``observation_space``, or None for ``"none"``.
+
+    :param option: the extractor option that chose it (named in the error for an unknown name).
+    """
+    check_choice(option, name, tuple(table))
+    part = table[name]
+    return None if part is None else part.from_space(observation_space)
 
 
 class IOMNavExtractor(BaseFeaturesExtractor):
     """Features for the IOM observation Dict (keys image, objects, iom, iom_mask, target_memory, target_mask,
     pose, goal).
 
-    s_t = ReLU(cat(image embedding, weighted object embedding, M_t, F_t, heading) W_a); a part set to
-    ``"none"`` is left out of the concatenation. Filled rows come from ``iom_mask`` and ``target_mask``.
+    s_t = ReLU(cat(image embedding, weighted object embedding, M_t, F_t, heading) W_a); a part that is
+    ``"none"`` (or ``heading_features=False``) is left out of the concatenation.
 
     :param observation_space: the env's Dict observation space; sizes are read from it.
     :param features_dim: size of s_t.
-    :param obstacle_memory: ``"iom"`` (paper), ``"grid_map"`` (40x40 grid + CNN) or ``"none"``.
-    :param target_aggregation: ``"ntma"`` (paper), ``"mean"`` (baseline), ``"tamsa"`` or ``"none"``.
-    :param iom_encoding: with ``obstacle_memory="iom"``: ``"egocentric"`` (ours: rows in the agent's frame,
-        order-free pooling, the current cell's codes) or ``"paper"`` (eqs. 4-5); see :mod:`~iomnav_sb3.policies.iom`.
-    :param heading_features: append sin and cos of the agent's yaw to the fused input (every variant alike:
-        without it, nothing but the IOM tells the network which way it faces).
+    :param obstacle_memory: a name in :data:`OBSTACLE_MEMORIES`.
+    :param target_aggregation: a name in :data:`TARGET_AGGREGATIONS`.
+    :param heading_features: append sin and cos of the agent's yaw (every ablation row alike).
     :param image_dim: size of the image embedding.
     :param object_dim: size of the weighted object embedding.
     """
@@ -46,51 +71,29 @@ class IOMNavExtractor(BaseFeaturesExtractor):
         features_dim: int = 128,
         obstacle_memory: str = "iom",
         target_aggregation: str = "ntma",
-        iom_encoding: str = "egocentric",
         heading_features: bool = True,
         image_dim: int = 64,
         object_dim: int = 64,
     ) -> None:
-        check_choice("obstacle_memory", obstacle_memory, OBSTACLE_MEMORIES)
-        check_choice("target_aggregation", target_aggregation, TARGET_AGGREGATIONS)
-        check_choice("iom_encoding", iom_encoding, IOM_ENCODINGS)
+        obstacle = build_part(OBSTACLE_MEMORIES, obstacle_memory, observation_space, "obstacle_memory")
+        target = build_part(TARGET_AGGREGATIONS, target_aggregation, observation_space, "target_aggregation")
         super().__init__(observation_space, features_dim)
-        num_categories = observation_space["goal"].shape[0]
-        self.image = ImageEncoder(observation_space["image"].shape, image_dim)
-        self.objects = ObjectAttention(num_categories, observation_space["objects"].shape[1], object_dim)
-        self.obstacle_memory = {
-            "iom": lambda: (
-                EgocentricIOMEncoder() if iom_encoding == "egocentric" else IOMEncoder(*observation_space["iom"].shape)
-            ),
-            "grid_map": GridMapEncoder,
-            "none": lambda: None,
-        }[obstacle_memory]()
-        self.target_memory = {
-            "ntma": lambda: NTMA(num_categories, observation_space["pose"].shape[0]),
-            "mean": MeanMemory,
-            "tamsa": TAMSA,
-            "none": lambda: None,
-        }[target_aggregation]()
-        parts = (self.image, self.objects, self.obstacle_memory, self.target_memory)
-        self.heading_features = heading_features
-        fused_dim = sum(part.out_dim for part in parts if part is not None) + 2 * heading_features
-        self.fuse = nn.Linear(fused_dim, features_dim)  # W_a
+        self.image = ImageEncoder.from_space(observation_space, out_dim=image_dim)
+        self.objects = ObjectAttention.from_space(observation_space, out_dim=object_dim)
+        self.obstacle_memory, self.target_memory = obstacle, target
+        self.heading = HeadingFeatures() if heading_features else None
+        self.parts = [
+            part for part in (self.image, self.objects, obstacle, target, self.heading) if part is not None
+        ]  # the order of W_a's input columns; the modules are registered by the attributes above
+        self.fuse = nn.Linear(sum(part.out_dim for part in self.parts), features_dim)  # W_a
 
     @property
     def attention(self) -> th.Tensor | None:
-        """NTMA's last weight map over the target-memory rows (B, tau), or None for other aggregations."""
-        return self.target_memory.last_attention if isinstance(self.target_memory, NTMA) else None
+        """The target aggregation's last weight map over the memory rows (B, tau), or None where it has none."""
+        return getattr(self.target_memory, "last_attention", None)
 
     def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:
-        goal, pose = observations["goal"], observations["pose"]
-        parts = [self.image(observations["image"]), self.objects(observations["objects"], goal)]
-        if self.obstacle_memory is not None:
-            parts.append(self.obstacle_memory(observations["iom"], observations["iom_mask"], pose))
-        if self.target_memory is not None:
-            parts.append(self.target_memory(observations["target_memory"], observations["target_mask"], pose, goal))
-        if self.heading_features:
-            parts.extend((th.sin(pose[:, 2:3]), th.cos(pose[:, 2:3])))
-        features = th.relu(self.fuse(th.cat(parts, -1)))
+        features = th.relu(self.fuse(th.cat([part.read(observations) for part in self.parts], -1)))
         if not th.isfinite(features.sum()):  # one reduction on the way; the search only on the error path
             raise ValueError(_non_finite_message(observations))
         return features

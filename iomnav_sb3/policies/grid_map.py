@@ -5,17 +5,20 @@ from __future__ import annotations
 import torch as th
 from torch import nn
 
-from iomnav_sb3.constants import GRID_SIZE, HEADING_STEPS
-from iomnav_sb3.policies.geometry import NUM_CODES, relative_iom
+from iomnav_sb3.constants import GRID_SIZE, HEADING_STEPS, IOM_CODES, IOM_POSITION
+from iomnav_sb3.policies.geometry import relative_iom
+from iomnav_sb3.policies.parts import IOM_KEYS, ExtractorPart
 
 
-class GridMapEncoder(nn.Module):
+class GridMapEncoder(ExtractorPart):
     """A ``size`` x ``size`` grid of ``cell`` metre cells, centred on the agent and world-aligned.
 
     Each filled IOM row adds free-space evidence (channel 0) to its own cell and to the neighbour cell of
     every passable heading, and obstacle evidence (channel 1) to the neighbour cell of every impassable
     heading; cells outside the grid are dropped. A three-layer strided CNN embeds the grid.
     """
+
+    keys = IOM_KEYS
 
     def __init__(self, size: int = 40, cell: float = GRID_SIZE, out_dim: int = 32) -> None:
         super().__init__()
@@ -37,10 +40,10 @@ class GridMapEncoder(nn.Module):
     def rasterise(self, iom: th.Tensor, mask: th.Tensor, pose: th.Tensor) -> th.Tensor:
         """Evidence counts (B, 2, size, size); row index is z (forward at yaw 0), column index is x."""
         rows = relative_iom(iom, pose) * mask.unsqueeze(-1)  # empty rows: zeros
-        cells = th.round(rows[..., NUM_CODES:] / self.cell).unsqueeze(2) + self.steps + self.size // 2
+        cells = th.round(rows[..., IOM_POSITION] / self.cell).unsqueeze(2) + self.steps + self.size // 2
         inside = ((cells >= 0) & (cells < self.size)).all(dim=-1)
         index = (cells[..., 1] * self.size + cells[..., 0]).long().clamp(0, self.size**2 - 1).flatten(1)
-        codes = rows[..., :NUM_CODES]
+        codes = rows[..., IOM_CODES]
         free = th.cat((mask.unsqueeze(-1).float(), (codes > 0).float()), dim=-1)
         blocked = th.cat((th.zeros_like(free[..., :1]), (codes < 0).float()), dim=-1)
         evidence = th.stack((free, blocked), dim=1) * inside.unsqueeze(1)

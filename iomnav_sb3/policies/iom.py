@@ -1,32 +1,34 @@
 """IOM encoders: M_t from the implicit obstacle map.
 
 Two encodings of the same observation (``iom`` rows ``[8 world-heading codes, x, z]``, ``iom_mask``,
-``pose``), chosen by :class:`~iomnav_sb3.policies.extractor.IOMNavExtractor`'s ``iom_encoding``:
+``pose``), registered as the extractor's ``obstacle_memory`` options ``"iom"`` and ``"iom_paper"``:
 
-* :class:`EgocentricIOMEncoder` (``"egocentric"``, our default): every row in the agent's frame (codes
+* :class:`EgocentricIOMEncoder` (``"iom"``, our default): every row in the agent's frame (codes
   rotated so that code 0 is the current heading, positions as forward/lateral offsets), pooled by an
   attention over the filled rows that does not depend on their order, and the current cell's rotated
   codes given as they are, so "blocked ahead" is one input away.
-* :class:`IOMEncoder` (``"paper"``, eqs. 4-5 of the paper): world-frame codes, per-row Linear + ReLU,
+* :class:`IOMEncoder` (``"iom_paper"``, eqs. 4-5 of the paper): world-frame codes, per-row Linear + ReLU,
   then a Linear across the row *slots* + ReLU.
 """
 
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch as th
+from gymnasium import spaces
 from torch import nn
 
-from iomnav_sb3.constants import GRID_SIZE
+from iomnav_sb3.constants import GRID_SIZE, IOM_CODES, IOM_POSITION, NUM_HEADINGS
 from iomnav_sb3.policies import geometry
-from iomnav_sb3.policies.geometry import NUM_CODES
 from iomnav_sb3.policies.layers import softmax
+from iomnav_sb3.policies.parts import IOM_KEYS, ExtractorPart
 
 _MASKED_SCORE = 1e9  # subtracted from the scores of empty rows: finite, so an empty map stays NaN-free
 
 
-class IOMEncoder(nn.Module):
+class IOMEncoder(ExtractorPart):
     """The paper's M_t: per-row Linear(10 -> ``out_dim``) + ReLU on rows with positions relative to the
     current position, then Linear(e -> 1, no bias) across rows + ReLU.
 
@@ -37,18 +39,24 @@ class IOMEncoder(nn.Module):
     :param out_dim: size of M_t.
     """
 
+    keys = IOM_KEYS
+
     def __init__(self, rows: int, row_size: int = 10, out_dim: int = 32) -> None:
         super().__init__()
         self.out_dim = out_dim
         self.row_layer = nn.Linear(row_size, out_dim)
         self.across_rows = nn.Linear(rows, 1, bias=False)
 
+    @classmethod
+    def from_space(cls, observation_space: spaces.Dict, **kwargs: Any) -> IOMEncoder:
+        return cls(*observation_space["iom"].shape, **kwargs)
+
     def forward(self, iom: th.Tensor, mask: th.Tensor, pose: th.Tensor) -> th.Tensor:
         rows = th.relu(self.row_layer(geometry.relative_iom(iom, pose)))  # (B, e, out_dim)
         return th.relu(((self.across_rows.weight * mask)[..., None] * rows).sum(1))
 
 
-class EgocentricIOMEncoder(nn.Module):
+class EgocentricIOMEncoder(ExtractorPart):
     """M_t = cat(attention-pooled row embedding (``embed_dim``), the current cell's rotated codes (8)).
 
     Each filled row becomes [its 8 codes rotated to the agent's heading, forward and lateral offset of
@@ -61,10 +69,12 @@ class EgocentricIOMEncoder(nn.Module):
     :param embed_dim: size of the pooled row embedding.
     """
 
+    keys = IOM_KEYS
+
     def __init__(self, embed_dim: int = 32) -> None:
         super().__init__()
-        self.out_dim = embed_dim + NUM_CODES
-        self.row_layer = nn.Linear(NUM_CODES + 2, embed_dim)
+        self.out_dim = embed_dim + NUM_HEADINGS
+        self.row_layer = nn.Linear(NUM_HEADINGS + 2, embed_dim)
         self.score = nn.Linear(embed_dim, 1)
 
     def forward(self, iom: th.Tensor, mask: th.Tensor, pose: th.Tensor) -> th.Tensor:
@@ -85,10 +95,10 @@ def egocentric_rows(iom: th.Tensor, pose: th.Tensor) -> tuple[th.Tensor, th.Tens
     index is round(yaw / 45 degrees) and forward is (sin yaw, cos yaw) in (x, z).
     """
     yaw = pose[:, 2]
-    heading = th.round(yaw / (2 * math.pi / NUM_CODES)).long()
-    order = (heading[:, None] + th.arange(NUM_CODES, device=iom.device)) % NUM_CODES  # (B, 8)
-    codes = iom[..., :NUM_CODES].gather(-1, order[:, None, :].expand(-1, iom.shape[1], -1))
-    delta = iom[..., NUM_CODES:] - pose[:, None, :2]  # (B, e, 2): dx, dz
+    heading = th.round(yaw / (2 * math.pi / NUM_HEADINGS)).long()
+    order = (heading[:, None] + th.arange(NUM_HEADINGS, device=iom.device)) % NUM_HEADINGS  # (B, 8)
+    codes = iom[..., IOM_CODES].gather(-1, order[:, None, :].expand(-1, iom.shape[1], -1))
+    delta = iom[..., IOM_POSITION] - pose[:, None, :2]  # (B, e, 2): dx, dz
     sin, cos = th.sin(yaw)[:, None], th.cos(yaw)[:, None]
     forward = delta[..., 0] * sin + delta[..., 1] * cos
     lateral = delta[..., 0] * cos - delta[..., 1] * sin  # positive to the agent's right

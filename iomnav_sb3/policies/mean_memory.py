@@ -3,16 +3,18 @@
 from __future__ import annotations
 
 import torch as th
-from torch import nn
 
+from iomnav_sb3.policies.parts import TARGET_MEMORY_KEYS, ExtractorPart
 from iomnav_sb3.policies.target_embedding import TargetEmbedding
 
 
-class MeanMemory(nn.Module):
+class MeanMemory(ExtractorPart):
     """Mean of T-hat over the filled rows; an empty memory gives zeros.
 
     :param dim: size of T-hat and of the output.
     """
+
+    keys = TARGET_MEMORY_KEYS
 
     def __init__(self, dim: int = 32) -> None:
         super().__init__()

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch as th
+from gymnasium import spaces
 from torch import nn
 
 from iomnav_sb3.policies.layers import ReluMLP
+from iomnav_sb3.policies.parts import TARGET_MEMORY_KEYS, ExtractorPart
 from iomnav_sb3.policies.target_embedding import TargetEmbedding
 
 _MASKED_SCORE = 1e9  # subtracted from the scores of empty rows: finite, so an empty memory stays NaN-free
@@ -17,7 +20,7 @@ _MASKED_SCORE = 1e9  # subtracted from the scores of empty rows: finite, so an e
 TRIM_ABOVE = 1024
 
 
-class NTMA(nn.Module):
+class NTMA(ExtractorPart):
     """F_t: target memory weighted by a cross-attention with the target semantic.
 
     p = MLP(goal) (64); P-hat = MLP([p, pose]) (``dim``); per head i, Q_i = P-hat W_i^Q, K_i = T-hat W_i^K and
@@ -36,6 +39,8 @@ class NTMA(nn.Module):
     :param semantic_dim: size of the target semantic p.
     :param dropout: dropout rate on the attention maps.
     """
+
+    keys = TARGET_MEMORY_KEYS
 
     def __init__(
         self,
@@ -60,6 +65,10 @@ class NTMA(nn.Module):
         self.head_mix = nn.Parameter(th.full((heads,), 1.0 / heads))  # W^O
         self.dropout = nn.Dropout(dropout)
         self.last_attention: th.Tensor | None = None
+
+    @classmethod
+    def from_space(cls, observation_space: spaces.Dict, **kwargs: Any) -> NTMA:
+        return cls(observation_space["goal"].shape[0], observation_space["pose"].shape[0], **kwargs)
 
     def forward(self, memory: th.Tensor, mask: th.Tensor, pose: th.Tensor, goal: th.Tensor) -> th.Tensor:
         batch, size = mask.shape

@@ -5,13 +5,16 @@ from __future__ import annotations
 import torch as th
 from torch import nn
 
+from iomnav_sb3.policies.parts import TARGET_MEMORY_KEYS, ExtractorPart
 from iomnav_sb3.policies.target_embedding import TargetEmbedding
 
 
-class TAMSA(nn.Module):
+class TAMSA(ExtractorPart):
     """T-hat (zero on empty rows), convolved along the memory with each (odd) kernel size, same padding,
     ReLU, averaged over the full (padded) length, concatenated and projected to ``dim``.
     """
+
+    keys = TARGET_MEMORY_KEYS
 
     def __init__(self, dim: int = 32, kernels: tuple[int, ...] = (1, 3, 5)) -> None:
         super().__init__()
