@@ -4,9 +4,10 @@ memory aggregation (NTMA) for Stable-Baselines3."""
 from gymnasium.envs.registration import register, registry
 
 from iomnav_sb3.envs import ObjectNavEnv
+from iomnav_sb3.pretrained import load_pretrained
 
 __version__ = "0.1.0"
-__all__ = ["ObjectNavEnv", "__version__"]
+__all__ = ["ObjectNavEnv", "__version__", "load_pretrained"]
 
 ENV_IDS = {"ObjectNav-IOM-v0": {"dataset": "ithor"}, "ObjectNav-IOM-RoboTHOR-v0": {"dataset": "robothor"}}
 for _env_id, _kwargs in ENV_IDS.items():

@@ -13,7 +13,8 @@ from pathlib import Path
 from typing import Any
 
 from iomnav_sb3.constants import EPISODES_PER_ROOM_TYPE, REFERENCE_AGENTS
-from iomnav_sb3.files import plain_name
+from iomnav_sb3.files import describe_os_error, plain_name, writable_folder
+from iomnav_sb3.pretrained import PREFIX as PRETRAINED
 
 SPLITS = ("train", "val", "test")
 EVALUATION_STEM = "evaluation"  # <run>/evaluation.json and .md: a run's evaluation in its own folder
@@ -33,11 +34,12 @@ class HelpFormatter(argparse.HelpFormatter):
         return f"{help_text} (default: {default})" if help_text else f"(default: {default})"
 
 
-def whole_number(minimum: int, meaning: str = "") -> Callable[[str], int]:
-    """An argparse type: an integer of at least ``minimum``.
+def whole_number(minimum: int, meaning: str = "", below: int | None = None) -> Callable[[str], int]:
+    """An argparse type: an integer of at least ``minimum`` (and below ``below``, when given).
 
     :param minimum: the smallest value accepted.
     :param meaning: what ``minimum`` means, said in the error (for example "0: no imitation").
+    :param below: the first value too large, or None.
     """
 
     def parse(text: str) -> int:
@@ -48,6 +50,8 @@ def whole_number(minimum: int, meaning: str = "") -> Callable[[str], int]:
         if value < minimum:
             hint = f" ({meaning})" if meaning else ""
             raise argparse.ArgumentTypeError(f"must be at least {minimum}{hint}, got {value}")
+        if below is not None and value >= below:
+            raise argparse.ArgumentTypeError(f"must be below {below}, got {value}")
         return value
 
     parse.__name__ = f"whole number >= {minimum}"
@@ -66,7 +70,11 @@ def share(text: str) -> float:
 
 
 POSITIVE = whole_number(1)
-SEED = whole_number(0, "seeds are non-negative")
+SEED = whole_number(0, "seeds are non-negative", below=2**32)  # numpy's seeds
+DEVICE_HELP = (
+    "torch device: cpu (fastest for the embedded simulator's small inputs), cuda, or auto (a GPU where there is one)"
+)
+TRAJECTORY_EPISODES = 1000  # --episode + --count: the protocol's list of 250 per room type
 
 
 def _key_values(pairs: list[str] | None) -> dict[str, Any]:
@@ -83,24 +91,31 @@ def _key_values(pairs: list[str] | None) -> dict[str, Any]:
 
 
 def _imitation(args: argparse.Namespace) -> dict[str, Any] | None:
+    from iomnav_sb3.training.imitation import ImitationConfig
+
     if args.imitation_episodes == 0:
         return None
     imitation = {"episodes": args.imitation_episodes, "epochs": args.imitation_epochs, "exploration": args.exploration}
     if args.dagger_rounds:  # only then: the settings of runs without DAgger stay as they were (and resume)
         imitation.update(
-            dagger_rounds=args.dagger_rounds, dagger_episodes=args.dagger_episodes, dagger_epochs=args.dagger_epochs
+            dagger_rounds=args.dagger_rounds,
+            dagger_episodes=args.dagger_episodes or ImitationConfig.dagger_episodes,
+            dagger_epochs=args.dagger_epochs or ImitationConfig.dagger_epochs,
         )
     return imitation
 
 
 def home_of(model: str) -> Path:
     """Where a model's outputs go unless ``--out`` says otherwise: its run folder (the folder of a
-    ``.zip`` or ``.json`` file), or ``runs/<name>`` for a reference policy.
+    ``.zip`` or ``.json`` file), ``runs/<name>`` for a reference policy, ``runs/pretrained_<name>``
+    for a shipped one.
 
-    :param model: a run folder, a file in one, or a reference policy's name.
+    :param model: a run folder, a file in one, a reference policy's name, or ``pretrained:NAME``.
     """
     if model in REFERENCE_AGENTS:
         return Path("runs") / model
+    if model.startswith(PRETRAINED):
+        return Path("runs") / f"pretrained_{plain_name(model.removeprefix(PRETRAINED), 'A pretrained name')}"
     path = Path(model)
     return path.parent if path.suffix in (".zip", ".json") else path
 
@@ -151,18 +166,19 @@ def _add_training_arguments(parser: argparse.ArgumentParser) -> None:
         default=ImitationConfig.dagger_rounds,
         help="after imitation, rounds of the policy's own episodes labelled by the expert and trained on (0: none)",
     )
-    parser.add_argument(
+    parser.add_argument(  # default None: given without --dagger-rounds, it is refused rather than ignored
         "--dagger-episodes",
         type=POSITIVE,
-        default=ImitationConfig.dagger_episodes,
-        help="the policy's episodes per DAgger round",
+        default=None,
+        help=f"the policy's episodes per DAgger round (default: {ImitationConfig.dagger_episodes})",
     )
     parser.add_argument(
         "--dagger-epochs",
         type=POSITIVE,
-        default=ImitationConfig.dagger_epochs,
-        help="passes over all episodes so far after each DAgger round",
+        default=None,
+        help=f"passes over all episodes so far after each DAgger round (default: {ImitationConfig.dagger_epochs})",
     )
+    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda", "auto"), help=DEVICE_HELP)
 
 
 def _add_run_arguments(parser: argparse.ArgumentParser, config_help: str, out: str, out_help: str) -> None:
@@ -283,12 +299,10 @@ def cmd_train(args: argparse.Namespace) -> None:
         checkpoint_freq=args.checkpoint_freq,
         torch_threads=args.torch_threads,
         vec_env=args.vec_env,
+        device=args.device,
     )
-    try:
-        model = train(settings, progress_bar=not args.no_progress)
-    except KeyboardInterrupt:
-        sys.exit(130)
-    print(f"Saved {Path(args.out) / 'model.zip'}")
+    model = train(settings, progress_bar=not args.no_progress)
+    print(f"{Path(args.out) / 'model.zip'} holds the model")
     if args.evaluate:
         name = Path(args.out).resolve().name
         _evaluate_and_report(
@@ -314,14 +328,16 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         from iomnav_sb3.evaluation import ModelAgent
         from iomnav_sb3.training.trainer import load_run_model
 
-        model, model_env_kwargs, _ = load_run_model(args.model)
+        model, model_env_kwargs, _ = load_run_model(args.model, args.device)
         name = args.name or home_of(args.model).resolve().name
         env_kwargs = {**model_env_kwargs, **_key_values(args.env_kwarg)}
         factory = lambda: ModelAgent(model, name, not args.sample, args.zero_iom_codes)  # noqa: E731
     if args.model in REFERENCE_AGENTS and (args.sample or args.zero_iom_codes):
         raise ValueError("--sample and --zero-iom-codes apply to a trained model, not to 'random' or 'oracle'.")
+    _refuse_scene_choice(_key_values(args.env_kwarg))
     plain_name(name, "The report name (--name)")  # before the evaluation, not after it
     out, stem = (Path(args.out), name) if args.out else (home_of(args.model), EVALUATION_STEM)
+    writable_folder(out, "--out")  # before the evaluation, not after it
     _evaluate_and_report(
         factory,
         name,
@@ -335,6 +351,26 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         deterministic=not args.sample,
         iom_codes_zeroed=args.zero_iom_codes,
     )
+
+
+def _refuse_scene_choice(overrides: dict[str, Any]) -> None:
+    """The protocol's episode list chooses the scenes: an override that would too is refused, not ignored."""
+    from iomnav_sb3.evaluation.episodes import SCENE_CHOICE_KWARGS
+
+    chosen = sorted(set(overrides) & set(SCENE_CHOICE_KWARGS))
+    if chosen:
+        raise ValueError(
+            f"--env-kwarg {', '.join(chosen)}: the evaluation protocol chooses the scenes by --split; "
+            "give --split instead, or plot trajectory --room-type for one room type."
+        )
+
+
+def cmd_pretrained(args: argparse.Namespace) -> None:
+    from iomnav_sb3.pretrained import figures_table
+
+    print(figures_table())
+    print(f"\nUse one: iomnav evaluate {PRETRAINED}NAME, iomnav plot trajectory {PRETRAINED}NAME, or in Python")
+    print("iomnav_sb3.load_pretrained(NAME).")
 
 
 def cmd_ablate(args: argparse.Namespace) -> None:
@@ -352,6 +388,7 @@ def cmd_ablate(args: argparse.Namespace) -> None:
         per_room_type=args.episodes,
         repeats=args.repeats,
         eval_freq=args.eval_freq,
+        device=args.device,
     )
     if args.storage:
         from iomnav_sb3.experiments.tuning import run_ablation_worker
@@ -379,6 +416,7 @@ def cmd_tune(args: argparse.Namespace) -> None:
         repeats=args.repeats,
         n_evaluations=args.n_evaluations,
         fixed=_key_values(args.fixed),
+        device=args.device,
     )
     study = tune(settings, _storage(args), args.n_trials, args.sampler, args.pruner)
     best = study.best_trial
@@ -391,6 +429,7 @@ def cmd_plot(args: argparse.Namespace) -> None:
 
     if args.out is None:
         args.out = str(home_of(args.inputs[0]) / "plots")
+    writable_folder(args.out, "--out")  # before the episodes are played, not after
     for path in plots.PLOTS[args.kind](args):
         print(f"Wrote {path}")
 
@@ -429,7 +468,10 @@ def _train_options(parser: argparse.ArgumentParser) -> None:
 
 
 def _evaluate_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("model", help="a run folder, a model .zip, or 'random' / 'oracle'")
+    parser.add_argument(
+        "model",
+        help=f"a run folder, a model .zip, a shipped model {PRETRAINED}NAME (iomnav pretrained), or 'random' / 'oracle'",
+    )
     _add_protocol_arguments(parser, EPISODES_PER_ROOM_TYPE)
     parser.add_argument(
         "--dataset",
@@ -453,6 +495,7 @@ def _evaluate_options(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="write <out>/<name>.json and .md (default: evaluation.json and .md in the run folder; in runs/<name> for random/oracle)",
     )
+    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda", "auto"), help=DEVICE_HELP)
 
 
 def _ablate_options(parser: argparse.ArgumentParser) -> None:
@@ -503,7 +546,8 @@ def _plot_options(parser: argparse.ArgumentParser) -> None:
                 "inputs",
                 nargs=1,
                 metavar="model",
-                help="a run folder or model .zip" + (", or 'random' / 'oracle'" if kind == "trajectory" else ""),
+                help=f"a run folder, a model .zip, {PRETRAINED}NAME"
+                + (", or 'random' / 'oracle'" if kind == "trajectory" else ""),
             )
             sub.add_argument("--split", default="test", choices=SPLITS, help="scenes of the episodes")
             sub.add_argument("--seed", type=SEED, default=0, help="seed of the evaluation episode list")
@@ -564,6 +608,11 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None] | None,
         cmd_tune,
     ),
     "plot": ("PNG figures (and GIFs) of episodes, attention, collisions and learning curves", _plot_options, cmd_plot),
+    "pretrained": (
+        "the trained models shipped with iomnav-sb3, their figures and the commands that trained them",
+        lambda parser: None,
+        cmd_pretrained,
+    ),
     "export-offline": (
         "write embedded scenes in the offline AI2-THOR data format (docs/backends.md)",
         None,
@@ -607,6 +656,13 @@ def _check(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
         )
     if getattr(args, "dagger_rounds", 0) and args.imitation_episodes == 0:
         parser.error("--dagger-rounds needs imitation: give --imitation-episodes N above 0, or --dagger-rounds 0")
+    for flag in ("dagger_episodes", "dagger_epochs"):
+        if getattr(args, flag, None) is not None and not args.dagger_rounds:
+            parser.error(
+                f"--{flag.replace('_', '-')} has no effect without DAgger rounds: give --dagger-rounds N above 0 too"
+            )
+    if getattr(args, "episode", 0) + getattr(args, "count", 0) > TRAJECTORY_EPISODES:
+        parser.error(f"--episode plus --count must be at most {TRAJECTORY_EPISODES} (the protocol's episode list)")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -623,7 +679,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     _check(parser, args)
     try:
         args.func(args)
-    except ValueError as error:
+    except KeyboardInterrupt:  # Ctrl-C or, while training, SIGTERM: what it saved is said where it saved it
+        print(f"iomnav {command}: interrupted.", file=sys.stderr)
+        return 130
+    except ValueError as error:  # bad input, a damaged file, a run folder another process writes
         print(f"error: {error}", file=sys.stderr)
         return 2
     except ModuleNotFoundError as error:
@@ -631,6 +690,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print(f"error: iomnav {command} needs {error.name}: {DISTRIBUTED_HINT}", file=sys.stderr)
         return 2
+    except OSError as error:  # a full disk, a folder made read-only meanwhile, ...
+        print(f"error: {describe_os_error(error)}", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -1,12 +1,27 @@
-"""Files that a crash must not leave half written, and names that must stay inside their folder."""
+"""Files that a crash must not leave half written, folders that one writer at a time may change,
+names that must stay inside their folder, and one-line messages for the errors of the file system."""
 
 from __future__ import annotations
 
+import errno
 import os
 import secrets
+import socket
+import tempfile
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+
+try:
+    import fcntl
+except ImportError:  # Windows
+    fcntl = None
+    import msvcrt
+
+LOCK_FILE = ".writer.lock"
+NO_SPACE = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
+NOT_ALLOWED = (errno.EACCES, errno.EPERM, errno.EROFS)
 
 
 @contextmanager
@@ -26,6 +41,8 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         with partial.open("rb") as written:
             os.fsync(written.fileno())
         os.replace(partial, path)
+    except OSError as error:  # a full disk: name the file, not the temporary one or a library's internals
+        raise OSError(error.errno, error.strerror or str(error), str(path)) from None
     finally:
         partial.unlink(missing_ok=True)
 
@@ -50,3 +67,104 @@ def plain_name(name: str, what: str) -> str:
     if not isinstance(name, str) or name in ("", ".", "..") or any(c in name for c in "/\\\0"):
         raise ValueError(f"{what} must be a plain name (no '/', not '.' or '..'), got {name!r}.")
     return name
+
+
+class FolderInUseError(ValueError):
+    """Another process holds the folder's writer lock."""
+
+
+@contextmanager
+def writer_lock(folder: str | Path, fix: str = "wait for it to end, or choose another --out") -> Iterator[Path]:
+    """Hold ``folder``'s writer lock while the block runs, or raise :class:`FolderInUseError` at once
+    naming the folder and the process that holds it.
+
+    The lock is the operating system's (``flock``) on ``<folder>/.writer.lock``, so a process that
+    dies, however it dies, holds it no longer; the file, which names the holder, is removed when the
+    block ends.
+
+    :param folder: the folder (created when missing).
+    :param fix: what the refused writer can do, for the message.
+    :return: the lock file.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / LOCK_FILE
+    while True:
+        descriptor = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        if not _try_lock(descriptor):
+            holder = _read_holder(descriptor)
+            os.close(descriptor)
+            raise FolderInUseError(f"{folder} is being written by another process ({holder}); {fix}.")
+        try:
+            if os.stat(path).st_ino == os.fstat(descriptor).st_ino:
+                break  # not a file that its last holder removed meanwhile
+        except FileNotFoundError:
+            pass
+        os.close(descriptor)
+    try:
+        os.ftruncate(descriptor, 0)
+        holder = f"pid {os.getpid()} on {socket.gethostname()}, since {time.strftime('%Y-%m-%d %H:%M:%S %Z')}"
+        os.write(descriptor, holder.encode())
+        yield path
+    finally:
+        path.unlink(missing_ok=True)  # before the lock goes: a waiting writer then sees a removed file
+        os.close(descriptor)
+
+
+def _try_lock(descriptor: int) -> bool:
+    try:
+        if fcntl is not None:
+            fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        else:
+            msvcrt.locking(descriptor, msvcrt.LK_NBLCK, 1)
+    except OSError:
+        return False
+    return True
+
+
+def _read_holder(descriptor: int) -> str:
+    try:
+        return os.pread(descriptor, 200, 0).decode(errors="replace").strip() or "a process starting up"
+    except OSError:
+        return "a process that did not say which"
+
+
+def writable_folder(path: str | Path, what: str) -> Path:
+    """``path`` when it is a folder that this process can write in, or one it can create; otherwise
+    ``ValueError`` saying why, before anything is done that would fail later.
+
+    :param path: the folder.
+    :param what: how the user named it, for the message (e.g. ``--out``).
+    """
+    path = Path(path)
+    existing = path
+    while not existing.is_dir():
+        if existing.exists() or existing.is_symlink():
+            raise ValueError(f"{what} {path}: {existing} is a file, not a folder; choose another {what}.")
+        existing = existing.parent
+    try:
+        with tempfile.TemporaryFile(dir=existing):
+            pass
+    except OSError as error:
+        raise ValueError(
+            f"{what} {path}: cannot write in {existing} ({error.strerror}); choose another {what} or make it writable."
+        ) from None
+    return path
+
+
+def describe_os_error(error: OSError) -> str:
+    """A one-line message for a failed file operation: what failed, where, and what to do.
+
+    :param error: the error, with its ``errno`` and ``filename`` where the system gave them.
+    """
+    where = f" ({error.filename})" if error.filename else ""
+    reason = error.strerror or str(error)
+    if error.errno in NO_SPACE:
+        fix = "free disk space (or raise the file size limit), then run the same command again: a training resumes"
+    elif error.errno in NOT_ALLOWED:
+        fix = "make the folder writable, or choose another --out"
+    elif error.errno in (errno.ENOTDIR, errno.EISDIR, errno.EEXIST):
+        fix = "a file stands where a folder is needed, or the other way round: choose another path"
+    else:
+        fix = "check the path, then run the same command again"
+    return f"{reason}{where}; {fix}."

@@ -76,6 +76,7 @@ class AblationSettings:
     per_room_type: int = 250
     repeats: int = 3
     eval_freq: int = 50_000
+    device: str = "cpu"
 
     def job_settings(self, job: AblationJob) -> TrainSettings:
         """The training run of ``job``; ``ValueError`` unless its row is one of :func:`available_rows`
@@ -99,6 +100,7 @@ class AblationSettings:
             imitation=self.imitation,
             eval_freq=self.eval_freq,
             checkpoint_freq=self.eval_freq,
+            device=self.device,
         )
 
 

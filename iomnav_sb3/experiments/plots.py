@@ -97,13 +97,16 @@ class EpisodeRecord:
         self.add(next_observation, bool(info["collided"]))
 
 
-def _long_enough(episodes: list[EpisodeSpec], env_kwargs: dict, min_length: int) -> list[EpisodeSpec]:
+def _long_enough(episodes: list[EpisodeSpec], env_kwargs: dict, min_length: int, wanted: int) -> list[EpisodeSpec]:
+    """The first ``wanted`` of ``episodes`` whose shortest path takes ``min_length`` actions or more."""
     probe = ObjectNavEnv(scenes=sorted({e.scene for e in episodes}), **protocol_env_kwargs(env_kwargs))
     kept = []
     for spec in episodes:
         probe.reset(options=spec.reset_options())
         if probe.optimal_length >= min_length:
             kept.append(spec)
+            if len(kept) == wanted:
+                break
     return kept
 
 
@@ -115,20 +118,21 @@ def plot_trajectory(args: argparse.Namespace) -> list[Path]:
     wanted = args.episode + args.count
     candidates = evaluation_episodes(args.split, 4 * wanted, args.seed, env_kwargs)
     candidates = [e for e in candidates if args.room_type in (None, e.room_type)]
-    chosen = _long_enough(candidates, env_kwargs, args.min_length)[args.episode : wanted]
+    chosen = _long_enough(candidates, env_kwargs, args.min_length, wanted)[args.episode :]
     if not chosen:
         raise ValueError(
             f"No episode of the {args.split} split matches --room-type {args.room_type} --min-length {args.min_length} "
             f"from --episode {args.episode}: lower --min-length or --episode."
         )
     paths = []
-    for spec in chosen:
+    for number, spec in enumerate(chosen, args.episode):
         env = ObjectNavEnv(scenes=[spec.scene], **protocol_env_kwargs(env_kwargs))
         env.reset(options=spec.reset_options())
         record = EpisodeRecord(origin=np.asarray(env.scene.pose(env.state)[:2], dtype=float))
         metrics = _play(agent, env, spec.reset_options(), record.on_step)
         scene = _Scene.of(env, spec, metrics, _name(model))
-        stem = f"trajectory_{spec.scene}_{spec.target}_{'success' if metrics['success'] else 'failure'}"
+        outcome = "success" if metrics["success"] else "failure"
+        stem = f"trajectory_{number:03d}_{spec.scene}_{spec.target}_{outcome}"  # the number: one file an episode
         paths.append(scene.save_png(record, Path(args.out) / f"{stem}.png"))
         if args.gif:
             paths.append(scene.save_gif(record, Path(args.out) / f"{stem}.gif"))

@@ -192,6 +192,7 @@ class TuneSettings:
     repeats: int = 1
     n_evaluations: int = 1  # val evaluations per trial, reported to the pruner; the last is the score
     fixed: dict[str, Any] = field(default_factory=dict)  # parameters not to sample
+    device: str = "cpu"
 
     def __post_init__(self) -> None:
         if self.metric not in METRICS:
@@ -266,6 +267,7 @@ def trial_train_settings(settings: TuneSettings, params: dict[str, Any], run_dir
         eval_freq=NO_TRAINER_EVAL,
         eval_episodes_per_room_type=settings.per_room_type,
         checkpoint_freq=settings.total_timesteps // settings.n_evaluations,
+        device=settings.device,
     )
 
 

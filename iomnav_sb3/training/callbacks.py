@@ -31,11 +31,16 @@ def read_evaluations(path: Path) -> list[dict[str, Any]]:
         if not line.strip():
             continue
         try:
-            records.append(json.loads(line))
+            record = json.loads(line)
         except json.JSONDecodeError as error:
             if number == len(lines):
                 break
             raise ValueError(f"{path} line {number} is not a JSON record ({error}); fix or delete that line.") from None
+        if not isinstance(record, dict) or not isinstance(record.get("timesteps"), int):
+            raise ValueError(
+                f"{path} line {number} is not an evaluation record with timesteps; fix or delete that line."
+            )
+        records.append(record)
     return records
 
 
@@ -123,12 +128,13 @@ def save_checkpoint(model: Any, directory: Path, keep: int = 3) -> Path:
     directory.mkdir(parents=True, exist_ok=True)
     path = directory / f"{CHECKPOINT_PREFIX}{model.num_timesteps}.zip"
     save_model(model, path)
-    for old in sorted(directory.glob(f"{CHECKPOINT_PREFIX}*[0-9].zip"), key=_steps)[:-keep]:
+    for old in sorted(directory.glob(f"{CHECKPOINT_PREFIX}*[0-9].zip"), key=checkpoint_steps)[:-keep]:
         old.unlink()
     return path
 
 
-def _steps(path: Path) -> int:
+def checkpoint_steps(path: Path) -> int:
+    """The step count in a checkpoint's name (``model_<steps>.zip``)."""
     return int(path.stem[len(CHECKPOINT_PREFIX) :])
 
 
@@ -139,7 +145,7 @@ def save_model(model: Any, path: Path) -> None:
     :param path: the ``.zip`` to write.
     """
     with atomic_path(path) as partial:
-        model.save(partial)
+        model.save(partial, exclude=["tensorboard_log"])  # a path of this machine: the run folder says where
 
 
 def checkpoints_newest_first(directory: Path) -> list[Path]:
@@ -147,7 +153,7 @@ def checkpoints_newest_first(directory: Path) -> list[Path]:
 
     :param directory: a run's ``checkpoints`` folder.
     """
-    return sorted(directory.glob(f"{CHECKPOINT_PREFIX}*[0-9].zip"), key=_steps, reverse=True)
+    return sorted(directory.glob(f"{CHECKPOINT_PREFIX}*[0-9].zip"), key=checkpoint_steps, reverse=True)
 
 
 def load_first_valid(paths: list[Path], load: Callable[[Path], T], what: str) -> tuple[T, Path]:

@@ -145,20 +145,30 @@ def collect_learner_episodes(
     return [collected[i] for i in range(episodes)]
 
 
+def dagger_round_episodes(
+    policy: ActorCriticPolicy, envs: list[ObjectNavEnv], config: ImitationConfig, round_index: int
+) -> list[Episode]:
+    """The learner episodes of DAgger round ``round_index`` (from 0), seeded after the expert's and the
+    earlier rounds' (no episode repeats)."""
+    first_seed = episode_seed(config, config.episodes + round_index * config.dagger_episodes)
+    return collect_learner_episodes(policy, envs, config.dagger_episodes, first_seed)
+
+
 def dagger(
     policy: ActorCriticPolicy,
     envs: list[ObjectNavEnv],
     episodes: list[Episode],
     config: ImitationConfig,
     progress: Callable[[dict[str, Any]], None] | None = None,
+    first_round: int = 0,
 ) -> list[float]:
-    """``config.dagger_rounds`` rounds: collect learner episodes labelled by the expert, add them to
-    ``episodes`` (extended in place), train ``config.dagger_epochs`` passes over all of them. Learner
-    episodes are seeded after the expert's (no episode repeats). Returns each round's last epoch loss."""
+    """Rounds ``first_round`` .. ``config.dagger_rounds - 1``: collect learner episodes labelled by the
+    expert, add them to ``episodes`` (extended in place: for a later first round, it holds the earlier
+    rounds' episodes), train ``config.dagger_epochs`` passes over all of them. Returns each round's
+    last epoch loss."""
     losses = []
-    for round_index in range(config.dagger_rounds):
-        first_seed = episode_seed(config, config.episodes + round_index * config.dagger_episodes)
-        episodes.extend(collect_learner_episodes(policy, envs, config.dagger_episodes, first_seed))
+    for round_index in range(first_round, config.dagger_rounds):
+        episodes.extend(dagger_round_episodes(policy, envs, config, round_index))
         round_config = replace(config, epochs=config.dagger_epochs, seed=config.seed + round_index + 1)
         losses.append(pretrain(policy, episodes, round_config)[-1])
         if progress is not None:

@@ -5,8 +5,14 @@ TensorBoard, checkpoints and resume."""
 from __future__ import annotations
 
 import json
+import shutil
+import signal
 import sys
-from dataclasses import asdict, dataclass, field
+import threading
+import warnings
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -16,16 +22,20 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.logger import Logger, TensorBoardOutputFormat
+from stable_baselines3.common.utils import get_latest_run_id
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-from iomnav_sb3 import ENV_IDS
+from iomnav_sb3 import ENV_IDS, pretrained
 from iomnav_sb3.envs import ObjectNavEnv
 from iomnav_sb3.envs.options import from_options
-from iomnav_sb3.files import write_text_atomic
+from iomnav_sb3.files import atomic_path, writable_folder, write_text_atomic, writer_lock
 from iomnav_sb3.training.callbacks import (
     CheckpointEveryCallback,
     ProtocolEvalCallback,
+    checkpoint_steps,
     checkpoints_newest_first,
     load_first_valid,
     save_checkpoint,
@@ -35,6 +45,7 @@ from iomnav_sb3.training.imitation import (
     ImitationConfig,
     collect_expert_episodes,
     dagger,
+    dagger_round_episodes,
     expert_accuracy,
     pretrain,
 )
@@ -44,8 +55,13 @@ ALGOS: dict[str, type[BaseAlgorithm]] = {"ppo_lstm": RecurrentPPO, "ppo": PPO}
 VEC_ENVS = {"dummy": DummyVecEnv, "subproc": SubprocVecEnv}
 RUN_FILE = "run.json"
 IMITATION_CHECKPOINT = "imitation.zip"
+IMITATION_POINTS = "imitation_points"  # <run>/imitation_points/phase_<k>.pt until imitation.zip is written
+POINT_PREFIX = "phase_"
 DAGGER_ENVS = 16  # learner episodes played together in DAgger rounds
 FINAL_MODEL = "model.zip"
+DEVICES = ("cpu", "cuda", "auto")
+# may differ when a run is resumed: it may be extended, moved, or go on on another device
+FREE_ON_RESUME = ("timesteps", "run_dir", "device")
 
 
 @dataclass
@@ -70,9 +86,13 @@ class TrainSettings:
     # inter-process messaging costs more than it saves ("subproc" measured 3.4x slower on 2 cores);
     # "subproc" (SubprocVecEnv, one process per env) pays off for slow backends such as live THOR.
     vec_env: str = "dummy"
+    # "cpu": the embedded simulator's inputs are small, and a GPU's transfers cost more than they save;
+    # "cuda" / "auto" for the offline backend's ResNet maps or live AI2-THOR on a GPU machine.
+    device: str = "cpu"
 
     def to_json(self) -> str:
-        return json.dumps(asdict(self), indent=1)
+        """The settings as ``run.json`` holds them: without the run folder, which is where the file is."""
+        return json.dumps({k: v for k, v in asdict(self).items() if k != "run_dir"}, indent=1)
 
 
 def env_kwargs_of(settings: TrainSettings) -> dict[str, Any]:
@@ -86,7 +106,8 @@ def env_kwargs_of(settings: TrainSettings) -> dict[str, Any]:
 
 def read_settings(run_dir: Path) -> TrainSettings | None:
     """The settings stored in ``<run_dir>/run.json``, or None when there is none; ``ValueError``
-    naming the file when it is cut short, edited, or written by a version with other fields.
+    naming the file when it is cut short, edited, or written by a version with other fields. The run
+    folder is where the file is (older files stored it as a path, which is not read).
 
     :param run_dir: a run folder.
     """
@@ -97,7 +118,8 @@ def read_settings(run_dir: Path) -> TrainSettings | None:
         stored = json.loads(path.read_text())
         if not isinstance(stored, dict):
             raise TypeError(f"expected a JSON object, got {type(stored).__name__}")
-        return from_options(TrainSettings, stored, f"{path} field")
+        stored.pop("run_dir", None)
+        return from_options(TrainSettings, {**stored, "run_dir": str(run_dir)}, f"{path} field")
     except (json.JSONDecodeError, TypeError) as error:
         raise ValueError(
             f"{path} is damaged ({error}); restore it, or delete it to train this folder with the settings given now."
@@ -108,135 +130,314 @@ def _check_resumable(run_dir: Path, settings: TrainSettings) -> None:
     previous = read_settings(run_dir)
     if previous is None:
         return
-    stored, current = asdict(previous), json.loads(settings.to_json())
-    for free in ("timesteps", "run_dir"):  # a run may be extended, and its folder moved or named another way
-        stored.pop(free)
-        current.pop(free)
-    if stored != current:
+    stored, current = asdict(previous), asdict(settings)
+    differ = [key for key in stored if key not in FREE_ON_RESUME and stored[key] != current[key]]
+    if differ:
+        listed = "; ".join(f"{key} is {stored[key]!r} there, {current[key]!r} now" for key in differ)
         raise ValueError(
-            f"{run_dir} holds a run with other settings ({run_dir / RUN_FILE}); choose another --out or the same settings to resume."
+            f"{run_dir} holds a run with other settings ({listed}); choose another --out, or the settings of {run_dir / RUN_FILE} to resume."
         )
+
+
+def _validated(settings: TrainSettings) -> tuple[Any, dict[str, Any], int]:
+    """Every check that needs no model, before anything is written: (zoo config, env kwargs, steps)."""
+    if settings.algo not in ALGOS:
+        raise ValueError(f"Unknown algo {settings.algo!r}; choose from {sorted(ALGOS)}.")
+    if settings.vec_env not in VEC_ENVS:
+        raise ValueError(f"Unknown vec_env {settings.vec_env!r}; choose from {sorted(VEC_ENVS)}.")
+    if not 0 <= settings.seed < 2**32:
+        raise ValueError(f"seed must be in [0, 2**32), got {settings.seed}; give a smaller --seed.")
+    check_device(settings.device)
+    config = load_zoo_config(settings.conf_file, settings.env_id)
+    env_kwargs = env_kwargs_of(settings)
+    try:
+        ObjectNavEnv(**env_kwargs).close()
+    except (TypeError, ValueError, OverflowError) as error:
+        raise ValueError(
+            f"The env settings {settings.env_overrides} are refused: {error} Fix or remove that --env-kwarg."
+        ) from None
+    if settings.imitation is not None:
+        ImitationConfig(**{"seed": settings.seed, **settings.imitation})
+    total = settings.timesteps if settings.timesteps is not None else config.n_timesteps
+    return config, env_kwargs, total
+
+
+def check_device(device: str) -> str:
+    """``device`` when torch can use it: ``cpu``, ``auto`` (a GPU when there is one), ``cuda`` or
+    ``cuda:N`` (refused where no GPU is visible, rather than falling back to the CPU unsaid).
+
+    :param device: the device's name.
+    """
+    if device in ("cpu", "auto"):
+        return device
+    if device != "cuda" and not device.startswith("cuda:"):
+        raise ValueError(f"Unknown device {device!r}; choose cpu, cuda or auto.")
+    if not th.cuda.is_available():
+        raise ValueError(f"--device {device}: torch sees no CUDA GPU here; give --device cpu (or auto).")
+    return device
+
+
+def _new_model(
+    algo: type[BaseAlgorithm], config: Any, vec_env: Any, settings: TrainSettings, tensorboard: Path
+) -> BaseAlgorithm:
+    policy_kwargs = {**config.algo_kwargs.get("policy_kwargs", {}), **settings.policy_overrides}
+    algo_kwargs = {**config.algo_kwargs, "policy_kwargs": policy_kwargs}
+    try:
+        return algo(
+            config.policy,
+            vec_env,
+            seed=settings.seed,
+            device=settings.device,
+            verbose=0,
+            tensorboard_log=str(tensorboard),
+            **algo_kwargs,
+        )
+    except (TypeError, ValueError, RuntimeError) as error:
+        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise ValueError(
+            f"The policy settings {policy_kwargs} are refused ({reason}); fix or remove that --policy-kwarg."
+        ) from None
+
+
+def _load(algo: type[BaseAlgorithm], path: Path, vec_env: Any, settings: TrainSettings, tensorboard: Path) -> Any:
+    return algo.load(path, env=vec_env, device=settings.device, tensorboard_log=str(tensorboard))
+
+
+@contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """While the block runs, SIGTERM (``kill``, a scheduler's stop) raises ``KeyboardInterrupt`` as
+    Ctrl-C does, so that it saves what Ctrl-C saves (only in the main thread, where signals land)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _tensorboard_logger(tensorboard: Path, steps: int) -> Logger:
+    """SB3's TensorBoard logger for ``tensorboard/run_<latest>``; a resumed run (``steps`` > 0) hides
+    what the interrupted one logged after its checkpoint, which is done again (TensorBoard's purge)."""
+    folder = tensorboard / f"run_{get_latest_run_id(str(tensorboard), 'run')}"
+    output = TensorBoardOutputFormat.__new__(TensorBoardOutputFormat)
+    output.writer = SummaryWriter(log_dir=str(folder), purge_step=steps + 1 if steps else None)
+    output._is_closed = False
+    return Logger(str(folder), [output])
+
+
+def _finished_or_latest(
+    run_dir: Path, load: Callable[[Path], BaseAlgorithm], total: int
+) -> tuple[BaseAlgorithm | None, bool]:
+    """The model to go on from: ``model.zip`` or the checkpoint with the most steps, whichever has
+    more, and whether it is finished (``model.zip`` with ``total`` steps or more). (None, False):
+    nothing to go on from."""
+    final = run_dir / FINAL_MODEL
+    saved = checkpoints_newest_first(run_dir / "checkpoints")
+    model = None
+    if final.exists():
+        try:
+            model = load(final)
+        except Exception as error:  # damaged: the checkpoints decide, as load_first_valid does
+            warnings.warn(f"Skipped {final} ({type(error).__name__}: {error}).", RuntimeWarning, stacklevel=3)
+        else:
+            if model.num_timesteps >= total:
+                return model, True
+            saved = [path for path in saved if checkpoint_steps(path) > model.num_timesteps]
+    if saved:
+        model, resume_from = load_first_valid(
+            saved + ([final] if model is not None else []),
+            load,
+            f"a checkpoint of {run_dir} to resume from (delete the damaged ones, or choose another --out)",
+        )
+        print(f"Resuming from {resume_from} ({model.num_timesteps} steps done)")
+    elif model is not None:
+        print(f"Resuming from {final} ({model.num_timesteps} steps done)")
+    return model, False
 
 
 def train(settings: TrainSettings, progress_bar: bool = True) -> BaseAlgorithm:
     """Run (or resume) a training run; returns the trained model, saved as ``<run_dir>/model.zip``.
 
-    Resuming: a run folder with checkpoints continues from the newest one that loads; the imitation
-    phase is skipped once ``imitation.zip`` exists. Ctrl-C saves a checkpoint before stopping (during
-    imitation it keeps nothing of it). Every file is written through a temporary file, so a crash
-    never leaves one half written.
+    Every setting is checked before anything is written. One process at a time trains a run
+    folder (another is refused at once, naming the one that holds it). A finished run (its
+    ``model.zip`` has the steps asked for) is returned as it is, nothing written. Otherwise a run
+    goes on from ``model.zip`` or its newest checkpoint that loads, whichever has more steps;
+    imitation resumes from its last finished phase and is skipped once ``imitation.zip`` exists.
+    Ctrl-C or SIGTERM saves a checkpoint before stopping. Every file is written through a
+    temporary file, so a crash never leaves one half written.
     """
-    if settings.algo not in ALGOS:
-        raise ValueError(f"Unknown algo {settings.algo!r}; choose from {sorted(ALGOS)}.")
-    if settings.vec_env not in VEC_ENVS:
-        raise ValueError(f"Unknown vec_env {settings.vec_env!r}; choose from {sorted(VEC_ENVS)}.")
+    config, env_kwargs, total = _validated(settings)
+    run_dir = writable_folder(settings.run_dir, "the run folder")
     th.set_num_threads(settings.torch_threads)
-    run_dir = Path(settings.run_dir)
     _check_resumable(run_dir, settings)
-    write_text_atomic(run_dir / RUN_FILE, settings.to_json())
-    config = load_zoo_config(settings.conf_file, settings.env_id)
-    env_kwargs = env_kwargs_of(settings)
-    n_envs = settings.n_envs or config.n_envs
-    total = settings.timesteps if settings.timesteps is not None else config.n_timesteps
+    tensorboard = run_dir / "tensorboard"
+    algo = ALGOS[settings.algo]
     vec_env = make_vec_env(
         ObjectNavEnv,
-        n_envs=n_envs,
+        n_envs=settings.n_envs or config.n_envs,
         seed=settings.seed,
         env_kwargs=env_kwargs,
         monitor_kwargs=config.monitor_kwargs or {"info_keywords": ("is_success",)},
         vec_env_cls=VEC_ENVS[settings.vec_env],
     )
-    algo = ALGOS[settings.algo]
-    checkpoints = run_dir / "checkpoints"
-    saved = checkpoints_newest_first(checkpoints)
     try:
-        if saved:
-            model, resume_from = load_first_valid(
-                saved,
-                lambda path: algo.load(path, env=vec_env, device="cpu", tensorboard_log=str(run_dir / "tensorboard")),
-                f"a checkpoint of {run_dir} to resume from (delete the damaged ones, or choose another --out)",
+        fresh = _new_model(algo, config, vec_env, settings, tensorboard)  # checks the policy settings
+        with writer_lock(run_dir), _sigterm_as_interrupt():
+            _check_resumable(run_dir, settings)  # again: another process may have started it meanwhile
+            model, finished = _finished_or_latest(
+                run_dir, lambda path: _load(algo, path, vec_env, settings, tensorboard), total
             )
-            print(f"Resuming from {resume_from} ({model.num_timesteps} steps done)")
-        else:
-            policy_kwargs = {**config.algo_kwargs.get("policy_kwargs", {}), **settings.policy_overrides}
-            algo_kwargs = {**config.algo_kwargs, "policy_kwargs": policy_kwargs}
-            model = algo(
-                config.policy,
-                vec_env,
-                seed=settings.seed,
-                device="cpu",
-                verbose=0,
-                tensorboard_log=str(run_dir / "tensorboard"),
-                **algo_kwargs,
-            )
-            if (run_dir / IMITATION_CHECKPOINT).exists():
-                model.set_parameters(str(run_dir / IMITATION_CHECKPOINT), device="cpu")
-                print(f"Loaded imitation weights from {run_dir / IMITATION_CHECKPOINT}")
-            elif settings.imitation is not None:
-                try:
-                    _imitation_phase(model, settings, env_kwargs, run_dir)
-                except KeyboardInterrupt:
-                    print(
-                        f"\nInterrupted during imitation pre-training: nothing of it is kept ({IMITATION_CHECKPOINT} is "
-                        "written when it ends); run the same command again to start it over.",
-                        file=sys.stderr,
-                    )
-                    raise
-        callbacks = CallbackList(
-            [
-                *config.callbacks,
-                CheckpointEveryCallback(settings.checkpoint_freq, checkpoints),
-                ProtocolEvalCallback(
-                    settings.eval_freq,
-                    env_kwargs,
-                    settings.eval_episodes_per_room_type,
-                    log_path=run_dir / "evaluations.jsonl",
-                ),
-            ]
-        )
-        remaining = max(total - model.num_timesteps, 0)
-        try:
-            if remaining:
-                model.learn(
-                    remaining,
-                    callback=callbacks,
-                    reset_num_timesteps=False,
-                    progress_bar=progress_bar,
-                    tb_log_name="run",
+            if finished:
+                print(
+                    f"{run_dir} holds a finished run ({model.num_timesteps} steps in {run_dir / FINAL_MODEL}): "
+                    f"nothing to train. To train it longer, give --timesteps above {model.num_timesteps}."
                 )
-            save_model(model, run_dir / FINAL_MODEL)
-        except KeyboardInterrupt:
-            path = save_checkpoint(model, checkpoints)
-            print(f"\nInterrupted: saved {path}; run the same command again to resume.")
-            raise
-        save_checkpoint(model, checkpoints)
-        return model
+                return model
+            steps = model.num_timesteps if model is not None else 0
+            recorded = replace(settings, timesteps=max(total, steps)) if steps > total else settings
+            write_text_atomic(run_dir / RUN_FILE, recorded.to_json())
+            if model is None:
+                model = fresh
+                _prepare_fresh(model, settings, env_kwargs, run_dir, progress_bar)
+            return _learn(model, config, settings, env_kwargs, run_dir, max(total, steps), progress_bar)
     finally:
         vec_env.close()
 
 
-def _imitation_phase(model: BaseAlgorithm, settings: TrainSettings, env_kwargs: dict[str, Any], run_dir: Path) -> None:
+def _prepare_fresh(
+    model: BaseAlgorithm, settings: TrainSettings, env_kwargs: dict[str, Any], run_dir: Path, progress_bar: bool
+) -> None:
+    """Give a new model its imitation weights: from ``imitation.zip``, or by imitation pre-training."""
+    if (run_dir / IMITATION_CHECKPOINT).exists():
+        model.set_parameters(str(run_dir / IMITATION_CHECKPOINT), device=settings.device)
+        print(f"Loaded imitation weights from {run_dir / IMITATION_CHECKPOINT}")
+        shutil.rmtree(run_dir / IMITATION_POINTS, ignore_errors=True)
+    elif settings.imitation is not None:
+        try:
+            _imitation_phase(model, settings, env_kwargs, run_dir, progress_bar)
+        except KeyboardInterrupt:
+            kept = latest_imitation_point(run_dir / IMITATION_POINTS)
+            print(
+                f"\nInterrupted during imitation pre-training: kept {kept[1] if kept else 'nothing of it'}; "
+                "run the same command again to go on from there.",
+                file=sys.stderr,
+            )
+            raise
+
+
+def _learn(
+    model: BaseAlgorithm,
+    config: Any,
+    settings: TrainSettings,
+    env_kwargs: dict[str, Any],
+    run_dir: Path,
+    total: int,
+    progress_bar: bool,
+) -> BaseAlgorithm:
+    """RL up to ``total`` steps (the evaluation due at a checkpoint first), then ``model.zip``."""
+    checkpoints = run_dir / "checkpoints"
+    evaluation = ProtocolEvalCallback(
+        settings.eval_freq, env_kwargs, settings.eval_episodes_per_room_type, log_path=run_dir / "evaluations.jsonl"
+    )
+    callbacks = CallbackList(
+        [*config.callbacks, CheckpointEveryCallback(settings.checkpoint_freq, checkpoints), evaluation]
+    )
+    model.set_logger(_tensorboard_logger(run_dir / "tensorboard", model.num_timesteps))
+    remaining = max(total - model.num_timesteps, 0)
+    try:
+        if remaining:
+            model.learn(
+                remaining, callback=callbacks, reset_num_timesteps=False, progress_bar=progress_bar, tb_log_name="run"
+            )
+        else:  # stopped at its last checkpoint: the evaluation that was due there
+            evaluation.init_callback(model)
+            evaluation.on_training_start({}, {})
+        save_model(model, run_dir / FINAL_MODEL)
+    except KeyboardInterrupt:
+        path = save_checkpoint(model, checkpoints)
+        print(f"\nInterrupted: saved {path}; run the same command again to resume.")
+        raise
+    finally:
+        model.logger.close()
+    save_checkpoint(model, checkpoints)
+    return model
+
+
+def latest_imitation_point(folder: Path) -> tuple[int, Path] | None:
+    """The last finished imitation phase saved in ``folder`` (0: pre-training on the expert's
+    episodes, k: DAgger round k) and its file, or None."""
+    points = sorted(folder.glob(f"{POINT_PREFIX}*[0-9].pt"), key=lambda p: int(p.stem[len(POINT_PREFIX) :]))
+    return (int(points[-1].stem[len(POINT_PREFIX) :]), points[-1]) if points else None
+
+
+def _save_point(folder: Path, phase: int, model: BaseAlgorithm, losses: list[float]) -> None:
+    with atomic_path(folder / f"{POINT_PREFIX}{phase}.pt") as partial:
+        th.save({"policy": model.policy.state_dict(), "losses": losses}, partial)
+
+
+def _load_point(folder: Path, phase: int, model: BaseAlgorithm) -> list[float]:
+    path = folder / f"{POINT_PREFIX}{phase}.pt"
+    try:
+        point = th.load(path, map_location=model.device, weights_only=True)
+        model.policy.load_state_dict(point["policy"])
+    except Exception as error:  # a damaged file
+        raise ValueError(
+            f"{path} is damaged ({type(error).__name__}: {error}); delete it to redo that phase."
+        ) from None
+    return point["losses"]
+
+
+def _imitation_phase(
+    model: BaseAlgorithm, settings: TrainSettings, env_kwargs: dict[str, Any], run_dir: Path, progress_bar: bool
+) -> None:
+    """Imitation pre-training, then the DAgger rounds; each phase leaves a point in
+    ``imitation_points/`` (the policy's weights, written atomically) that a rerun goes on from."""
     config = ImitationConfig(**{"seed": settings.seed, **settings.imitation})  # each run seed its own expert data
+    points = run_dir / IMITATION_POINTS
+    latest = latest_imitation_point(points)
+    done = min(latest[0], config.dagger_rounds) if latest else -1  # the phases finished before
     env = ObjectNavEnv(**env_kwargs)
-    with tqdm(total=config.episodes, desc="expert episodes") as bar:
-        episodes = collect_expert_episodes(env, config, progress=bar.update)
-    with tqdm(total=config.epochs, desc="imitation epochs") as bar:
+    episodes = []
+    if done < config.dagger_rounds:  # the expert's episodes are trained on in every phase still to do
+        with tqdm(total=config.episodes, desc="expert episodes", disable=not progress_bar) as bar:
+            episodes = collect_expert_episodes(env, config, progress=bar.update)
+    if done < 0:
+        with tqdm(total=config.epochs, desc="imitation epochs", disable=not progress_bar) as bar:
 
-        def report(info: dict[str, Any]) -> None:
-            bar.set_postfix(loss=f"{info['loss']:.3f}")
-            bar.update(1)
+            def report(info: dict[str, Any]) -> None:
+                bar.set_postfix(loss=f"{info['loss']:.3f}")
+                bar.update(1)
 
-        losses = pretrain(model.policy, episodes, config, progress=report)
+            losses = pretrain(model.policy, episodes, config, progress=report)
+        _save_point(points, 0, model, losses)
+    else:
+        losses = _load_point(points, 0, model)
+        print(f"Imitation: going on after phase {done} of {config.dagger_rounds} ({points})")
     dagger_losses: list[float] = []
-    if config.dagger_rounds:
+    if 0 < done == config.dagger_rounds:
+        dagger_losses = _load_point(points, done, model)
+    elif config.dagger_rounds:
         learner_envs = [ObjectNavEnv(**env_kwargs) for _ in range(DAGGER_ENVS)]
-        with tqdm(total=config.dagger_rounds, desc="DAgger rounds") as bar:
+        for phase in range(1, done + 1):  # the rounds done: their episodes again, from the weights they had
+            episodes.extend(dagger_round_episodes(model.policy, learner_envs, config, phase - 1))
+            dagger_losses = _load_point(points, phase, model)
+        with tqdm(
+            total=config.dagger_rounds, initial=max(done, 0), desc="DAgger rounds", disable=not progress_bar
+        ) as bar:
 
             def report_round(info: dict[str, Any]) -> None:
+                dagger_losses.append(info["loss"])
+                _save_point(points, info["round"], model, dagger_losses)
                 bar.set_postfix(loss=f"{info['loss']:.3f}", episodes=info["episodes"])
                 bar.update(1)
 
-            dagger_losses = dagger(model.policy, learner_envs, episodes, config, progress=report_round)
+            dagger(model.policy, learner_envs, episodes, config, progress=report_round, first_round=max(done, 0))
     held_out = collect_expert_episodes(
         env, ImitationConfig(**{**asdict(config), "episodes": 100, "seed": config.seed + 1})
     )
@@ -252,35 +453,49 @@ def _imitation_phase(model: BaseAlgorithm, settings: TrainSettings, env_kwargs: 
         ),
     )
     save_model(model, run_dir / IMITATION_CHECKPOINT)
+    shutil.rmtree(points, ignore_errors=True)
 
 
-def load_run_model(path: str | Path) -> tuple[BaseAlgorithm, dict[str, Any], str]:
-    """Load a model: a ``.zip``, or a run folder's newest one that loads (``model.zip``, then the
-    checkpoints, most steps first). Loading unpickles code stored in the file: load only models you trust.
+def load_run_model(path: str | Path, device: str = "cpu") -> tuple[BaseAlgorithm, dict[str, Any], str]:
+    """Load a model: a shipped one (``pretrained:NAME``), a ``.zip``, or a run folder's newest one
+    that loads (``model.zip``, then the checkpoints, most steps first). Loading unpickles code stored
+    in the file: load only models you trust.
 
-    :param path: a run folder or a model ``.zip`` (its folder's ``run.json`` gives algo and env).
+    :param path: ``pretrained:NAME``, a run folder or a model ``.zip`` (its folder's ``run.json``
+        gives algo and env).
+    :param device: where the model goes (``cpu``, ``cuda``, ``auto``), whichever it was trained on.
     :return: (model, env kwargs, env id).
     """
-    path = Path(path)
-    run_dir = path if path.is_dir() else path.parent
-    if path.is_dir():
-        final = [run_dir / FINAL_MODEL] if (run_dir / FINAL_MODEL).exists() else []
-        candidates = final + checkpoints_newest_first(run_dir / "checkpoints")
-        if not candidates:
-            raise ValueError(f"{run_dir} holds no {FINAL_MODEL} and no checkpoint.")
-    elif path.exists():
-        candidates = [path]
+    check_device(device)
+    if str(path).startswith(pretrained.PREFIX):
+        entry = pretrained.pretrained_entry(str(path))
+        candidates = [pretrained.FOLDER / entry["file"]]
+        algo, env_kwargs, env_id = entry["algo"], dict(entry["env_kwargs"]), entry["env_id"]
     else:
-        raise ValueError(f"No model at {path}.")
-    settings = read_settings(run_dir)
-    if settings is not None:
-        algo, env_kwargs, env_id = settings.algo, env_kwargs_of(settings), settings.env_id
-    else:
-        algo, env_id = "ppo_lstm", "ObjectNav-IOM-v0"
-        env_kwargs = dict(ENV_IDS[env_id])
+        candidates = _model_files(Path(path))
+        run_dir = Path(path) if Path(path).is_dir() else Path(path).parent
+        settings = read_settings(run_dir)
+        if settings is not None:
+            algo, env_kwargs, env_id = settings.algo, env_kwargs_of(settings), settings.env_id
+        else:
+            algo, env_id = "ppo_lstm", "ObjectNav-IOM-v0"
+            env_kwargs = dict(ENV_IDS[env_id])
     model, _ = load_first_valid(
         candidates,
-        lambda candidate: ALGOS[algo].load(candidate, device="cpu"),
+        lambda candidate: ALGOS[algo].load(candidate, device=device),
         f"a {ALGOS[algo].__name__} model (a damaged file, or a model of another algo)",
     )
     return model, env_kwargs, env_id
+
+
+def _model_files(path: Path) -> list[Path]:
+    """The model files to try for a run folder or a ``.zip``, the preferred first."""
+    if path.is_dir():
+        final = [path / FINAL_MODEL] if (path / FINAL_MODEL).exists() else []
+        candidates = final + checkpoints_newest_first(path / "checkpoints")
+        if not candidates:
+            raise ValueError(f"{path} holds no {FINAL_MODEL} and no checkpoint.")
+        return candidates
+    if path.exists():
+        return [path]
+    raise ValueError(f"No model at {path}.")

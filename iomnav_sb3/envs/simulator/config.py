@@ -42,8 +42,8 @@ class SimulatorConfig:
         object.__setattr__(self, "horizons", checked_horizons(self.horizons))
         positive = ("visibility_distance", "camera_height", "field_of_view", "max_depth", "detection_range")
         for name in positive:
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}.")
+            if not 0 < getattr(self, name) < float("inf"):
+                raise ValueError(f"{name} must be a positive finite number, got {getattr(self, name)!r}.")
         if (
             isinstance(self.image_rays, bool)
             or not isinstance(self.image_rays, (int, np.integer))
