@@ -1,11 +1,15 @@
 """One-time conversions of the committed run folders under ``results/`` to the current formats.
 
 Run from the repository root: ``python scripts/convert_committed_runs.py [results]``. Each conversion
-rewrites only what changed (the ``data`` member of a ``model.zip``; the weights are left byte for
-byte), through a temporary file, and is a no-op on a run already converted.
+changes only what it names (a key of ``run.json``, or of the ``data`` member of a model zip: the
+other members, the weights among them, are copied byte for byte, so the figures the folders were
+evaluated to do not change), writes through a temporary file, and does nothing to a folder already
+converted.
 
-* extractor kwargs: ``obstacle_memory="iom", iom_encoding="paper"`` became ``obstacle_memory="iom_paper"``
-  when the extractor's parts became registries (an option that only meant something beside another).
+* No machine paths: ``run.json``'s ``run_dir`` and a model's ``tensorboard_log`` held the run
+  folder's absolute path; both are dropped.
+* Extractor kwargs: ``obstacle_memory="iom", iom_encoding="paper"`` became ``obstacle_memory="iom_paper"``
+  when the extractor's parts became registries.
 """
 
 from __future__ import annotations
@@ -16,38 +20,59 @@ import zipfile
 from pathlib import Path
 from typing import Any
 
-from iomnav_sb3.files import atomic_path
+from iomnav_sb3.files import atomic_path, write_text_atomic
+
+
+def drop_run_dir(settings: dict[str, Any]) -> bool:
+    """Drop the absolute ``run_dir`` of a ``run.json``; whether anything changed."""
+    return settings.pop("run_dir", None) is not None
+
+
+def drop_tensorboard_log(data: dict[str, Any]) -> bool:
+    """Drop the absolute ``tensorboard_log`` of a model's data; whether anything changed."""
+    return data.pop("tensorboard_log", None) is not None
 
 
 def extractor_kwargs_as_registry_names(data: dict[str, Any]) -> bool:
     """Rename the paper's IOM encoding in a model's stored policy kwargs; whether anything changed."""
     kwargs = data.get("policy_kwargs", {}).get("features_extractor_kwargs", {})
     encoding = kwargs.pop("iom_encoding", None)
-    if encoding is None:
-        return False
     if encoding == "paper":
         kwargs["obstacle_memory"] = "iom_paper"
+    return encoding is not None
+
+
+RUN_FILE_CONVERSIONS = (drop_run_dir,)
+MODEL_CONVERSIONS = (drop_tensorboard_log, extractor_kwargs_as_registry_names)
+
+
+def convert_run_file(path: Path) -> bool:
+    """Apply every ``run.json`` conversion to ``path``; whether it changed."""
+    settings = json.loads(path.read_text())
+    if not any([convert(settings) for convert in RUN_FILE_CONVERSIONS]):
+        return False
+    write_text_atomic(path, json.dumps(settings, indent=1))
     return True
-
-
-CONVERSIONS = (extractor_kwargs_as_registry_names,)
 
 
 def convert_model(path: Path) -> bool:
-    """Apply every conversion to the ``data`` member of the model zip at ``path``; whether it changed."""
-    with zipfile.ZipFile(path) as archive:
-        data = json.loads(archive.read("data"))
-        if not any([convert(data) for convert in CONVERSIONS]):
+    """Apply every model conversion to the ``data`` member of the model zip at ``path``; whether it changed."""
+    with zipfile.ZipFile(path) as source:
+        data = json.loads(source.read("data"))
+        if not any([convert(data) for convert in MODEL_CONVERSIONS]):
             return False
-        members = {info: archive.read(info) for info in archive.infolist()}
-    with atomic_path(path) as partial, zipfile.ZipFile(partial, "w") as rewritten:
-        for info, content in members.items():
-            rewritten.writestr(info, json.dumps(data, indent=4) if info.filename == "data" else content)
+        with atomic_path(path) as partial, zipfile.ZipFile(partial, "w") as target:
+            for info in source.infolist():
+                content = json.dumps(data, indent=4).encode() if info.filename == "data" else source.read(info)
+                target.writestr(info, content)
     return True
 
 
+def main(root: Path) -> None:
+    settings = [path for path in sorted(root.rglob("run.json")) if convert_run_file(path)]
+    models = [path for path in sorted(root.rglob("*.zip")) if convert_model(path)]
+    print(f"{len(settings)} run.json and {len(models)} model files converted under {root}")
+
+
 if __name__ == "__main__":
-    root = Path(sys.argv[1] if len(sys.argv) > 1 else "results")
-    for model in sorted(root.rglob("model.zip")):
-        if convert_model(model):
-            print(f"Converted {model}")
+    main(Path(sys.argv[1] if len(sys.argv) > 1 else "results"))

@@ -315,7 +315,7 @@ def test_step_after_the_end_is_refused_until_reset():
         ({"confidence_noise": -1}, "confidence_noise .* must be >= 0"),
         ({"confidence_noise": float("nan")}, "confidence_noise .* must be >= 0"),
         ({"image_rays": 2.5}, "image_rays must be a whole number"),
-        ({"max_depth": float("inf") * 0}, "max_depth must be positive"),
+        ({"max_depth": float("inf") * 0}, "max_depth must be a positive"),
     ],
 )
 def test_bad_env_arguments_are_refused_up_front(kwargs, message):

@@ -182,7 +182,7 @@ def test_cli_train_evaluate_plot(tmp_path, capsys):
         "collisions_by_room_type.png",
         "attention_by_age.png",
     }
-    assert any(p.name.startswith("trajectory_FloorPlan4") for p in plots.glob("*.png"))
+    assert any(p.name.startswith("trajectory_") and "_FloorPlan4" in p.name for p in plots.glob("*.png"))
     assert main(["evaluate", str(tmp_path / "missing")]) == 2
 
 

@@ -16,6 +16,7 @@ import numpy as np
 
 from iomnav_sb3.constants import MOVE_AHEAD, NUM_CATEGORIES, NUM_MOTION_ACTIONS
 from iomnav_sb3.envs.offline.export import write_offline_scene
+from iomnav_sb3.envs.options import from_options
 from iomnav_sb3.envs.scene_graph import SceneGraph
 from iomnav_sb3.envs.thor.runtime import ThorConfig
 from iomnav_sb3.envs.thor.scene import ThorScene, ThorSceneLoader
@@ -75,7 +76,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--platform", choices=("Linux64", "CloudRendering"), help="platform of the cached build")
     parser.add_argument("--x-display", help="X display for Linux64, e.g. :0 (default $DISPLAY)")
     parser.add_argument(
-        "--no-display-check", action="store_true", help="skip the X display check (players that need none)"
+        "--no-display-check",
+        dest="require_display",
+        action="store_false",
+        help="skip the X display check (players that need none)",
     )
     parser.add_argument("--encoder", choices=("fallback", "resnet18"), default="fallback")
     parser.add_argument("--resnet-weights", help="local ResNet18 state-dict file for --encoder resnet18")
@@ -86,22 +90,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--height", type=int, default=ThorConfig.height, help="frame height in pixels")
     parser.add_argument("--start-timeout", type=float, default=ThorConfig.start_timeout)
     parser.add_argument("--action-timeout", type=float, default=ThorConfig.action_timeout)
-    args = parser.parse_args(argv)
-    config = ThorConfig(
-        local_executable_path=args.local_executable_path,
-        platform=args.platform,
-        x_display=args.x_display,
-        require_display=not args.no_display_check,
-        width=args.width,
-        height=args.height,
-        encoder=args.encoder,
-        resnet_weights=args.resnet_weights,
-        image=args.image,
-        start_timeout=args.start_timeout,
-        action_timeout=args.action_timeout,
-    )
-    for name in args.scene:
-        print(f"{name}: wrote {crawl(name, args.out, config)}")
+    args = vars(parser.parse_args(argv))
+    scenes, out = args.pop("scene"), args.pop("out")
+    config = from_options(ThorConfig, args, "crawl-thor")  # every other argument is a ThorConfig field
+    for name in scenes:
+        print(f"{name}: wrote {crawl(name, out, config)}")
     return 0
 
 
