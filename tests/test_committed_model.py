@@ -1,0 +1,79 @@
+"""A committed model plays the same episodes as when the reference was written: the evaluation's
+per-episode results, the learner episodes a DAgger round collects, and the expert episodes of imitation.
+
+The reference (``tests/data/committed_model_episodes.json``) was written by the code of the commit it
+names; rewrite it only for a change meant to alter behaviour:
+
+    PYTHONPATH=$PWD python tests/test_committed_model.py --write
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+MODEL = ROOT / "results" / "dagger" / "runs" / "full_seed0" / "model.zip"
+REFERENCE = Path(__file__).parent / "data" / "committed_model_episodes.json"
+PER_ROOM_TYPE = 8  # evaluation episodes per room type (seed 0, test split)
+LEARNER_EPISODES = 12
+EXPERT_EPISODES = 6
+
+
+def _digest(episodes: list[tuple[dict[str, np.ndarray], np.ndarray]]) -> list[dict[str, Any]]:
+    """Each episode's labels and a hash of its observations (exact bytes)."""
+    rows = []
+    for observations, labels in episodes:
+        digest = hashlib.sha256()
+        for key in sorted(observations):
+            digest.update(np.ascontiguousarray(observations[key]).tobytes())
+        rows.append({"labels": labels.tolist(), "observations_sha256": digest.hexdigest()})
+    return rows
+
+
+def played_episodes() -> dict[str, Any]:
+    """What the committed model does on a short evaluation and a DAgger collection, and the expert's episodes."""
+    from iomnav_sb3.envs import ObjectNavEnv
+    from iomnav_sb3.evaluation import ModelAgent, evaluate
+    from iomnav_sb3.training.imitation import ImitationConfig, collect_expert_episodes, collect_learner_episodes
+    from iomnav_sb3.training.trainer import load_run_model
+
+    model, env_kwargs, _ = load_run_model(MODEL)
+    report = evaluate(lambda: ModelAgent(model), per_room_type=PER_ROOM_TYPE, repeats=1, env_kwargs=env_kwargs)
+    learner_envs = [ObjectNavEnv(**env_kwargs) for _ in range(4)]
+    learner = collect_learner_episodes(model.policy, learner_envs, LEARNER_EPISODES, seed=123)
+    expert = collect_expert_episodes(ObjectNavEnv(**env_kwargs), ImitationConfig(episodes=EXPERT_EPISODES, seed=5))
+    return {"evaluation": report["runs"][0]["episodes"], "learner": _digest(learner), "expert": _digest(expert)}
+
+
+@pytest.fixture(scope="module")
+def played() -> dict[str, Any]:
+    return played_episodes()
+
+
+@pytest.fixture(scope="module")
+def reference() -> dict[str, Any]:
+    return json.loads(REFERENCE.read_text())
+
+
+@pytest.mark.parametrize("part", ["evaluation", "learner", "expert"])
+def test_committed_model_plays_the_reference_episodes(played, reference, part):
+    assert len(played[part]) == len(reference[part])
+    for index, (got, expected) in enumerate(zip(played[part], reference[part])):
+        assert got == expected, f"{part} episode {index} differs"
+
+
+if __name__ == "__main__" and sys.argv[1:] == ["--write"]:
+    import subprocess
+
+    commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=ROOT).stdout.strip()
+    data = {"written_by_commit": commit, **played_episodes()}
+    REFERENCE.parent.mkdir(exist_ok=True)
+    REFERENCE.write_text(json.dumps(data, indent=1) + "\n")
+    print(f"wrote {REFERENCE.relative_to(ROOT)} ({len(data['evaluation'])} evaluation episodes)")
