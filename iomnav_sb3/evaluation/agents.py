@@ -10,6 +10,7 @@ from typing import Protocol
 
 import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.policies import BasePolicy
 
 from iomnav_sb3.constants import IOM_CODES, REFERENCE_AGENTS
 from iomnav_sb3.envs import ObjectNavEnv
@@ -49,9 +50,9 @@ class OracleAgent:
 
 
 class ModelAgent:
-    """A trained SB3 model (recurrent or not), deterministic by default.
+    """A trained SB3 model or policy (recurrent or not), deterministic by default.
 
-    :param model: the model.
+    :param model: the model, or its policy (anything with SB3's ``predict``).
     :param name: the name its reports carry.
     :param deterministic: most likely actions (the paper's protocol) or sampled ones.
     :param zero_iom_codes: show the model IOM rows with their heading codes zeroed (positions kept): with
@@ -59,7 +60,11 @@ class ModelAgent:
     """
 
     def __init__(
-        self, model: BaseAlgorithm, name: str = "model", deterministic: bool = True, zero_iom_codes: bool = False
+        self,
+        model: BaseAlgorithm | BasePolicy,
+        name: str = "model",
+        deterministic: bool = True,
+        zero_iom_codes: bool = False,
     ) -> None:
         self.model, self.name, self.deterministic, self.zero_iom_codes = model, name, deterministic, zero_iom_codes
         self.state: tuple[np.ndarray, ...] | None = None

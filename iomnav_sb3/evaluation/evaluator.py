@@ -4,7 +4,7 @@ episodes and L* >= 5, per room type, collisions and seconds per episode."""
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -13,6 +13,7 @@ from iomnav_sb3.envs import ObjectNavEnv
 from iomnav_sb3.envs.metrics import ENDINGS, summarize
 from iomnav_sb3.evaluation.agents import Agent
 from iomnav_sb3.evaluation.episodes import EPISODES_PER_ROOM_TYPE, EpisodeSpec, evaluation_episodes, protocol_env_kwargs
+from iomnav_sb3.evaluation.playing import play_episodes
 
 METRIC_KEYS = (
     "sr",
@@ -41,34 +42,11 @@ def run_episodes(
     envs = [
         ObjectNavEnv(scenes=scenes, **protocol_env_kwargs(env_kwargs)) for _ in range(min(batch_size, len(episodes)))
     ]
-    queue: Iterator[tuple[int, EpisodeSpec]] = iter(enumerate(episodes))
-    assigned: list[int | None] = [None] * len(envs)
-    observations: list[dict[str, np.ndarray]] = [{} for _ in envs]
-    starts = np.ones(len(envs), dtype=bool)
-    results: list[dict[str, Any]] = []
-
-    def start_next(slot: int) -> None:
-        item = next(queue, None)
-        assigned[slot] = None if item is None else item[0]
-        if item is not None:
-            observations[slot], _ = envs[slot].reset(options=item[1].reset_options())
-            starts[slot] = True
-
-    for slot in range(len(envs)):
-        start_next(slot)
-    while any(index is not None for index in assigned):
-        batch = {key: np.stack([obs[key] for obs in observations]) for key in observations[0]}
-        actions = agent.act(batch, starts.copy(), envs)
-        starts[:] = False
-        for slot, env in enumerate(envs):
-            if assigned[slot] is None:
-                continue  # idle slot: its observation only pads the batch
-            observations[slot], _, terminated, truncated, info = env.step(int(actions[slot]))
-            if terminated or truncated:
-                results.append({**info["episode_metrics"], "index": assigned[slot]})
-                if progress is not None:
-                    progress(1)
-                start_next(slot)
+    results = []
+    for played in play_episodes(agent, envs, [{"options": e.reset_options()} for e in episodes]):
+        results.append({**played.info["episode_metrics"], "index": played.index})
+        if progress is not None:
+            progress(1)
     return sorted(results, key=lambda r: r["index"])
 
 

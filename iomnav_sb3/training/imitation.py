@@ -29,6 +29,8 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 
 from iomnav_sb3.constants import DONE, MOVE_AHEAD, NUM_MOTION_ACTIONS
 from iomnav_sb3.envs import ObjectNavEnv
+from iomnav_sb3.evaluation.agents import Agent, ModelAgent
+from iomnav_sb3.evaluation.playing import play_episodes
 from iomnav_sb3.policies import IOMLstmPolicy, SequenceBatch
 
 
@@ -80,33 +82,55 @@ def episode_seed(config: ImitationConfig, index: int) -> int:
     return config.seed * 1_000_003 + index
 
 
+class ExploringExpert:
+    """The expert of the imitation episodes, as an :class:`~iomnav_sb3.evaluation.agents.Agent`: the optimal
+    action, except a blocked MoveAhead with probability ``bump`` where the agent faces an obstacle, else a
+    random motion action with probability ``exploration``.
+
+    :param config: its ``bump`` and ``exploration``.
+    :param rng: the draws, in env order at every step (so the episodes depend on the batch: play one env).
+    """
+
+    name = "exploring_expert"
+
+    def __init__(self, config: ImitationConfig, rng: np.random.Generator) -> None:
+        self.config, self.rng = config, rng
+
+    def act(
+        self, observations: dict[str, np.ndarray], episode_starts: np.ndarray, envs: list[ObjectNavEnv]
+    ) -> np.ndarray:
+        return np.array([self._action(env) for env in envs])
+
+    def _action(self, env: ObjectNavEnv) -> int:
+        blocked_ahead = env.scene.transition(env.state, MOVE_AHEAD) == env.state
+        if blocked_ahead and self.rng.random() < self.config.bump:
+            return MOVE_AHEAD
+        if self.rng.random() < self.config.exploration:
+            return int(self.rng.integers(NUM_MOTION_ACTIONS))
+        return env.optimal_action()
+
+
+def labelled_episodes(
+    agent: Agent, envs: list[ObjectNavEnv], seeds: list[int], progress: Callable[[int], None] | None = None
+) -> list[Episode]:
+    """Episodes played by ``agent`` (``envs`` acting as one batch), reset with ``seeds`` in list order, every
+    step labelled with the optimal action from where the agent is."""
+    episodes: list[Episode | None] = [None] * len(seeds)
+    for played in play_episodes(
+        agent, envs, [{"seed": seed} for seed in seeds], record=True, label=ObjectNavEnv.optimal_action
+    ):
+        episodes[played.index] = (played.observations, played.labels)
+        if progress is not None:
+            progress(1)
+    return episodes  # type: ignore[return-value]
+
+
 def collect_expert_episodes(
     env: ObjectNavEnv, config: ImitationConfig, progress: Callable[[int], None] | None = None
 ) -> list[Episode]:
     """Roll out the exploring expert for ``config.episodes`` episodes."""
-    rng = np.random.default_rng(config.seed)
-    episodes = []
-    for index in range(config.episodes):
-        observation, _ = env.reset(seed=episode_seed(config, index))
-        observations, labels = [], []
-        while True:
-            label = env.optimal_action()
-            observations.append(observation)
-            labels.append(label)
-            blocked_ahead = env.scene.transition(env.state, MOVE_AHEAD) == env.state
-            if blocked_ahead and rng.random() < config.bump:
-                action = MOVE_AHEAD
-            elif rng.random() < config.exploration:
-                action = int(rng.integers(NUM_MOTION_ACTIONS))
-            else:
-                action = label
-            observation, _, terminated, truncated, _ = env.step(action)
-            if terminated or truncated:
-                break
-        episodes.append(({key: np.stack([o[key] for o in observations]) for key in observations[0]}, np.array(labels)))
-        if progress is not None:
-            progress(1)
-    return episodes
+    expert = ExploringExpert(config, np.random.default_rng(config.seed))
+    return labelled_episodes(expert, [env], [episode_seed(config, index) for index in range(config.episodes)], progress)
 
 
 def collect_learner_episodes(
@@ -115,34 +139,7 @@ def collect_learner_episodes(
     """Roll out ``policy``'s most likely actions for ``episodes`` episodes (``envs`` acting as one batch),
     every step labelled with the optimal action; episode ``i`` is reset with seed ``seed + i`` and is
     the ``i``-th of the list returned."""
-    envs = envs[:episodes]
-    collected: dict[int, Episode] = {}
-    assigned: list[int | None] = list(range(len(envs)))  # the episode each env plays; None: idle
-    observations = [env.reset(seed=seed + i)[0] for i, env in enumerate(envs)]
-    steps: list[list[dict[str, np.ndarray]]] = [[] for _ in envs]
-    labels: list[list[int]] = [[] for _ in envs]
-    starts = np.ones(len(envs), dtype=bool)
-    started, state = len(envs), None
-    while any(index is not None for index in assigned):
-        batch = {key: np.stack([obs[key] for obs in observations]) for key in observations[0]}
-        actions, state = policy.predict(batch, state=state, episode_start=starts.copy(), deterministic=True)
-        starts[:] = False
-        for slot, env in enumerate(envs):
-            if assigned[slot] is None:
-                continue  # idle slot: its observation only pads the batch
-            steps[slot].append(observations[slot])
-            labels[slot].append(env.optimal_action())
-            observations[slot], _, terminated, truncated, _ = env.step(int(actions[slot]))
-            if not (terminated or truncated):
-                continue
-            stacked = {key: np.stack([o[key] for o in steps[slot]]) for key in steps[slot][0]}
-            collected[assigned[slot]] = (stacked, np.array(labels[slot]))
-            steps[slot], labels[slot] = [], []
-            assigned[slot] = started if started < episodes else None
-            if assigned[slot] is not None:
-                observations[slot], _ = env.reset(seed=seed + started)
-                starts[slot], started = True, started + 1
-    return [collected[i] for i in range(episodes)]
+    return labelled_episodes(ModelAgent(policy, "learner"), envs, [seed + i for i in range(episodes)])
 
 
 def dagger_round_episodes(
