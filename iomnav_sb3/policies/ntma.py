@@ -16,7 +16,8 @@ from iomnav_sb3.policies.target_embedding import TargetEmbedding
 _MASKED_SCORE = 1e9  # subtracted from the scores of empty rows: finite, so an empty memory stays NaN-free
 # Memory cells in a batch (samples x rows) above which only the samples with a filled row, up to the last
 # row filled in any, are computed (the others give zeros and zero gradients): finding them costs ~10 small
-# operations, worth it on training batches (train() 6-8% faster), not on rollout steps.
+# operations, worth it on training batches (train() 6-8% faster), not on rollout steps. Forward-only passes
+# never trim: their shapes then follow the inputs' alone, as a traced step needs (policies/traced.py).
 TRIM_ABOVE = 1024
 
 
@@ -72,7 +73,7 @@ class NTMA(ExtractorPart):
 
     def forward(self, memory: th.Tensor, mask: th.Tensor, pose: th.Tensor, goal: th.Tensor) -> th.Tensor:
         batch, size = mask.shape
-        if batch * size <= TRIM_ABOVE:
+        if batch * size <= TRIM_ABOVE or not th.is_grad_enabled():
             features, weights = self._aggregate(memory, mask, pose, goal)
             self.last_attention = weights.detach()
             return features

@@ -18,6 +18,7 @@ from iomnav_sb3.policies.extractor import IOMNavExtractor
 from iomnav_sb3.policies.inference import FastPredictMixin
 from iomnav_sb3.policies.layers import lstm_step
 from iomnav_sb3.policies.sequences import SequenceBatch
+from iomnav_sb3.policies.traced import traced_call
 
 
 class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
@@ -80,19 +81,25 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
         """As the parent (RecurrentPPO's rollout steps), without distribution objects for Discrete actions."""
         if not self._discrete:
             return super().forward(obs, lstm_states, episode_starts, deterministic)
+        logits, values, states_pi, states_vf = self._step("_rollout_step", obs, lstm_states, episode_starts)
+        actions, log_prob = categorical_actions(logits, deterministic)
+        return actions, values, log_prob, RNNStates(states_pi, states_vf)
+
+    def _rollout_step(
+        self, obs: dict[str, th.Tensor], lstm_states: RNNStates, episode_starts: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor, tuple[th.Tensor, th.Tensor], tuple[th.Tensor, th.Tensor]]:
+        """Action logits, values and the actor's and critic's LSTM states of a rollout step."""
+        pi_states, vf_states = lstm_states  # by position: a trace passes a plain tuple
         pi_features, vf_features = self._features(obs)
-        latent_pi, states_pi = self._process_sequence(pi_features, lstm_states.pi, episode_starts, self.lstm_actor)
+        latent_pi, states_pi = self._process_sequence(pi_features, pi_states, episode_starts, self.lstm_actor)
         if self.lstm_critic is not None:
-            latent_vf, states_vf = self._process_sequence(vf_features, lstm_states.vf, episode_starts, self.lstm_critic)
+            latent_vf, states_vf = self._process_sequence(vf_features, vf_states, episode_starts, self.lstm_critic)
         elif self.shared_lstm:  # the actor's LSTM, without gradient into it
             latent_vf, states_vf = latent_pi.detach(), (states_pi[0].detach(), states_pi[1].detach())
         else:
             latent_vf, states_vf = self.critic(vf_features), states_pi
-        actions, log_prob = categorical_actions(
-            self.action_net(self.mlp_extractor.forward_actor(latent_pi)), deterministic
-        )
-        values = self.value_net(self.mlp_extractor.forward_critic(latent_vf))
-        return actions, values, log_prob, RNNStates(states_pi, states_vf)
+        logits = self.action_net(self.mlp_extractor.forward_actor(latent_pi))
+        return logits, self.value_net(self.mlp_extractor.forward_critic(latent_vf)), states_pi, states_vf
 
     def evaluate_actions(  # type: ignore[override]
         self,
@@ -135,11 +142,31 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
         """As the parent (``predict``'s step), without distribution objects for Discrete actions."""
         if not self._discrete:
             return super()._predict(observation, lstm_states, episode_starts, deterministic)
+        logits, lstm_states = self._step("_decision_step", observation, lstm_states, episode_starts)
+        return draw_categorical(logits, deterministic), lstm_states
+
+    def _decision_step(
+        self, observation: dict[str, th.Tensor], lstm_states: tuple[th.Tensor, th.Tensor], episode_starts: th.Tensor
+    ) -> tuple[th.Tensor, tuple[th.Tensor, th.Tensor]]:
+        """Action logits and the actor's LSTM states of a ``predict`` step."""
         features = self._features(observation)[0]
         latent_pi, lstm_states = self._process_sequence(features, lstm_states, episode_starts, self.lstm_actor)
-        return draw_categorical(
-            self.action_net(self.mlp_extractor.forward_actor(latent_pi)), deterministic
-        ), lstm_states
+        return self.action_net(self.mlp_extractor.forward_actor(latent_pi)), lstm_states
+
+    def _step(self, name: str, obs: dict[str, th.Tensor], lstm_states: Any, episode_starts: th.Tensor) -> Any:
+        """``self.<name>(obs, lstm_states, episode_starts)``, by its trace (:mod:`~iomnav_sb3.policies.traced`)
+        for a forward-only step of one row per sequence in evaluation mode; eagerly otherwise, or where the
+        trace's logits are not finite (so the eager step's checks name the problem)."""
+        batch, hidden = (
+            episode_starts.shape[0],
+            lstm_states[0][0] if isinstance(lstm_states, RNNStates) else lstm_states[0],
+        )
+        if self.training or th.is_grad_enabled() or not isinstance(obs, dict) or hidden.shape[1] != batch:
+            return getattr(self, name)(obs, lstm_states, episode_starts)
+        outputs = traced_call(self, name, batch, obs, lstm_states, episode_starts)
+        if not th.isfinite(outputs[0].sum()):
+            return getattr(self, name)(obs, lstm_states, episode_starts)
+        return outputs
 
     def _features(self, obs: dict[str, th.Tensor]) -> tuple[th.Tensor, th.Tensor]:
         """(actor features, critic features), as ``extract_features`` gives them."""

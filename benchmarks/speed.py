@@ -1,0 +1,185 @@
+"""Every speed figure of the project in one run, each against its baseline measured in the same run.
+
+* Training: ``train_speed.py`` with short and with long episodes (ours against stock RecurrentPPO at our
+  architecture, stock RecurrentPPO's default policy and PPO, all in that same run).
+* Inference at batch 1 (ms per decision, median over whole episodes), evaluation (seconds per episode
+  over the quick run's 200 test episodes), one imitation epoch (episodes/s), one DAgger round (learner
+  episodes collected, then its epochs over all episodes so far; seconds), and with ``--headline`` the
+  results/dagger recipe at a tenth of its size (seconds of ``iomnav train``): each measured for this tree
+  and for the ``--baseline`` commit (its ``iomnav_sb3`` exported by ``git archive``), the two taking turns
+  in fresh processes, round by round, so that both see the same load; medians over the rounds.
+
+The inference, evaluation and DAgger figures use the committed model results/dagger/runs/full_seed0
+(a trained agent: its episodes, memories and lengths are what an evaluation and a DAgger round meet).
+
+    python benchmarks/speed.py --baseline fa81fd1            # every figure (about 15 min on 2 idle cores)
+    python benchmarks/speed.py --baseline fa81fd1 --only imitation dagger --rounds 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+MODEL = ROOT / "results" / "dagger" / "runs" / "full_seed0" / "model.zip"
+FIGURES = ("inference", "evaluation", "imitation", "dagger", "headline")
+HIGHER_IS_BETTER = {"imitation"}
+UNITS = {
+    "inference": "ms per decision (batch 1)",
+    "evaluation": "s per episode (200 test episodes)",
+    "imitation": "episodes/s (one epoch over 1,000 expert episodes)",
+    "dagger": "s per DAgger round (300 learner episodes, 2 epochs over 1,300)",
+    "headline": "s of the results/dagger recipe at a tenth of its size",
+}
+WORKER_TIMEOUT = 1200  # seconds for one measurement; a hung worker stops the run with a message
+
+
+def measure(figure: str) -> float:
+    """One measurement of ``figure`` with the ``iomnav_sb3`` this process imports."""
+    import numpy as np
+    import torch as th
+
+    th.set_num_threads(1)
+    from iomnav_sb3.envs import ObjectNavEnv
+    from iomnav_sb3.evaluation import ModelAgent, evaluate
+    from iomnav_sb3.training.imitation import (
+        ImitationConfig,
+        collect_expert_episodes,
+        collect_learner_episodes,
+        pretrain,
+    )
+    from iomnav_sb3.training.trainer import load_run_model
+
+    model, env_kwargs, _ = load_run_model(MODEL)
+    if figure == "inference":
+        return _inference_ms(model, ObjectNavEnv(**env_kwargs), np)
+    if figure == "evaluation":
+        evaluate(lambda: ModelAgent(model), per_room_type=2, repeats=1, env_kwargs=env_kwargs)  # warm-up
+        report = evaluate(lambda: ModelAgent(model), per_room_type=50, repeats=1, env_kwargs=env_kwargs)
+        return report["mean"]["seconds_per_episode"]
+    config = ImitationConfig(episodes=1000, epochs=1, seed=0)
+    episodes = collect_expert_episodes(ObjectNavEnv(**env_kwargs), config)
+    pretrain(model.policy, episodes[:64], config)  # warm-up
+    begin = time.perf_counter()
+    if figure == "imitation":
+        pretrain(model.policy, episodes, config)
+        return len(episodes) / (time.perf_counter() - begin)
+    envs = [ObjectNavEnv(**env_kwargs) for _ in range(16)]
+    episodes.extend(collect_learner_episodes(model.policy, envs, 300, seed=10_000))
+    pretrain(model.policy, episodes, ImitationConfig(episodes=1000, epochs=2, seed=1))
+    return time.perf_counter() - begin
+
+
+def _inference_ms(model, env, np) -> float:
+    """Median over 10 episodes of the mean wall time of one deterministic batch-1 ``predict`` (recurrent
+    state carried), on the episode's observations recorded beforehand."""
+    means = []
+    for episode in range(10):
+        obs, _ = env.reset(seed=episode)
+        observations, state, done = [], None, False
+        while not done:
+            observations.append(obs)
+            start = np.array([len(observations) == 1])
+            action, state = model.predict(obs, state=state, episode_start=start, deterministic=True)
+            obs, _, terminated, truncated, _ = env.step(int(action))
+            done = terminated or truncated
+        state, begin = None, time.perf_counter()
+        for step, obs in enumerate(observations):
+            _, state = model.predict(obs, state=state, episode_start=np.array([step == 0]), deterministic=True)
+        means.append((time.perf_counter() - begin) / len(observations) * 1e3)
+    return float(np.median(means))
+
+
+def headline_seconds(out: Path) -> float:
+    """Seconds of the results/dagger recipe (run.json of full_seed0) at a tenth of its size."""
+    command = [
+        *(sys.executable, "-m", "iomnav_sb3.cli", "train", "--out", str(out), "--conf-file", "ablations/full.yml"),
+        *("--timesteps", "30000", "--imitation-episodes", "800", "--imitation-epochs", "30", "--no-progress"),
+        *("--dagger-rounds", "3", "--dagger-episodes", "150", "--dagger-epochs", "8"),
+    ]
+    begin = time.perf_counter()
+    subprocess.run(command, check=True, capture_output=True, timeout=WORKER_TIMEOUT)
+    return time.perf_counter() - begin
+
+
+def run_worker(figure: str, source: Path) -> float:
+    """``figure`` measured in a fresh process importing the ``iomnav_sb3`` under ``source``."""
+    env = {**os.environ, "PYTHONPATH": str(source), "OMP_NUM_THREADS": "1"}
+    with tempfile.TemporaryDirectory() as out:
+        command = [sys.executable, __file__, "--worker", figure, "--worker-out", out]
+        try:
+            done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=WORKER_TIMEOUT)
+        except subprocess.TimeoutExpired:
+            sys.exit(f"The {figure} measurement of {source} ran over {WORKER_TIMEOUT} s; is the machine overloaded?")
+    if done.returncode:
+        sys.exit(f"The {figure} measurement of {source} failed:\n{done.stderr[-3000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])["value"]
+
+
+def export_baseline(ref: str, into: Path) -> Path:
+    """``ref``'s ``iomnav_sb3`` exported into ``into`` (the folder to put on PYTHONPATH)."""
+    archive = subprocess.run(["git", "archive", ref, "iomnav_sb3"], cwd=ROOT, capture_output=True, check=True)
+    subprocess.run(["tar", "-x", "-C", str(into)], input=archive.stdout, check=True)
+    return into
+
+
+def train_speed(long_episodes: bool, rounds: int) -> None:
+    """Print ``train_speed.py``'s figures (one torch thread), with short or long episodes."""
+    command = [sys.executable, str(ROOT / "benchmarks" / "train_speed.py"), "--threads", "1", "--rounds", str(rounds)]
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    output = subprocess.run(
+        command + ["--long-episodes"] * long_episodes, env=env, capture_output=True, text=True, timeout=3600
+    )
+    if output.returncode:
+        sys.exit(f"train_speed.py failed:\n{output.stderr[-3000:]}")
+    print(output.stdout, end="", flush=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--baseline", help="git commit to compare against (its iomnav_sb3, exported)")
+    parser.add_argument("--rounds", type=int, default=3, help="measurements per figure and tree, taken in turns")
+    parser.add_argument("--only", nargs="+", choices=("training", *FIGURES), help="figures to measure")
+    parser.add_argument("--headline", action="store_true", help="also the recipe at a tenth of its size (minutes)")
+    parser.add_argument("--worker", choices=FIGURES, help=argparse.SUPPRESS)
+    parser.add_argument("--worker-out", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.worker:
+        value = headline_seconds(Path(args.worker_out)) if args.worker == "headline" else measure(args.worker)
+        print(json.dumps({"value": value}))
+        return
+    figures = args.only or ["training", *FIGURES[:-1], *(["headline"] if args.headline else [])]
+    if "training" in figures:
+        for long_episodes in (False, True):
+            train_speed(long_episodes, max(args.rounds, 3))
+    compared = [figure for figure in figures if figure != "training"]
+    if not compared:
+        return
+    if not args.baseline:
+        sys.exit("--baseline is required for " + ", ".join(compared) + ": a git commit, e.g. --baseline main.")
+    with tempfile.TemporaryDirectory() as folder:
+        baseline = export_baseline(args.baseline, Path(folder))
+        for figure in compared:
+            values: dict[str, list[float]] = {"this tree": [], args.baseline: []}
+            for _ in range(args.rounds):
+                values["this tree"].append(run_worker(figure, ROOT))
+                values[args.baseline].append(run_worker(figure, baseline))
+            ours, theirs = (statistics.median(v) for v in values.values())
+            gain = ours / theirs if figure in HIGHER_IS_BETTER else theirs / ours
+            print(
+                f"{figure}: {ours:.4g} here, {theirs:.4g} at {args.baseline} ({UNITS[figure]}): {gain:.2f}x "
+                f"(rounds here {', '.join(f'{v:.4g}' for v in values['this tree'])})",
+                flush=True,
+            )
+
+
+if __name__ == "__main__":
+    main()
