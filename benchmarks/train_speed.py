@@ -7,7 +7,9 @@ comes from the smaller architecture).
 
 Every model trains on the same env with the same n_envs / n_steps / batch_size / n_epochs; each is timed
 over whole rollouts (collection + update) after a warm-up rollout per thread count, with the env's scenes compiled
-beforehand. Ours uses the FastSequenceBuffer callback, as zoo_configs/ppo_lstm.yml does. The models take
+beforehand. Ours uses the FastSequenceBuffer callback, as zoo_configs/ppo_lstm.yml does, and the VecEnv
+``iomnav train`` steps its envs with (InProcessVecEnv: SB3's DummyVecEnv without its deep copies); the
+others SB3's DummyVecEnv. The models take
 turns, one rollout each per round and thread count (the models are built once; the thread count is switched
 inside each round), and each one's median over the rounds is reported: a shared machine's speed drifts by
 tens of percent within minutes, and turns expose every model and thread count to the same drift (9 rounds:
@@ -37,10 +39,12 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import DummyVecEnv
 
 import iomnav_sb3  # noqa: F401  (registers the envs)
 from iomnav_sb3.constants import DONE, ROTATE_RIGHT
 from iomnav_sb3.policies import FastSequenceBuffer, IOMLstmPolicy, IOMMultiInputPolicy, IOMNavExtractor
+from iomnav_sb3.training.vec_env import InProcessVecEnv
 
 # sb3-contrib's policy built as IOMLstmPolicy's defaults build it
 OUR_ARCHITECTURE = dict(
@@ -102,34 +106,41 @@ def main() -> None:
     args = parser.parse_args()
     wrapper = NoDone if args.long_episodes else None
     hyper = dict(n_steps=args.n_steps, batch_size=args.batch_size, n_epochs=args.n_epochs, seed=0, device="cpu")
-    runs = {  # name: algorithm, policy, policy_kwargs, callback
+    runs = {  # name: algorithm, policy, policy_kwargs, callback, VecEnv class
         "stock RecurrentPPO(MultiInputLstmPolicy, our architecture)": (
             RecurrentPPO,
             "MultiInputLstmPolicy",
             OUR_ARCHITECTURE,
             None,
+            DummyVecEnv,
         ),
-        "stock RecurrentPPO(MultiInputLstmPolicy, default)": (RecurrentPPO, "MultiInputLstmPolicy", None, None),
-        "RecurrentPPO(IOMLstmPolicy)": (RecurrentPPO, IOMLstmPolicy, None, FastSequenceBuffer()),
-        "PPO(MultiInputPolicy)": (PPO, "MultiInputPolicy", None, None),
-        "PPO(IOMMultiInputPolicy)": (PPO, IOMMultiInputPolicy, None, None),  # same extractor, no LSTM
+        "stock RecurrentPPO(MultiInputLstmPolicy, default)": (
+            RecurrentPPO,
+            "MultiInputLstmPolicy",
+            None,
+            None,
+            DummyVecEnv,
+        ),
+        "RecurrentPPO(IOMLstmPolicy)": (RecurrentPPO, IOMLstmPolicy, None, FastSequenceBuffer(), InProcessVecEnv),
+        "PPO(MultiInputPolicy)": (PPO, "MultiInputPolicy", None, None, DummyVecEnv),
+        "PPO(IOMMultiInputPolicy)": (PPO, IOMMultiInputPolicy, None, None, DummyVecEnv),  # same extractor, no LSTM
     }
     gym.make(args.env).unwrapped.load_scenes()  # compile every scene once (cached per process)
     setting = f"n_envs={args.n_envs} n_steps={args.n_steps} batch_size={args.batch_size} n_epochs={args.n_epochs}"
     print(f"{args.env}{' without Done' if wrapper else ''}: {setting}")
     models = {}
-    for name, (algo, policy, policy_kwargs, _) in runs.items():
-        env = make_vec_env(args.env, n_envs=args.n_envs, seed=0, wrapper_class=wrapper)
+    for name, (algo, policy, policy_kwargs, _, vec_env_cls) in runs.items():
+        env = make_vec_env(args.env, n_envs=args.n_envs, seed=0, wrapper_class=wrapper, vec_env_cls=vec_env_cls)
         models[name] = algo(policy, env, policy_kwargs=policy_kwargs, **hyper)
     for threads in args.threads:  # a warm-up rollout per model and thread count
         th.set_num_threads(threads)
-        for name, (*_, callback) in runs.items():
+        for name, (*_, callback, _) in runs.items():
             rollout_seconds(models[name], callback)
     seconds: dict[tuple[int, str], list[float]] = {(threads, name): [] for threads in args.threads for name in runs}
     for _ in range(args.rounds):
         for threads in args.threads:
             th.set_num_threads(threads)
-            for name, (*_, callback) in runs.items():
+            for name, (*_, callback, _) in runs.items():
                 seconds[threads, name].append(rollout_seconds(models[name], callback))
     steps = args.n_steps * args.n_envs
     speeds = {key: steps / float(np.median(times)) for key, times in seconds.items()}

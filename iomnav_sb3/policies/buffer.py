@@ -20,7 +20,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecNormalize
 
 from iomnav_sb3.policies.recurrent import IOMLstmPolicy
-from iomnav_sb3.policies.sequences import LengthBuckets, SequenceBatch
+from iomnav_sb3.policies.sequences import SequenceBatch
 
 
 class PaddedDictRolloutBuffer(RecurrentDictRolloutBuffer):
@@ -114,12 +114,12 @@ class PaddedDictRolloutBuffer(RecurrentDictRolloutBuffer):
     ) -> dict[str, th.Tensor] | SequenceBatch:
         """The observations (from ``sources``) at the padded cells ``index`` (n_seq * max_length,), or, with
         ``sequence_batches``, those of the real cells (``valid``: (n_seq, max_length)) in bucket order."""
+        observations = {key: sources[f"obs/{key}"] for key in self.observations}
         if not self.sequence_batches:
-            return {key: sources[f"obs/{key}"].index_select(0, index) for key in self.observations}
+            return {key: source.index_select(0, index) for key, source in observations.items()}
         # Sequences are cut at episode starts, so each is one episode from its first row: buckets exist.
-        buckets = LengthBuckets.of(th.from_numpy(valid.ravel()).to(self.device), episode_starts, len(valid))
-        index = index.index_select(0, buckets.rows)
-        return SequenceBatch({key: sources[f"obs/{key}"].index_select(0, index) for key in self.observations}, buckets)
+        real = th.from_numpy(valid.ravel()).to(self.device)
+        return SequenceBatch.of_cells(observations, index, real, len(valid), episode_starts)
 
 
 class FastSequenceBuffer(BaseCallback):

@@ -32,7 +32,7 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
     Three passes differ from the parent's, with the same results (tested against it):
 
     * training (:meth:`evaluate_actions`) on a :class:`SequenceBatch` (from
-      :class:`~iomnav_sb3.policies.buffer.FastSequenceBuffer`, or :meth:`SequenceBatch.of_padded`) runs the
+      :class:`~iomnav_sb3.policies.buffer.FastSequenceBuffer`, or :meth:`SequenceBatch.of_cells`) runs the
       real rows only, the LSTM one call per group of sequences of similar length (RecurrentPPO pads its
       batches, often to more than half padding rows); a padded dict takes the parent's pass;
     * one-step sequences (rollout steps, ``predict``) run the LSTM by ``lstm_cell`` (:meth:`_process_sequence`);

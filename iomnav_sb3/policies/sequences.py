@@ -118,7 +118,7 @@ def grid_size(size: int) -> int:
 @dataclass(frozen=True)
 class SequenceBatch:
     """The real rows of a padded batch of sequences (RecurrentPPO's minibatches, imitation batches),
-    in the bucket order of ``buckets``: what :meth:`IOMLstmPolicy.evaluate_actions
+    in the bucket order of ``buckets`` (built by :meth:`of_cells`): what :meth:`IOMLstmPolicy.evaluate_actions
     <iomnav_sb3.policies.recurrent.IOMLstmPolicy.evaluate_actions>` takes for its fast pass.
 
     :param observations: each key's real rows, in bucket order.
@@ -129,13 +129,24 @@ class SequenceBatch:
     buckets: LengthBuckets
 
     @classmethod
-    def of_padded(cls, observations: dict[str, th.Tensor], mask: th.Tensor, n_seq: int) -> SequenceBatch:
-        """The batch of padded ``observations`` (n_seq * max_length rows, sequence-major) whose real rows
-        are ``mask`` (a prefix of each sequence, each sequence one episode from its first row on)."""
-        buckets = LengthBuckets.of(mask.bool(), mask.new_zeros(mask.shape), n_seq)
+    def of_cells(
+        cls,
+        sources: dict[str, th.Tensor],
+        cells: th.Tensor,
+        real: th.Tensor,
+        n_seq: int,
+        episode_starts: th.Tensor | None = None,
+    ) -> SequenceBatch:
+        """The batch of ``n_seq`` sequences whose padded cells (``n_seq * max_length``, sequence-major) are
+        the rows ``cells`` of each key's ``sources``; ``real`` marks the real cells, a prefix of each
+        sequence, and ``episode_starts`` (None: none) may mark only a sequence's first cell. Each key is
+        gathered once, its real rows straight into bucket order."""
+        starts = real.new_zeros(real.shape) if episode_starts is None else episode_starts
+        buckets = LengthBuckets.of(real.bool(), starts, n_seq)
         if buckets is None:
-            raise ValueError("The mask must mark a prefix of each sequence (padding only at the end).")
-        return cls({key: value.index_select(0, buckets.rows) for key, value in observations.items()}, buckets)
+            raise ValueError("The real cells must be a prefix of each sequence, starting an episode only at its first.")
+        index = cells.index_select(0, buckets.rows)
+        return cls({key: source.index_select(0, index) for key, source in sources.items()}, buckets)
 
 
 def _bucket_starts(lengths: np.ndarray) -> list[int]:

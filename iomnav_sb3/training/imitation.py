@@ -173,28 +173,43 @@ def dagger(
     return losses
 
 
-def _padded_batch(episodes: list[Episode], device: th.device) -> tuple[dict[str, th.Tensor], th.Tensor, th.Tensor]:
-    """Sequence-major flattening (episode 0 steps 0..T-1, episode 1 ...), zero padding, a mask."""
-    length = max(len(labels) for _, labels in episodes)
-    observations = {}
-    for key in episodes[0][0]:
-        shape = episodes[0][0][key].shape[1:]
-        stacked = np.zeros((len(episodes), length, *shape), dtype=np.float32)
-        for i, (obs, _) in enumerate(episodes):
-            stacked[i, : len(obs[key])] = obs[key]
-        observations[key] = th.as_tensor(stacked.reshape(len(episodes) * length, *shape), device=device)
-    labels = np.zeros((len(episodes), length), dtype=np.int64)
-    mask = np.zeros((len(episodes), length), dtype=np.float32)
-    for i, (_, episode_labels) in enumerate(episodes):
-        labels[i, : len(episode_labels)] = episode_labels
-        mask[i, : len(episode_labels)] = 1.0
-    return observations, th.as_tensor(labels.reshape(-1), device=device), th.as_tensor(mask.reshape(-1), device=device)
+def _batch(episodes: list[Episode], device: th.device) -> tuple[dict[str, th.Tensor], th.Tensor, th.Tensor, th.Tensor]:
+    """``episodes`` as each key's steps concatenated (a zero row after them) and, for their padded batch
+    (sequence-major: episode 0 steps 0..T-1, episode 1 ...), each cell's row (padding: the zero row),
+    its label and a 0/1 mask of the real cells."""
+    lengths = np.array([len(labels) for _, labels in episodes])
+    steps = np.arange(lengths.max())
+    real = steps < lengths[:, None]
+    first = np.cumsum(lengths) - lengths
+    cells = np.where(real, first[:, None] + steps, lengths.sum()).ravel()
+    first_episode = episodes[0][0]
+    sources = {
+        key: th.from_numpy(np.concatenate([obs[key] for obs, _ in episodes] + [np.zeros_like(rows[:1])])).to(device)
+        for key, rows in first_episode.items()
+    }
+    labels = np.concatenate([labels for _, labels in episodes] + [np.zeros(1, np.int64)])[cells]
+    return (
+        sources,
+        th.from_numpy(cells).to(device),
+        th.from_numpy(labels).to(device),
+        th.from_numpy(real.ravel().astype(np.float32)).to(device),
+    )
 
 
 def _log_likelihood(
-    policy: ActorCriticPolicy, observations: dict[str, th.Tensor], labels: th.Tensor, mask: th.Tensor, n_seq: int
+    policy: ActorCriticPolicy,
+    sources: dict[str, th.Tensor],
+    cells: th.Tensor,
+    labels: th.Tensor,
+    mask: th.Tensor,
+    n_seq: int,
 ) -> th.Tensor:
-    """Log-probabilities of ``labels`` for a padded batch of ``n_seq`` whole episodes (real rows: ``mask``)."""
+    """Log-probabilities of ``labels`` for the padded batch of ``n_seq`` whole episodes made by :func:`_batch`
+    (real cells: ``mask``)."""
+    if isinstance(policy, IOMLstmPolicy):  # its fast pass: the real rows only
+        observations = SequenceBatch.of_cells(sources, cells, mask, n_seq)
+    else:
+        observations = {key: source.index_select(0, cells) for key, source in sources.items()}
     if isinstance(policy, RecurrentActorCriticPolicy):
 
         def zeros(lstm: th.nn.LSTM) -> tuple[th.Tensor, th.Tensor]:
@@ -206,8 +221,6 @@ def _log_likelihood(
         )
         starts = th.zeros(labels.shape[0], device=policy.device).view(n_seq, -1)
         starts[:, 0] = 1.0
-        if isinstance(policy, IOMLstmPolicy):  # its fast pass: the real rows only
-            observations = SequenceBatch.of_padded(observations, mask, n_seq)
         _, log_prob, _ = policy.evaluate_actions(observations, labels, states, starts.view(-1))
         return log_prob
     _, log_prob, _ = policy.evaluate_actions(observations, labels)
@@ -222,7 +235,7 @@ def pretrain(
 ) -> list[float]:
     """Cross-entropy training of ``policy`` on expert labels; returns the mean loss of each epoch."""
     rng = np.random.default_rng(config.seed)
-    optimizer = th.optim.Adam(policy.parameters(), lr=config.learning_rate)
+    optimizer = th.optim.Adam(policy.parameters(), lr=config.learning_rate, fused=True)  # one kernel per step
     policy.set_training_mode(True)
     losses = []
     for epoch in range(config.epochs):
@@ -230,8 +243,8 @@ def pretrain(
         epoch_losses = []
         for start in range(0, len(order), config.batch_episodes):
             batch = [episodes[i] for i in order[start : start + config.batch_episodes]]
-            observations, labels, mask = _padded_batch(batch, policy.device)
-            log_prob = _log_likelihood(policy, observations, labels, mask, len(batch))
+            sources, cells, labels, mask = _batch(batch, policy.device)
+            log_prob = _log_likelihood(policy, sources, cells, labels, mask, len(batch))
             loss = -(log_prob * mask).sum() / mask.sum()
             optimizer.zero_grad()
             loss.backward()
@@ -247,11 +260,11 @@ def pretrain(
 
 def expert_accuracy(policy: ActorCriticPolicy, episodes: list[Episode]) -> float:
     """Share of steps where the policy's most likely action is the expert's (Done included)."""
-    observations, labels, mask = _padded_batch(episodes, policy.device)
+    sources, cells, labels, mask = _batch(episodes, policy.device)
     policy.set_training_mode(False)
     with th.no_grad():
         correct = []
         for action in range(DONE + 1):
-            correct.append(_log_likelihood(policy, observations, th.full_like(labels, action), mask, len(episodes)))
+            correct.append(_log_likelihood(policy, sources, cells, th.full_like(labels, action), mask, len(episodes)))
         predicted = th.stack(correct).argmax(dim=0)
     return float(((predicted == labels).float() * mask).sum() / mask.sum())

@@ -24,7 +24,7 @@ from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import Logger, TensorBoardOutputFormat
 from stable_baselines3.common.utils import get_latest_run_id
-from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+from stable_baselines3.common.vec_env import SubprocVecEnv
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
@@ -49,10 +49,11 @@ from iomnav_sb3.training.imitation import (
     expert_accuracy,
     pretrain,
 )
+from iomnav_sb3.training.vec_env import InProcessVecEnv
 from iomnav_sb3.training.zoo_config import load_zoo_config
 
 ALGOS: dict[str, type[BaseAlgorithm]] = {"ppo_lstm": RecurrentPPO, "ppo": PPO}
-VEC_ENVS = {"dummy": DummyVecEnv, "subproc": SubprocVecEnv}
+VEC_ENVS = {"dummy": InProcessVecEnv, "subproc": SubprocVecEnv}
 RUN_FILE = "run.json"
 IMITATION_CHECKPOINT = "imitation.zip"
 IMITATION_POINTS = "imitation_points"  # <run>/imitation_points/phase_<k>.pt until imitation.zip is written
