@@ -27,12 +27,10 @@ class FastPredictMixin:
     def obs_to_tensor(
         self, observation: np.ndarray | dict[str, np.ndarray]
     ) -> tuple[th.Tensor | dict[str, th.Tensor], bool]:
-        spaces_by_key = getattr(self.observation_space, "spaces", {})
-        if not isinstance(observation, dict) or not all(
-            isinstance(space, spaces.Box) and not is_image_space(space) for space in spaces_by_key.values()
-        ):
+        spaces_by_key = self._box_spaces()
+        if not isinstance(observation, dict) or spaces_by_key is None:
             return super().obs_to_tensor(observation)  # type: ignore[misc]
-        tensors, vectorized = {}, False
+        tensors, vectorized, device = {}, False, self.device
         for key, obs in observation.items():
             space = spaces_by_key[key]
             array = np.asarray(obs)
@@ -44,8 +42,21 @@ class FastPredictMixin:
                 raise ValueError(
                     f"Observation key {key!r} has shape {array.shape}; expected {space.shape} or (n_envs, *{space.shape})."
                 )
-            tensors[key] = th.from_numpy(np.array(array, dtype=space.dtype)).to(self.device)
+            tensor = th.from_numpy(np.array(array, dtype=space.dtype))
+            tensors[key] = tensor if device.type == "cpu" else tensor.to(device)
         return tensors, vectorized
+
+    def _box_spaces(self) -> dict[str, spaces.Box] | None:
+        """The Dict observation space's Boxes by key, or None where it is no Dict of non-image Boxes (decided
+        once: the space does not change)."""
+        if getattr(self, "_box_spaces_of", None) is not self.observation_space:
+            by_key = getattr(self.observation_space, "spaces", None)
+            boxes = by_key is not None and all(
+                isinstance(space, spaces.Box) and not is_image_space(space) for space in by_key.values()
+            )
+            self._box_spaces_cached = dict(by_key) if boxes else None
+            self._box_spaces_of = self.observation_space
+        return self._box_spaces_cached
 
     def predict(
         self,

@@ -94,12 +94,10 @@ def egocentric_rows(iom: th.Tensor, pose: th.Tensor) -> tuple[th.Tensor, th.Tens
     Heading k of a row is yaw k * 45 degrees (yaw 0 faces +z, yaw 90 faces +x), so the agent's heading
     index is round(yaw / 45 degrees) and forward is (sin yaw, cos yaw) in (x, z).
     """
-    yaw = pose[:, 2]
+    yaw = pose[:, 2:3]  # (B, 1)
     heading = th.round(yaw / (2 * math.pi / NUM_HEADINGS)).long()
-    order = (heading[:, None] + th.arange(NUM_HEADINGS, device=iom.device)) % NUM_HEADINGS  # (B, 8)
+    order = (heading + th.arange(NUM_HEADINGS, device=iom.device)) % NUM_HEADINGS  # (B, 8)
     codes = iom[..., IOM_CODES].gather(-1, order[:, None, :].expand(-1, iom.shape[1], -1))
-    delta = iom[..., IOM_POSITION] - pose[:, None, :2]  # (B, e, 2): dx, dz
-    sin, cos = th.sin(yaw)[:, None], th.cos(yaw)[:, None]
-    forward = delta[..., 0] * sin + delta[..., 1] * cos
-    lateral = delta[..., 0] * cos - delta[..., 1] * sin  # positive to the agent's right
-    return codes, th.stack((forward, lateral), -1)
+    sin, cos = th.sin(yaw), th.cos(yaw)
+    rotation = th.cat((sin, cos, cos, -sin), -1).view(-1, 2, 2)  # (dx, dz) @ rotation = (forward, lateral)
+    return codes, th.bmm(iom[..., IOM_POSITION] - pose[:, None, :2], rotation)  # lateral: positive to the right
