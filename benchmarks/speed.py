@@ -28,6 +28,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from latency import inference_latency_ms
+
 ROOT = Path(__file__).resolve().parents[1]
 MODEL = ROOT / "results" / "dagger" / "runs" / "full_seed0" / "model.zip"
 FIGURES = ("inference", "evaluation", "imitation", "dagger", "headline")
@@ -44,7 +46,6 @@ WORKER_TIMEOUT = 1200  # seconds for one measurement; a hung worker stops the ru
 
 def measure(figure: str) -> float:
     """One measurement of ``figure`` with the ``iomnav_sb3`` this process imports."""
-    import numpy as np
     import torch as th
 
     th.set_num_threads(1)
@@ -60,7 +61,7 @@ def measure(figure: str) -> float:
 
     model, env_kwargs, _ = load_run_model(MODEL)
     if figure == "inference":
-        return _inference_ms(model, ObjectNavEnv(**env_kwargs), np)
+        return inference_latency_ms(model, ObjectNavEnv(**env_kwargs), episodes=10)[0]
     if figure == "evaluation":
         evaluate(lambda: ModelAgent(model), per_room_type=2, repeats=1, env_kwargs=env_kwargs)  # warm-up
         report = evaluate(lambda: ModelAgent(model), per_room_type=50, repeats=1, env_kwargs=env_kwargs)
@@ -76,26 +77,6 @@ def measure(figure: str) -> float:
     episodes.extend(collect_learner_episodes(model.policy, envs, 300, seed=10_000))
     pretrain(model.policy, episodes, ImitationConfig(episodes=1000, epochs=2, seed=1))
     return time.perf_counter() - begin
-
-
-def _inference_ms(model, env, np) -> float:
-    """Median over 10 episodes of the mean wall time of one deterministic batch-1 ``predict`` (recurrent
-    state carried), on the episode's observations recorded beforehand."""
-    means = []
-    for episode in range(10):
-        obs, _ = env.reset(seed=episode)
-        observations, state, done = [], None, False
-        while not done:
-            observations.append(obs)
-            start = np.array([len(observations) == 1])
-            action, state = model.predict(obs, state=state, episode_start=start, deterministic=True)
-            obs, _, terminated, truncated, _ = env.step(int(action))
-            done = terminated or truncated
-        state, begin = None, time.perf_counter()
-        for step, obs in enumerate(observations):
-            _, state = model.predict(obs, state=state, episode_start=np.array([step == 0]), deterministic=True)
-        means.append((time.perf_counter() - begin) / len(observations) * 1e3)
-    return float(np.median(means))
 
 
 def headline_seconds(out: Path) -> float:

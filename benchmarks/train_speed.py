@@ -34,6 +34,7 @@ import time
 import gymnasium as gym
 import numpy as np
 import torch as th
+from latency import inference_latency_ms
 from sb3_contrib import RecurrentPPO
 from stable_baselines3 import PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
@@ -68,29 +69,6 @@ def rollout_seconds(model: BaseAlgorithm, callback: BaseCallback | None) -> floa
     start = time.perf_counter()
     model.learn(model.n_steps * model.n_envs, reset_num_timesteps=False, callback=callback)
     return time.perf_counter() - start
-
-
-def inference_latency_ms(model: RecurrentPPO, env_id: str, episodes: int = 5) -> tuple[float, float]:
-    """Median and best over ``episodes`` of the mean wall time of one ``predict`` call (batch 1,
-    deterministic, recurrent state carried) on an episode's observations, recorded beforehand so that
-    only ``predict`` is timed."""
-    env = gym.make(env_id)
-    means = []
-    for episode in range(episodes):
-        obs, _ = env.reset(seed=episode)
-        observations, state, done = [], None, False
-        while not done:
-            observations.append(obs)
-            action, state = model.predict(
-                obs, state=state, episode_start=np.array([len(observations) == 1]), deterministic=True
-            )
-            obs, _, terminated, truncated, _ = env.step(int(action))
-            done = terminated or truncated
-        state, begin = None, time.perf_counter()
-        for step, obs in enumerate(observations):
-            _, state = model.predict(obs, state=state, episode_start=np.array([step == 0]), deterministic=True)
-        means.append((time.perf_counter() - begin) / len(observations) * 1e3)
-    return float(np.median(means)), min(means)
 
 
 def main() -> None:
@@ -157,7 +135,7 @@ def main() -> None:
             f"[{threads} thread(s)] ours / stock at our architecture = {ours / same:.2f}x, "
             f"ours / stock default = {ours / default:.1f}x, ours / PPO(MultiInputPolicy) = {ours / ppo:.2f}x"
         )
-        median, best = inference_latency_ms(models["RecurrentPPO(IOMLstmPolicy)"], args.env)
+        median, best = inference_latency_ms(models["RecurrentPPO(IOMLstmPolicy)"], gym.make(args.env))
         print(
             f"[{threads} thread(s)] IOMLstmPolicy inference (batch 1): {median:.3f} ms/step (best episode {best:.3f})"
         )

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import torch as th
 from gymnasium import spaces
@@ -66,4 +68,8 @@ class FastPredictMixin:
         deterministic: bool = False,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
         with th.inference_mode():
-            return super().predict(observation, state, episode_start, deterministic)  # type: ignore[misc]
+            return self._predict_arrays(observation, state, episode_start, deterministic)
+
+    def _predict_arrays(self, *args: Any) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """``predict``'s work, in inference mode: SB3's (a policy may override it with a cheaper one)."""
+        return super().predict(*args)  # type: ignore[misc]

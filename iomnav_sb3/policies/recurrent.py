@@ -133,33 +133,27 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
         values = self.value_net(self.mlp_extractor.forward_critic(latent_vf))
         return buckets.scatter(values), buckets.scatter(log_prob), buckets.scatter(entropy)
 
-    def predict(
-        self,
-        observation: np.ndarray | dict[str, np.ndarray],
-        state: tuple[np.ndarray, ...] | None = None,
-        episode_start: np.ndarray | None = None,
-        deterministic: bool = False,
+    def _predict_arrays(
+        self, observation: Any, state: tuple[np.ndarray, ...] | None, episode_start: Any, deterministic: bool
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
-        """As the parent's, with less work per call for Discrete actions: the states and episode starts
-        become tensors without copies, and the results arrays without device moves on CPU."""
+        """``predict`` as the parent's, with less work per call for Discrete actions: the states and
+        episode starts become tensors without copies, and the results arrays without device moves on CPU."""
         if not self._discrete:
-            return super().predict(observation, state, episode_start, deterministic)
+            return super()._predict_arrays(observation, state, episode_start, deterministic)
         self.set_training_mode(False)
-        with th.inference_mode():
-            obs, vectorized = self.obs_to_tensor(observation)
-            n_envs = next(iter(obs.values())).shape[0] if isinstance(obs, dict) else obs.shape[0]
-            if state is None:
-                states = tuple(th.zeros(self.lstm_actor.num_layers, n_envs, self.lstm_actor.hidden_size) for _ in "hc")
-            else:
-                states = tuple(th.from_numpy(np.asarray(each, dtype=np.float32)) for each in state[:2])
-            starts = np.zeros(n_envs, np.float32) if episode_start is None else np.asarray(episode_start, np.float32)
-            device = self.device
-            actions, states = self._predict(
-                obs, tuple(each.to(device) for each in states), th.from_numpy(starts).to(device), deterministic
-            )
-            actions = actions.cpu().numpy().reshape((-1, *self.action_space.shape))
-            states = (states[0].cpu().numpy(), states[1].cpu().numpy())
-        return (actions if vectorized else actions.squeeze(axis=0)), states
+        obs, vectorized = self.obs_to_tensor(observation)
+        n_envs = next(iter(obs.values())).shape[0] if isinstance(obs, dict) else obs.shape[0]
+        if state is None:
+            states = tuple(th.zeros(self.lstm_actor.num_layers, n_envs, self.lstm_actor.hidden_size) for _ in "hc")
+        else:
+            states = tuple(th.from_numpy(np.asarray(each, dtype=np.float32)) for each in state[:2])
+        starts = np.zeros(n_envs, np.float32) if episode_start is None else np.asarray(episode_start, np.float32)
+        device = self.device
+        actions, states = self._predict(
+            obs, tuple(each.to(device) for each in states), th.from_numpy(starts).to(device), deterministic
+        )
+        actions = actions.cpu().numpy().reshape((-1, *self.action_space.shape))
+        return (actions if vectorized else actions.squeeze(axis=0)), (states[0].cpu().numpy(), states[1].cpu().numpy())
 
     def _predict(
         self,

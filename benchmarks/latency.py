@@ -1,0 +1,32 @@
+"""Per-decision latency of a model's ``predict`` at batch 1 (shared by train_speed.py and speed.py; it
+imports nothing of iomnav_sb3, so it times any version of it)."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+
+def inference_latency_ms(model: Any, env: gym.Env, episodes: int = 5) -> tuple[float, float]:
+    """Median and best over ``episodes`` of the mean wall time of one ``predict`` call (batch 1,
+    deterministic, recurrent state carried) on an episode's observations, recorded beforehand so that
+    only ``predict`` is timed; episode ``i`` is reset with seed ``i``."""
+    means = []
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=episode)
+        observations, state, done = [], None, False
+        while not done:
+            observations.append(obs)
+            action, state = model.predict(
+                obs, state=state, episode_start=np.array([len(observations) == 1]), deterministic=True
+            )
+            obs, _, terminated, truncated, _ = env.step(int(action))
+            done = terminated or truncated
+        state, begin = None, time.perf_counter()
+        for step, obs in enumerate(observations):
+            _, state = model.predict(obs, state=state, episode_start=np.array([step == 0]), deterministic=True)
+        means.append((time.perf_counter() - begin) / len(observations) * 1e3)
+    return float(np.median(means)), min(means)
