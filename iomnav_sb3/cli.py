@@ -91,16 +91,17 @@ def _key_values(pairs: list[str] | None) -> dict[str, Any]:
 
 
 def _imitation(args: argparse.Namespace) -> dict[str, Any] | None:
-    from iomnav_sb3.training.imitation import ImitationConfig
+    from iomnav_sb3.training.imitation import RECIPE
 
     if args.imitation_episodes == 0:
         return None
     imitation = {"episodes": args.imitation_episodes, "epochs": args.imitation_epochs, "exploration": args.exploration}
-    if args.dagger_rounds:  # only then: the settings of runs without DAgger stay as they were (and resume)
+    rounds = RECIPE.dagger_rounds if args.dagger_rounds is None else args.dagger_rounds
+    if rounds:  # only then: the settings of runs without DAgger stay as they were (and resume)
         imitation.update(
-            dagger_rounds=args.dagger_rounds,
-            dagger_episodes=args.dagger_episodes or ImitationConfig.dagger_episodes,
-            dagger_epochs=args.dagger_epochs or ImitationConfig.dagger_epochs,
+            dagger_rounds=rounds,
+            dagger_episodes=args.dagger_episodes or RECIPE.dagger_episodes,
+            dagger_epochs=args.dagger_epochs or RECIPE.dagger_epochs,
         )
     return imitation
 
@@ -121,7 +122,7 @@ def home_of(model: str) -> Path:
 
 
 def _add_training_arguments(parser: argparse.ArgumentParser) -> None:
-    from iomnav_sb3.training.imitation import ImitationConfig  # loads torch: only for the commands that train
+    from iomnav_sb3.training.imitation import RECIPE, RECIPE_TIMESTEPS  # loads torch: only for commands that train
 
     parser.add_argument(
         "--env",
@@ -132,8 +133,8 @@ def _add_training_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--timesteps",
         type=whole_number(0, "0: imitation only"),
-        default=None,
-        help="RL steps (default: the config's n_timesteps; 0: imitation pre-training only)",
+        default=RECIPE_TIMESTEPS,
+        help="RecurrentPPO (or PPO) steps after imitation (0: imitation pre-training only)",
     )
     parser.add_argument("--n-envs", type=POSITIVE, default=None, help="parallel envs (default: the config's n_envs)")
     parser.add_argument(
@@ -145,38 +146,39 @@ def _add_training_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--imitation-episodes",
         type=whole_number(0, "0: no imitation"),
-        default=ImitationConfig.episodes,
+        default=RECIPE.episodes,
         help="expert episodes for imitation pre-training (0: none)",
     )
     parser.add_argument(
         "--imitation-epochs",
         type=POSITIVE,
-        default=ImitationConfig.epochs,
+        default=RECIPE.epochs,
         help="passes of imitation pre-training over the expert episodes",
     )
     parser.add_argument(
         "--exploration",
         type=share,
-        default=ImitationConfig.exploration,
+        default=RECIPE.exploration,
         help="share of random motion actions in expert episodes, in [0, 1)",
     )
     parser.add_argument(
         "--dagger-rounds",
         type=whole_number(0, "0: no DAgger"),
-        default=ImitationConfig.dagger_rounds,
-        help="after imitation, rounds of the policy's own episodes labelled by the expert and trained on (0: none)",
+        default=None,
+        help=f"after imitation, rounds of the policy's own episodes labelled by the expert and trained on (default: "
+        f"{RECIPE.dagger_rounds}, none without imitation; 0: none)",
     )
     parser.add_argument(  # default None: given without --dagger-rounds, it is refused rather than ignored
         "--dagger-episodes",
         type=POSITIVE,
         default=None,
-        help=f"the policy's episodes per DAgger round (default: {ImitationConfig.dagger_episodes})",
+        help=f"the policy's episodes per DAgger round (default: {RECIPE.dagger_episodes})",
     )
     parser.add_argument(
         "--dagger-epochs",
         type=POSITIVE,
         default=None,
-        help=f"passes over all episodes so far after each DAgger round (default: {ImitationConfig.dagger_epochs})",
+        help=f"passes over all episodes so far after each DAgger round (default: {RECIPE.dagger_epochs})",
     )
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda", "auto"), help=DEVICE_HELP)
 
@@ -249,6 +251,7 @@ def _evaluate_and_report(
     seed: int = 0,
     deterministic: bool = True,
     iom_codes_zeroed: bool = False,
+    turn_memory_zeroed: bool = False,
 ) -> None:
     """Run the protocol, print the captioned table and write ``<out>/<stem>.json`` and ``.md``.
 
@@ -263,6 +266,7 @@ def _evaluate_and_report(
     :param seed: seed of the first episode list.
     :param deterministic: whether the agent takes its most likely actions (recorded in the report).
     :param iom_codes_zeroed: whether the agent sees its IOM codes zeroed (recorded in the report).
+    :param turn_memory_zeroed: whether the agent sees its turn memory zeroed (recorded in the report).
     """
     import torch as th
 
@@ -273,7 +277,7 @@ def _evaluate_and_report(
     rooms = 1 if env_kwargs.get("dataset") == "robothor" else 4
     with _progress(episodes * rooms * repeats, f"evaluating {name} on {split}") as bar:
         report = evaluate(factory, split, episodes, repeats, seed=seed, env_kwargs=env_kwargs, progress=bar.update)
-    report.update(deterministic=deterministic, iom_codes_zeroed=iom_codes_zeroed)
+    report.update(deterministic=deterministic, iom_codes_zeroed=iom_codes_zeroed, turn_memory_zeroed=turn_memory_zeroed)
     json_path, md_path = write_report(report, name, out, stem)
     print(report_markdown(name, report))
     print(f"Wrote {json_path} and {md_path}")
@@ -326,14 +330,21 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         factory = lambda: reference_agent(args.model, args.seed)  # noqa: E731
     else:
         from iomnav_sb3.evaluation import ModelAgent
+        from iomnav_sb3.evaluation.checks import uses_turn_memory
         from iomnav_sb3.training.trainer import load_run_model
 
         model, model_env_kwargs, _ = load_run_model(args.model, args.device)
+        if args.zero_turn_memory and not uses_turn_memory(model):
+            raise ValueError(f"--zero-turn-memory: the model of {args.model} has no turn memory; leave the flag out.")
         name = args.name or home_of(args.model).resolve().name
         env_kwargs = {**model_env_kwargs, **_key_values(args.env_kwarg)}
-        factory = lambda: ModelAgent(model, name, not args.sample, args.zero_iom_codes)  # noqa: E731
-    if args.model in REFERENCE_AGENTS and (args.sample or args.zero_iom_codes):
-        raise ValueError("--sample and --zero-iom-codes apply to a trained model, not to 'random' or 'oracle'.")
+        factory = lambda: ModelAgent(  # noqa: E731
+            model, name, not args.sample, args.zero_iom_codes, args.zero_turn_memory
+        )
+    if args.model in REFERENCE_AGENTS and (args.sample or args.zero_iom_codes or args.zero_turn_memory):
+        raise ValueError(
+            "--sample, --zero-iom-codes and --zero-turn-memory apply to a trained model, not to 'random' or 'oracle'."
+        )
     _refuse_scene_choice(_key_values(args.env_kwarg))
     plain_name(name, "The report name (--name)")  # before the evaluation, not after it
     out, stem = (Path(args.out), name) if args.out else (home_of(args.model), EVALUATION_STEM)
@@ -350,6 +361,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         args.seed,
         deterministic=not args.sample,
         iom_codes_zeroed=args.zero_iom_codes,
+        turn_memory_zeroed=args.zero_turn_memory,
     )
 
 
@@ -489,6 +501,11 @@ def _evaluate_options(parser: argparse.ArgumentParser) -> None:
         "--zero-iom-codes",
         action="store_true",
         help="show a model IOM rows with their heading codes zeroed: what its results owe to its IOM",
+    )
+    parser.add_argument(
+        "--zero-turn-memory",
+        action="store_true",
+        help="show a model a zero turn_memory observation: what its results (spinning) owe to its turn memory",
     )
     parser.add_argument(
         "--out",
@@ -654,12 +671,13 @@ def _check(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
         parser.error(
             "--timesteps 0 with --imitation-episodes 0 trains nothing: give --timesteps N or --imitation-episodes N above 0"
         )
-    if getattr(args, "dagger_rounds", 0) and args.imitation_episodes == 0:
+    if getattr(args, "dagger_rounds", None) and args.imitation_episodes == 0:  # given, not the default
         parser.error("--dagger-rounds needs imitation: give --imitation-episodes N above 0, or --dagger-rounds 0")
     for flag in ("dagger_episodes", "dagger_epochs"):
-        if getattr(args, flag, None) is not None and not args.dagger_rounds:
+        if getattr(args, flag, None) is not None and (args.dagger_rounds == 0 or args.imitation_episodes == 0):
             parser.error(
-                f"--{flag.replace('_', '-')} has no effect without DAgger rounds: give --dagger-rounds N above 0 too"
+                f"--{flag.replace('_', '-')} has no effect without DAgger rounds (--dagger-rounds 0 and "
+                "--imitation-episodes 0 turn them off): leave it out, or give DAgger rounds"
             )
     if getattr(args, "episode", 0) + getattr(args, "count", 0) > TRAJECTORY_EPISODES:
         parser.error(f"--episode plus --count must be at most {TRAJECTORY_EPISODES} (the protocol's episode list)")

@@ -82,7 +82,8 @@ def test_every_option_explains_itself_and_shows_its_default():
                 assert action.help, f"iomnav {name} {action.option_strings or action.dest} has no help"
     train_help = build_parser("train")._subparsers._group_actions[0].choices["train"].format_help()
     assert (
-        "(default: 3000)" in train_help
+        "(default: 8000)" in train_help  # the headline recipe
+        and "(default: 3, none without imitation; 0: none)" in " ".join(train_help.split())
         and "(default: runs/default)" in train_help
         and "episodes (default: 0)" in train_help
     )
@@ -208,3 +209,24 @@ def test_installed_wheel_trains_outside_the_repository(tmp_path):
         capture_output=True,
     )
     assert (elsewhere / "run" / "model.zip").exists()
+
+
+@pytest.mark.parametrize("command", ["train", "ablate"])
+def test_no_flags_train_the_headline_recipe(command):
+    from iomnav_sb3.cli import _imitation
+    from iomnav_sb3.training.imitation import RECIPE, RECIPE_TIMESTEPS
+
+    args = build_parser(command).parse_args([command])
+    assert args.timesteps == RECIPE_TIMESTEPS
+    assert _imitation(args) == {
+        "episodes": RECIPE.episodes,
+        "epochs": RECIPE.epochs,
+        "exploration": RECIPE.exploration,
+        "dagger_rounds": RECIPE.dagger_rounds,
+        "dagger_episodes": RECIPE.dagger_episodes,
+        "dagger_epochs": RECIPE.dagger_epochs,
+    }
+    assert RECIPE.dagger_rounds > 0
+    no_dagger = build_parser(command).parse_args([command, "--dagger-rounds", "0"])
+    assert "dagger_rounds" not in _imitation(no_dagger)  # stored as runs without DAgger always were
+    assert _imitation(build_parser(command).parse_args([command, "--imitation-episodes", "0"])) is None

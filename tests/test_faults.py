@@ -76,6 +76,8 @@ def _train_argv(run: Path, timesteps: int = 320, imitation: int = 0) -> list[str
         str(imitation),
         "--imitation-epochs",
         "1",
+        "--dagger-rounds",
+        "0",
         "--eval-freq",
         "64",
         "--eval-episodes",

@@ -3,6 +3,9 @@
 * :class:`ImplicitObstacleMap` (IOM): per visited position, 8 heading codes (+1 passable,
   -1 impassable, 0 unknown) learned by trial and error, plus the position.
 * :class:`TargetMemory` (NTMA's input): the target detections D_t seen with confidence above C.
+* :class:`TurnMemory` (ours, not the paper's): what the agent did at its current cell without leaving
+  it (headings faced, turns, steps since it last moved, visits), so that a policy can tell that it
+  is turning in place.
 
 Both keep their rows compact (filled rows first, in insertion order, zeros after), which is what
 the observation shows.
@@ -21,6 +24,7 @@ from iomnav_sb3.constants import (
     IOM_ROW_SIZE,
     IOM_ROWS,
     MEMORY_SIZE,
+    NUM_HEADINGS,
 )
 
 IOM_RETENTIONS = ("nearest", "recent")
@@ -28,6 +32,11 @@ MEMORY_EVICTIONS = ("farthest", "fifo")
 MEMORY_ROW_SIZE = 9  # bbox x1, y1, x2, y2 (/300), confidence, x, z, yaw, pitch
 ANGLE_COLUMNS = slice(7, 9)  # yaw, pitch (radians): compared on the circle
 PASSABLE, IMPASSABLE = 1.0, -1.0
+
+
+def cell_of(x: float, z: float) -> tuple[int, int]:
+    """The grid cell of a position (metres from the episode start)."""
+    return round(x / GRID_SIZE), round(z / GRID_SIZE)
 
 
 def _check_size(name: str, value: int) -> None:
@@ -58,10 +67,6 @@ class ImplicitObstacleMap:
     def __len__(self) -> int:
         return len(self._keys)
 
-    @staticmethod
-    def _key(x: float, z: float) -> tuple[int, int]:
-        return round(x / GRID_SIZE), round(z / GRID_SIZE)
-
     def reset(self, x: float, z: float) -> None:
         """Forget everything and add the start position (coordinates relative to the episode start)."""
         self.table.fill(0.0)
@@ -72,7 +77,7 @@ class ImplicitObstacleMap:
 
     def visit(self, x: float, z: float) -> None:
         """Add a row for a position not in the map (evicting one if full)."""
-        key = self._key(x, z)
+        key = cell_of(x, z)
         if key in self._index:
             return
         if len(self._keys) == self.rows:
@@ -98,7 +103,7 @@ class ImplicitObstacleMap:
 
     def record_move(self, x: float, z: float, heading: int, new_x: float, new_z: float, moved: bool) -> None:
         """Apply a MoveAhead taken at (x, z) facing world ``heading`` that ended at (new_x, new_z)."""
-        slot = self._index.get(self._key(x, z))
+        slot = self._index.get(cell_of(x, z))
         if not moved:
             if slot is not None:
                 self.table[slot, heading] = IMPASSABLE
@@ -109,17 +114,17 @@ class ImplicitObstacleMap:
 
     def has_impassable(self, x: float, z: float) -> bool:
         """Whether the row of (x, z) holds an impassable heading."""
-        slot = self._index.get(self._key(x, z))
+        slot = self._index.get(cell_of(x, z))
         return slot is not None and bool((self.table[slot, IOM_CODES] == IMPASSABLE).any())
 
     def is_impassable(self, x: float, z: float, heading: int) -> bool:
         """Whether the row of (x, z) marks world ``heading`` impassable."""
-        slot = self._index.get(self._key(x, z))
+        slot = self._index.get(cell_of(x, z))
         return slot is not None and bool(self.table[slot, heading] == IMPASSABLE)
 
     def codes(self, x: float, z: float) -> np.ndarray | None:
         """The 8 heading codes of (x, z), or None if the position has no row."""
-        slot = self._index.get(self._key(x, z))
+        slot = self._index.get(cell_of(x, z))
         return None if slot is None else self.table[slot, IOM_CODES].copy()
 
 
@@ -170,3 +175,57 @@ class TargetMemory:
         self.mask[self.count] = 1.0
         self.count += 1
         return True
+
+
+TURN_MEMORY_SIZE = NUM_HEADINGS + 3  # headings faced here (agent frame), turns here, steps since a move, visits
+TURN_MEMORY_SCALES = (8.0, 8.0, 4.0)  # counts are divided by these ...
+TURN_MEMORY_CAP = 4.0  # ... and capped here (32 turns, 32 steps, 16 visits)
+
+
+class TurnMemory:
+    """Per visited cell, what the agent did there; :attr:`features` describes the current cell.
+
+    ``features`` (``TURN_MEMORY_SIZE`` values): 8 flags, 1 where the heading k turns of RotateRight
+    away from the current one has already been faced at this cell this episode (k = 0, the current
+    heading, is always 1); the RotateLeft/RotateRight actions taken at this cell over all visits / 8;
+    the steps since the last successful MoveAhead (or the episode start) / 8; the visits to this cell
+    (the start counts as one) / 4. Counts are capped at ``TURN_MEMORY_CAP``.
+    """
+
+    def __init__(self) -> None:
+        self.features = np.zeros(TURN_MEMORY_SIZE, dtype=np.float32)
+        self._cells: dict[tuple[int, int], list[int]] = {}  # cell -> [faced heading bits, turns, visits]
+        self._since_move = 0
+
+    def reset(self, x: float, z: float, heading: int) -> None:
+        """Forget everything; the agent starts at (x, z) facing world ``heading``."""
+        self._cells.clear()
+        self._since_move = 0
+        self._arrive(x, z, heading)
+
+    def _arrive(self, x: float, z: float, heading: int) -> None:
+        cell = self._cells.setdefault(cell_of(x, z), [0, 0, 0])
+        cell[2] += 1
+        self._face(cell, heading)
+
+    def _face(self, cell: list[int], heading: int) -> None:
+        cell[0] |= 1 << heading
+        ahead = [(cell[0] >> ((heading + k) % NUM_HEADINGS)) & 1 for k in range(NUM_HEADINGS)]
+        counts = np.array((cell[1], self._since_move, cell[2]), dtype=np.float32) / TURN_MEMORY_SCALES
+        self.features[:NUM_HEADINGS] = ahead
+        self.features[NUM_HEADINGS:] = np.minimum(counts, TURN_MEMORY_CAP)
+
+    def record(self, x: float, z: float, heading: int, moved: bool, turned: bool) -> None:
+        """Apply a step that left the agent at (x, z) facing world ``heading``.
+
+        :param moved: whether it was a successful MoveAhead (the agent is at a new cell).
+        :param turned: whether it was RotateLeft or RotateRight.
+        """
+        if moved:
+            self._since_move = 0
+            self._arrive(x, z, heading)
+            return
+        self._since_move += 1
+        cell = self._cells[cell_of(x, z)]
+        cell[1] += turned
+        self._face(cell, heading)

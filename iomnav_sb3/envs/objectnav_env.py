@@ -19,11 +19,20 @@ from iomnav_sb3.constants import (
     MOVE_AHEAD,
     NUM_CATEGORIES,
     NUM_HEADINGS,
+    ROTATE_LEFT,
+    ROTATE_RIGHT,
     ROTATION_STEP,
     TARGET_CATEGORIES,
 )
 from iomnav_sb3.envs.backends import SceneLoader, make_scene_loader
-from iomnav_sb3.envs.memories import MEMORY_ROW_SIZE, ImplicitObstacleMap, TargetMemory
+from iomnav_sb3.envs.memories import (
+    MEMORY_ROW_SIZE,
+    TURN_MEMORY_CAP,
+    TURN_MEMORY_SIZE,
+    ImplicitObstacleMap,
+    TargetMemory,
+    TurnMemory,
+)
 from iomnav_sb3.envs.metrics import episode_ending, sae, spl
 from iomnav_sb3.envs.rewards import REWARDS, StepOutcome
 from iomnav_sb3.envs.scene_graph import Scene
@@ -49,7 +58,9 @@ class ObjectNavEnv(gym.Env):
     Observation (a Dict of float32 Boxes): ``image`` features; ``objects`` (22 x [bbox/300, confidence,
     is-target]); ``iom`` (``iom_rows`` x [8 heading codes, x, z]); ``target_memory`` (``memory_size`` x
     D_t); ``target_mask``; ``pose`` (x, z from the episode start in metres, yaw, pitch in radians);
-    ``iom_mask`` (1 for the filled IOM rows); ``goal`` (one-hot target category).
+    ``iom_mask`` (1 for the filled IOM rows); ``goal`` (one-hot target category); ``turn_memory`` (what
+    the agent did at its current cell: headings faced, turns, steps since it moved, visits; see
+    :class:`~iomnav_sb3.envs.memories.TurnMemory`).
 
     :param dataset: ``"ithor"`` or ``"robothor"``: which scene names ``split`` means.
     :param split: ``"train"``, ``"val"`` or ``"test"`` (ignored when ``scenes`` is given).
@@ -121,6 +132,7 @@ class ObjectNavEnv(gym.Env):
         self._targets_by_scene: dict[str, np.ndarray] = {}
         self.iom = ImplicitObstacleMap(iom_rows, iom_retention)
         self.target_memory = TargetMemory(memory_size, memory_eviction, confidence_threshold)
+        self.turn_memory = TurnMemory()
 
         first = self._scene(self.scene_names[0])
         self.action_space = spaces.Discrete(len(ACTIONS))
@@ -138,6 +150,7 @@ class ObjectNavEnv(gym.Env):
                 "target_mask": _box(0.0, 1.0, (memory_size,)),
                 "pose": _box(pose_low, pose_high, (4,)),
                 "goal": _box(0.0, 1.0, (NUM_CATEGORIES,)),
+                "turn_memory": _box(0.0, TURN_MEMORY_CAP, (TURN_MEMORY_SIZE,)),
             }
         )
         self.scene: Scene = first
@@ -218,6 +231,7 @@ class ObjectNavEnv(gym.Env):
         self._origin = np.array(pose[:2], dtype=np.float32)
         self._update_pose()
         self.iom.reset(0.0, 0.0)
+        self.turn_memory.reset(0.0, 0.0, self._heading())
         self.target_memory.reset()
         self._remember_target()
         self._reset_counters()
@@ -269,6 +283,10 @@ class ObjectNavEnv(gym.Env):
         self._pose[2] = np.radians(pose[2])
         self._pose[3] = np.radians(pose[3])
 
+    def _heading(self) -> int:
+        """The world heading index of the current state (yaw / 45 degrees)."""
+        return int(round(float(self.scene.pose(self.state)[2]) / ROTATION_STEP)) % NUM_HEADINGS
+
     @property
     def max_episode_steps(self) -> int:
         if self.max_steps is not None:
@@ -293,7 +311,7 @@ class ObjectNavEnv(gym.Env):
             if action == MOVE_AHEAD:
                 self.move_aheads += 1
                 x, z = float(self._pose[0]), float(self._pose[1])
-                heading = int(round(float(self.scene.pose(previous)[2]) / ROTATION_STEP)) % NUM_HEADINGS
+                heading = self._heading()  # MoveAhead keeps the heading
                 moved = self.state != previous
                 collided = not moved
                 escaped = moved and self.iom.has_impassable(x, z)
@@ -305,6 +323,8 @@ class ObjectNavEnv(gym.Env):
                 self._update_pose()
             self.trajectory.append(self.state)
             self._remember_target()
+            turned = action in (ROTATE_LEFT, ROTATE_RIGHT)
+            self.turn_memory.record(float(self._pose[0]), float(self._pose[1]), self._heading(), moved, turned)
         self.outcomes.append("moved" if moved else "collided" if collided else "turned")
         approached = self.scene.distance_to(self.state, self.target) < distance
         observation = self._observe()
@@ -363,6 +383,7 @@ class ObjectNavEnv(gym.Env):
             "target_mask": self.target_memory.mask.copy(),
             "pose": self._pose.copy(),
             "goal": self._goal.copy(),
+            "turn_memory": self.turn_memory.features.copy(),
         }
 
     def close(self) -> None:

@@ -9,10 +9,12 @@ from __future__ import annotations
 from typing import Protocol
 
 import numpy as np
+from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 from iomnav_sb3.constants import IOM_CODES, REFERENCE_AGENTS
 from iomnav_sb3.envs import ObjectNavEnv
+from iomnav_sb3.policies.turn_memory import TURN_MEMORY_KEY
 
 
 class Agent(Protocol):
@@ -48,6 +50,25 @@ class OracleAgent:
         return np.array([env.optimal_action() for env in envs])
 
 
+def observations_for(observation_space: spaces.Space, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """``observations`` with only the keys of ``observation_space`` (a model's): a model saved before the env
+    gained a key (``turn_memory``) is shown what it was trained on. ``ValueError`` naming a key it needs
+    that the env does not give.
+
+    :param observation_space: the model's observation space (a ``Dict``; another space takes them all).
+    :param observations: the env's (batched) observation.
+    """
+    if not isinstance(observation_space, spaces.Dict):
+        return observations
+    missing = [key for key in observation_space.spaces if key not in observations]
+    if missing:
+        raise ValueError(
+            f"The model reads observation key(s) {missing} that the env does not give; evaluate it with the env "
+            "settings it was trained with."
+        )
+    return {key: observations[key] for key in observation_space.spaces}
+
+
 class ModelAgent:
     """A trained SB3 model (recurrent or not), deterministic by default.
 
@@ -56,20 +77,30 @@ class ModelAgent:
     :param deterministic: most likely actions (the paper's protocol) or sampled ones.
     :param zero_iom_codes: show the model IOM rows with their heading codes zeroed (positions kept): with
         its other inputs unchanged, what the model's results owe to what its IOM says.
+    :param zero_turn_memory: show the model a zero ``turn_memory`` observation: what its results owe to it.
     """
 
     def __init__(
-        self, model: BaseAlgorithm, name: str = "model", deterministic: bool = True, zero_iom_codes: bool = False
+        self,
+        model: BaseAlgorithm,
+        name: str = "model",
+        deterministic: bool = True,
+        zero_iom_codes: bool = False,
+        zero_turn_memory: bool = False,
     ) -> None:
         self.model, self.name, self.deterministic, self.zero_iom_codes = model, name, deterministic, zero_iom_codes
+        self.zero_turn_memory = zero_turn_memory
         self.state: tuple[np.ndarray, ...] | None = None
 
     def act(
         self, observations: dict[str, np.ndarray], episode_starts: np.ndarray, envs: list[ObjectNavEnv]
     ) -> np.ndarray:
+        observations = observations_for(self.model.observation_space, observations)
         if self.zero_iom_codes:
             observations = {**observations, "iom": observations["iom"].copy()}
             observations["iom"][..., IOM_CODES] = 0.0
+        if self.zero_turn_memory and TURN_MEMORY_KEY in observations:
+            observations = {**observations, TURN_MEMORY_KEY: np.zeros_like(observations[TURN_MEMORY_KEY])}
         actions, self.state = self.model.predict(
             observations, state=self.state, episode_start=episode_starts, deterministic=self.deterministic
         )

@@ -66,6 +66,8 @@ def caption(name: str, report: dict[str, Any]) -> str:
     actions = "sampled" if not report.get("deterministic", True) else "deterministic"
     if report.get("iom_codes_zeroed"):
         actions += " (IOM heading codes zeroed)"
+    if report.get("turn_memory_zeroed"):
+        actions += " (turn memory zeroed)"
     return (
         f"**{name}** on the {report['split']} split ({report['dataset']}): {report['per_room_type']} episodes per room type "
         f"x {rooms} room types = {report['per_room_type'] * rooms} episodes per run; {runs}; {actions} actions; "

@@ -167,8 +167,8 @@ def _check_lines(settings: AblationSettings, rows: list[str], seeds: list[int]) 
         "collisions at a (cell, heading) the IOM already marked blocked; timeouts: stuck pushing into obstacles "
         "(no successful move, collisions in the last 20 steps), spinning (no move tried), wandering; % of episodes.\n",
         "| row | repeat collisions % | timeouts: collision loop / spinning / wandering % | wrong Done % "
-        "| sampled: SR / collisions | IOM codes zeroed: SR / collisions |",
-        "|---|---|---|---|---|---|",
+        "| sampled: SR / collisions | IOM codes zeroed: SR / collisions | turn memory zeroed: SR / spinning % |",
+        "|---|---|---|---|---|---|---|",
     ]
     for row in rows:
         reports = [
@@ -182,12 +182,15 @@ def _check_lines(settings: AblationSettings, rows: list[str], seeds: list[int]) 
             f"{100 * mean(f'ending_timeout_{kind}'):.1f}" for kind in ("collision_loop", "spinning", "wandering")
         )
         sampled = f"{100 * mean('sr', 'sampled'):.2f} / {mean('collisions', 'sampled'):.2f}"
-        zeroed = "—"
+        zeroed = turns_zeroed = "—"
         if all("iom_zeroed" in r["checks"] for r in reports):
             zeroed = f"{100 * mean('sr', 'iom_zeroed'):.2f} / {mean('collisions', 'iom_zeroed'):.2f}"
+        if all("turn_memory_zeroed" in r["checks"] for r in reports):
+            check = "turn_memory_zeroed"
+            turns_zeroed = f"{100 * mean('sr', check):.2f} / {100 * mean('ending_timeout_spinning', check):.1f}"
         lines.append(
             f"| {row} | {100 * mean('repeat_collision_share'):.1f} | {timeouts} | {100 * mean('ending_wrong_done'):.1f} "
-            f"| {sampled} | {zeroed} |"
+            f"| {sampled} | {zeroed} | {turns_zeroed} |"
         )
     return lines
 

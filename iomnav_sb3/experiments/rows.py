@@ -58,13 +58,22 @@ class Row:
         )
 
 
-def _row(obstacle_memory: str, target_aggregation: str, reward: str, paper: str | None, description: str) -> Row:
-    extractor = dict(obstacle_memory=obstacle_memory, target_aggregation=target_aggregation)
+def _row(
+    obstacle_memory: str,
+    target_aggregation: str,
+    reward: str,
+    paper: str | None,
+    description: str,
+    turn_memory: str = "none",
+) -> Row:
+    extractor = dict(obstacle_memory=obstacle_memory, target_aggregation=target_aggregation, turn_memory=turn_memory)
     return Row(description, extractor, dict(reward=reward), paper)
 
 
 # Table 2 (the baseline, each module added, all together), the rows with the paper's IOM encoding, and
-# Tables 3 and 4 (one module of the baseline swapped: the grid map for the IOM, TAMSA for NTMA).
+# Tables 3 and 4 (one module of the baseline swapped: the grid map for the IOM, TAMSA for NTMA). The turn
+# memory (ours, not the paper's) is on in the full row only; full_no_turn_memory is the full row before it
+# (what results/table2 and results/dagger call full).
 ROWS: dict[str, Row] = {
     "baseline": _row("none", "mean", "sparse", "baseline", "no obstacle memory, mean target memory, sparse reward"),
     "iom": _row("iom", "mean", "sparse", "iom", "+ IOM (our encoding)"),
@@ -73,7 +82,10 @@ ROWS: dict[str, Row] = {
     "iom_ntma": _row("iom", "ntma", "sparse", "iom_ntma", "+ IOM + NTMA"),
     "iom_rm": _row("iom", "mean", "iom", "iom_rm", "+ IOM + RM"),
     "ntma_rm": _row("none", "ntma", "iom", "ntma_rm", "+ NTMA + RM"),
-    "full": _row("iom", "ntma", "iom", "full", "IOM + NTMA + RM: the full model"),
+    "full": _row("iom", "ntma", "iom", "full", "IOM + NTMA + RM + the turn memory (ours): the full model", "cell"),
+    "full_no_turn_memory": _row(
+        "iom", "ntma", "iom", "full", "IOM + NTMA + RM: the full model without the turn memory"
+    ),
     "iom_paper": _row("iom_paper", "mean", "sparse", "iom", "+ IOM with the paper's encoding"),
     "full_paper": _row("iom_paper", "ntma", "iom", "full", "the full model with the paper's IOM encoding"),
     "grid_map": _row("grid_map", "mean", "sparse", "grid_map", "the baseline with a grid map for the IOM"),

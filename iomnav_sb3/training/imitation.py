@@ -72,6 +72,10 @@ class ImitationConfig:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}.")
 
 
+# The headline recipe (results/dagger): what `iomnav train` and `iomnav ablate` run without imitation flags.
+RECIPE = ImitationConfig(episodes=8000, epochs=30, dagger_rounds=3, dagger_episodes=1500, dagger_epochs=8)
+RECIPE_TIMESTEPS = 300_000  # RecurrentPPO steps after it
+
 Episode = tuple[dict[str, np.ndarray], np.ndarray]  # stacked observations (T, ...) and expert labels (T,)
 
 

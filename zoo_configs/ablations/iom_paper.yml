@@ -5,7 +5,7 @@
 ObjectNav-IOM-v0: &entry
   policy: iomnav_sb3.policies.IOMLstmPolicy
   callback: iomnav_sb3.policies.FastSequenceBuffer
-  policy_kwargs: dict(features_extractor_kwargs=dict(obstacle_memory='iom_paper', target_aggregation='mean'))
+  policy_kwargs: dict(features_extractor_kwargs=dict(obstacle_memory='iom_paper', target_aggregation='mean', turn_memory='none'))
   env_kwargs:
     reward: sparse
   monitor_kwargs: dict(info_keywords=('is_success',))
