@@ -129,3 +129,37 @@ def test_a_committed_model_without_the_key_plays_its_committed_episodes_again():
     recorded = {episode["index"]: episode for episode in report["runs"][0]["episodes"]}
     keys = ("success", "path_length", "collisions", "ending")
     assert [{k: e[k] for k in keys} for e in played] == [{k: recorded[i][k] for k in keys} for i in chosen]
+
+
+@pytest.mark.parametrize("turn_memory", ["cell", "none"])
+def test_checks_zero_the_turn_memory_of_a_model_that_reads_it(turn_memory):
+    from iomnav_sb3.envs import ObjectNavEnv
+    from iomnav_sb3.evaluation.checks import run_checks
+
+    kwargs = dict(features_extractor_kwargs=dict(turn_memory=turn_memory))
+    model = RecurrentPPO(IOMLstmPolicy, ObjectNavEnv(split="val"), n_steps=8, batch_size=8, policy_kwargs=kwargs)
+    checks = run_checks(model, "val", 1, env_kwargs={"max_steps": 20})
+    expected = {"sampled", "iom_zeroed"} | ({"turn_memory_zeroed"} if turn_memory == "cell" else set())
+    assert set(checks) == expected
+
+
+def test_comparison_shows_the_turn_memory_check(tmp_path):
+    import json
+
+    from iomnav_sb3.evaluation.evaluator import METRIC_KEYS
+    from iomnav_sb3.experiments.ablation import AblationSettings, write_comparison
+
+    settings = AblationSettings(out_dir=str(tmp_path), split="val", per_room_type=1, repeats=1)
+    figures = {key: 0.5 for key in METRIC_KEYS}
+    for row, checks in (("full", ("sampled", "iom_zeroed", "turn_memory_zeroed")), ("baseline", ("sampled",))):
+        run = tmp_path / "runs" / f"{row}_seed0"
+        run.mkdir(parents=True)
+        report = {"mean": figures, "checks": {name: dict(figures) for name in checks}}
+        report["checks"].get("turn_memory_zeroed", {}).update(sr=0.7, ending_timeout_spinning=0.22)
+        (run / "evaluation.json").write_text(json.dumps(report))
+    lines = write_comparison(settings, ["full", "baseline"], [0]).splitlines()
+    header = next(line for line in lines if "turn memory zeroed: SR / spinning %" in line)
+    full = next(line for line in lines if line.startswith("| full |") and "repeat" not in line and "50.0 |" in line)
+    baseline = next(line for line in lines if line.startswith("| baseline |") and "50.0 |" in line)
+    assert header.count("|") == full.count("|") == baseline.count("|")
+    assert full.endswith("| 70.00 / 22.0 |") and baseline.endswith("| — |")
