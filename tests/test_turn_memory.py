@@ -163,3 +163,11 @@ def test_comparison_shows_the_turn_memory_check(tmp_path):
     baseline = next(line for line in lines if line.startswith("| baseline |") and "50.0 |" in line)
     assert header.count("|") == full.count("|") == baseline.count("|")
     assert full.endswith("| 70.00 / 22.0 |") and baseline.endswith("| — |")
+
+
+@pytest.mark.skipif(not (COMMITTED_RUN / "model.zip").exists(), reason="the committed results are not in this checkout")
+def test_zeroing_the_turn_memory_of_a_model_without_one_is_refused(capsys):
+    from iomnav_sb3.cli import main
+
+    assert main(["evaluate", str(COMMITTED_RUN), "--zero-turn-memory", "--episodes", "1", "--repeats", "1"]) == 2
+    assert "has no turn memory; leave the flag out" in capsys.readouterr().err
