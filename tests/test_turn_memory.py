@@ -28,47 +28,51 @@ COMMITTED_RUN = Path(__file__).resolve().parents[1] / "results" / "dagger" / "ru
 def test_turning_in_place_fills_the_faced_headings_in_the_agent_frame():
     memory = TurnMemory()
     memory.reset(0.0, 0.0, heading=2)
-    assert memory.features.tolist() == [1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0.25]
-    memory.record(0.0, 0.0, heading=3, moved=False, turned=True)  # RotateRight
+    assert memory.features.tolist() == [1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0.25]
+    memory.record(0.0, 0.0, heading=3, moved=False, collided=False, turned=True)  # RotateRight
     # heading 2 is now one turn to the left: code 7 (seven turns of RotateRight away)
     assert memory.features[:8].tolist() == [1, 0, 0, 0, 0, 0, 0, 1]
-    assert memory.features[8:].tolist() == [1 / 8, 1 / 8, 1 / 4]
-    memory.record(0.0, 0.0, heading=3, moved=False, turned=False)  # a look or a blocked move
-    assert memory.features[8:].tolist() == [1 / 8, 2 / 8, 1 / 4]
+    assert memory.features[8:].tolist() == [1 / 8, 1 / 8, 0, 1 / 4]
+    memory.record(0.0, 0.0, heading=3, moved=False, collided=False, turned=False)  # a look
+    assert memory.features[8:].tolist() == [1 / 8, 2 / 8, 0, 1 / 4]
+    memory.record(0.0, 0.0, heading=3, moved=False, collided=True, turned=False)  # a blocked MoveAhead
+    assert memory.features[8:].tolist() == [1 / 8, 2 / 8, 1 / 8, 1 / 4]  # counted apart from turns and looks
 
 
 def test_a_move_resets_the_steps_and_a_revisit_remembers_the_cell():
     memory = TurnMemory()
     memory.reset(0.0, 0.0, heading=0)
-    memory.record(0.0, 0.0, 2, moved=False, turned=True)
-    memory.record(0.25, 0.0, 2, moved=True, turned=False)
-    assert memory.features.tolist() == [1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0.25]  # a new cell
-    memory.record(0.25, 0.0, 6, moved=False, turned=True)
-    memory.record(0.0, 0.0, 6, moved=True, turned=False)  # back at the start, facing 6
+    memory.record(0.0, 0.0, 2, moved=False, collided=False, turned=True)
+    memory.record(0.0, 0.0, 2, moved=False, collided=True, turned=False)
+    memory.record(0.25, 0.0, 2, moved=True, collided=False, turned=False)
+    assert memory.features.tolist() == [1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0.25]  # a new cell
+    memory.record(0.25, 0.0, 6, moved=False, collided=False, turned=True)
+    memory.record(0.0, 0.0, 6, moved=True, collided=False, turned=False)  # back at the start, facing 6
     # headings 0 and 2 were faced here: 2 and 4 turns of RotateRight from 6; one turn here; two visits
     assert memory.features[:8].tolist() == [1, 0, 1, 0, 1, 0, 0, 0]
-    assert memory.features[8:].tolist() == [1 / 8, 0, 2 / 4]
+    assert memory.features[8:].tolist() == [1 / 8, 0, 0, 2 / 4]
 
 
 def test_counts_are_capped_at_the_observation_bound():
     memory = TurnMemory()
     memory.reset(0.0, 0.0, 0)
     for step in range(100):
-        memory.record(0.0, 0.0, (step + 1) % 8, moved=False, turned=True)
-    assert memory.features.tolist() == [1] * 8 + [TURN_MEMORY_CAP, TURN_MEMORY_CAP, 0.25]
+        memory.record(0.0, 0.0, (step + 1) % 8, moved=False, collided=False, turned=True)
+        memory.record(0.0, 0.0, (step + 1) % 8, moved=False, collided=True, turned=False)
+    assert memory.features.tolist() == [1] * 8 + [TURN_MEMORY_CAP] * 3 + [0.25]
 
 
 def test_env_observes_the_turn_memory_within_its_space():
     env = corridor_env()
     scene = env._scene("Corridor")
     obs, _ = env.reset(options={"scene": "Corridor", "target": "Sink", "start_state": state_at(scene, 0.25, 0.25, 0)})
-    assert obs[TURN_MEMORY_KEY].tolist() == [1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0.25]
-    for action in (ROTATE_RIGHT, ROTATE_RIGHT, LOOK_DOWN, ROTATE_LEFT, ROTATE_LEFT):
-        obs, *_ = env.step(action)
+    assert obs[TURN_MEMORY_KEY].tolist() == [1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0.25]
+    for action in (ROTATE_RIGHT, ROTATE_RIGHT, MOVE_AHEAD, LOOK_DOWN, ROTATE_LEFT, ROTATE_LEFT):
+        obs, *_ = env.step(action)  # the MoveAhead facing +x is blocked by the corridor's wall
         assert env.observation_space.contains(obs)
-    assert obs[TURN_MEMORY_KEY].tolist() == [1, 1, 1, 0, 0, 0, 0, 0, 4 / 8, 5 / 8, 0.25]
+    assert obs[TURN_MEMORY_KEY].tolist() == [1, 1, 1, 0, 0, 0, 0, 0, 4 / 8, 5 / 8, 1 / 8, 0.25]
     obs, *_ = env.step(MOVE_AHEAD)  # along the corridor: a new cell
-    assert obs[TURN_MEMORY_KEY].tolist() == [1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0.25]
+    assert obs[TURN_MEMORY_KEY].tolist() == [1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0.25]
 
 
 def _space_without_key(env):

@@ -4,7 +4,7 @@
   -1 impassable, 0 unknown) learned by trial and error, plus the position.
 * :class:`TargetMemory` (NTMA's input): the target detections D_t seen with confidence above C.
 * :class:`TurnMemory` (ours, not the paper's): what the agent did at its current cell without leaving
-  it (headings faced, turns, steps since it last moved, visits), so that a policy can tell that it
+  it (headings faced, turns, steps and bumps since it last moved, visits), so that a policy can tell that it
   is turning in place.
 
 Both keep their rows compact (filled rows first, in insertion order, zeros after), which is what
@@ -177,9 +177,11 @@ class TargetMemory:
         return True
 
 
-TURN_MEMORY_SIZE = NUM_HEADINGS + 3  # headings faced here (agent frame), turns here, steps since a move, visits
-TURN_MEMORY_SCALES = (8.0, 8.0, 4.0)  # counts are divided by these ...
-TURN_MEMORY_CAP = 4.0  # ... and capped here (32 turns, 32 steps, 16 visits)
+TURN_MEMORY_SIZE = (
+    NUM_HEADINGS + 4
+)  # headings faced here (agent frame), turns here, steps and bumps since a move, visits
+TURN_MEMORY_SCALES = (8.0, 8.0, 8.0, 4.0)  # counts are divided by these ...
+TURN_MEMORY_CAP = 4.0  # ... and capped here (32 turns, steps or bumps, 16 visits)
 
 
 class TurnMemory:
@@ -188,19 +190,20 @@ class TurnMemory:
     ``features`` (``TURN_MEMORY_SIZE`` values): 8 flags, 1 where the heading k turns of RotateRight
     away from the current one has already been faced at this cell this episode (k = 0, the current
     heading, is always 1); the RotateLeft/RotateRight actions taken at this cell over all visits / 8;
-    the steps since the last successful MoveAhead (or the episode start) / 8; the visits to this cell
-    (the start counts as one) / 4. Counts are capped at ``TURN_MEMORY_CAP``.
+    since the last successful MoveAhead (or the episode start), the turns and looks / 8 and the blocked
+    MoveAheads / 8 (apart, so that turning in place and pushing into an obstacle look different); the
+    visits to this cell (the start counts as one) / 4. Counts are capped at ``TURN_MEMORY_CAP``.
     """
 
     def __init__(self) -> None:
         self.features = np.zeros(TURN_MEMORY_SIZE, dtype=np.float32)
         self._cells: dict[tuple[int, int], list[int]] = {}  # cell -> [faced heading bits, turns, visits]
-        self._since_move = 0
+        self._since_move = [0, 0]  # turns and looks, blocked MoveAheads
 
     def reset(self, x: float, z: float, heading: int) -> None:
         """Forget everything; the agent starts at (x, z) facing world ``heading``."""
         self._cells.clear()
-        self._since_move = 0
+        self._since_move = [0, 0]
         self._arrive(x, z, heading)
 
     def _arrive(self, x: float, z: float, heading: int) -> None:
@@ -211,21 +214,22 @@ class TurnMemory:
     def _face(self, cell: list[int], heading: int) -> None:
         cell[0] |= 1 << heading
         ahead = [(cell[0] >> ((heading + k) % NUM_HEADINGS)) & 1 for k in range(NUM_HEADINGS)]
-        counts = np.array((cell[1], self._since_move, cell[2]), dtype=np.float32) / TURN_MEMORY_SCALES
+        counts = np.array((cell[1], *self._since_move, cell[2]), dtype=np.float32) / TURN_MEMORY_SCALES
         self.features[:NUM_HEADINGS] = ahead
         self.features[NUM_HEADINGS:] = np.minimum(counts, TURN_MEMORY_CAP)
 
-    def record(self, x: float, z: float, heading: int, moved: bool, turned: bool) -> None:
+    def record(self, x: float, z: float, heading: int, moved: bool, collided: bool, turned: bool) -> None:
         """Apply a step that left the agent at (x, z) facing world ``heading``.
 
         :param moved: whether it was a successful MoveAhead (the agent is at a new cell).
-        :param turned: whether it was RotateLeft or RotateRight.
+        :param collided: whether it was a blocked MoveAhead.
+        :param turned: whether it was RotateLeft or RotateRight (neither, nor a MoveAhead: a look).
         """
         if moved:
-            self._since_move = 0
+            self._since_move = [0, 0]
             self._arrive(x, z, heading)
             return
-        self._since_move += 1
+        self._since_move[collided] += 1
         cell = self._cells[cell_of(x, z)]
         cell[1] += turned
         self._face(cell, heading)

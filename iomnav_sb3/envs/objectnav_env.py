@@ -324,7 +324,9 @@ class ObjectNavEnv(gym.Env):
             self.trajectory.append(self.state)
             self._remember_target()
             turned = action in (ROTATE_LEFT, ROTATE_RIGHT)
-            self.turn_memory.record(float(self._pose[0]), float(self._pose[1]), self._heading(), moved, turned)
+            self.turn_memory.record(
+                float(self._pose[0]), float(self._pose[1]), self._heading(), moved, collided, turned
+            )
         self.outcomes.append("moved" if moved else "collided" if collided else "turned")
         approached = self.scene.distance_to(self.state, self.target) < distance
         observation = self._observe()
