@@ -230,3 +230,14 @@ def test_no_flags_train_the_headline_recipe(command):
     no_dagger = build_parser(command).parse_args([command, "--dagger-rounds", "0"])
     assert "dagger_rounds" not in _imitation(no_dagger)  # stored as runs without DAgger always were
     assert _imitation(build_parser(command).parse_args([command, "--imitation-episodes", "0"])) is None
+
+
+def test_dagger_sizes_need_dagger_rounds(capsys):
+    from iomnav_sb3.cli import _check
+
+    parser = build_parser("train")
+    _check(parser, parser.parse_args(["train", "--dagger-episodes", "500"]))  # the default recipe has DAgger rounds
+    for off in (["--dagger-rounds", "0"], ["--imitation-episodes", "0"]):
+        with pytest.raises(SystemExit):
+            _check(parser, parser.parse_args(["train", "--dagger-episodes", "500", *off]))
+        assert "--dagger-episodes has no effect without DAgger rounds" in capsys.readouterr().err
