@@ -26,12 +26,13 @@ LEARNER_EPISODES = 12
 EXPERT_EPISODES = 6
 
 
-def _digest(episodes: list[tuple[dict[str, np.ndarray], np.ndarray]]) -> list[dict[str, Any]]:
-    """Each episode's labels and a hash of its observations (exact bytes)."""
+def _digest(episodes: list[tuple[dict[str, np.ndarray], np.ndarray]], keys: list[str]) -> list[dict[str, Any]]:
+    """Each episode's labels and a hash of its observations (exact bytes) under ``keys`` (the model's: keys
+    the env gained since are not part of what the model played)."""
     rows = []
     for observations, labels in episodes:
         digest = hashlib.sha256()
-        for key in sorted(observations):
+        for key in sorted(keys):
             digest.update(np.ascontiguousarray(observations[key]).tobytes())
         rows.append({"labels": labels.tolist(), "observations_sha256": digest.hexdigest()})
     return rows
@@ -49,7 +50,12 @@ def played_episodes() -> dict[str, Any]:
     learner_envs = [ObjectNavEnv(**env_kwargs) for _ in range(4)]
     learner = collect_learner_episodes(model.policy, learner_envs, LEARNER_EPISODES, seed=123)
     expert = collect_expert_episodes(ObjectNavEnv(**env_kwargs), ImitationConfig(episodes=EXPERT_EPISODES, seed=5))
-    return {"evaluation": report["runs"][0]["episodes"], "learner": _digest(learner), "expert": _digest(expert)}
+    keys = list(model.observation_space.spaces)
+    return {
+        "evaluation": report["runs"][0]["episodes"],
+        "learner": _digest(learner, keys),
+        "expert": _digest(expert, keys),
+    }
 
 
 @pytest.fixture(scope="module")
