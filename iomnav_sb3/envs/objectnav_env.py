@@ -100,17 +100,7 @@ class ObjectNavEnv(gym.Env):
         render_mode: str | None = None,
         **backend_options: Any,
     ) -> None:
-        if reward not in REWARDS:
-            raise ValueError(f"Unknown reward {reward!r}; choose from {tuple(REWARDS)}.")
-        if render_mode not in (None, *self.metadata["render_modes"]):
-            raise ValueError(
-                f"Unknown render_mode {render_mode!r}; choose from {self.metadata['render_modes']} or None."
-            )
-        if max_steps is not None and (not isinstance(max_steps, (int, np.integer)) or max_steps < 1):
-            raise ValueError(f"max_steps must be a positive integer or None, got {max_steps!r}.")
-        for name, values in (("room_types", room_types), ("targets", targets)):
-            if values is not None and (isinstance(values, str) or len(values) == 0):
-                raise ValueError(f"{name} must be a non-empty list, or None for all, got {values!r}.")
+        _check_arguments(reward, render_mode, self.metadata["render_modes"], max_steps, room_types, targets)
         if callable(backend) and scenes is None:
             raise ValueError("A callable backend needs an explicit scenes=[...] list.")
         if scenes is not None:
@@ -119,9 +109,6 @@ class ObjectNavEnv(gym.Env):
             self.scene_names = list(scenes) if callable(backend) else [parse_scene(name).name for name in scenes]
         else:
             self.scene_names = split_scenes(split, dataset, tuple(room_types) if room_types is not None else None)
-        unknown = [t for t in (targets or ()) if t not in CATEGORY_INDEX]
-        if unknown:
-            raise ValueError(f"Unknown target categories {unknown}; choose from {TARGET_CATEGORIES}.")
         self.target_filter = None if targets is None else np.array(sorted(CATEGORY_INDEX[t] for t in targets))
         self.reward_name = reward
         self._reward_fn = REWARDS[reward]
@@ -136,23 +123,7 @@ class ObjectNavEnv(gym.Env):
 
         first = self._scene(self.scene_names[0])
         self.action_space = spaces.Discrete(len(ACTIONS))
-        pose_low = [-POSITION_LIMIT, -POSITION_LIMIT, 0.0, -np.pi / 2]
-        pose_high = [POSITION_LIMIT, POSITION_LIMIT, 2 * np.pi, np.pi / 2]
-        iom_low = [-1.0] * NUM_HEADINGS + [-POSITION_LIMIT] * 2
-        iom_high = [1.0] * NUM_HEADINGS + [POSITION_LIMIT] * 2
-        self.observation_space = spaces.Dict(
-            {
-                "image": _box(0.0, first.image_high, tuple(first.image_shape)),
-                "objects": _box(0.0, 1.0, (NUM_CATEGORIES, 6)),
-                "iom": _box(iom_low, iom_high, (iom_rows, IOM_ROW_SIZE)),
-                "iom_mask": _box(0.0, 1.0, (iom_rows,)),
-                "target_memory": _box([0.0] * 5 + pose_low, [1.0] * 5 + pose_high, (memory_size, MEMORY_ROW_SIZE)),
-                "target_mask": _box(0.0, 1.0, (memory_size,)),
-                "pose": _box(pose_low, pose_high, (4,)),
-                "goal": _box(0.0, 1.0, (NUM_CATEGORIES,)),
-                "turn_memory": _box(0.0, TURN_MEMORY_CAP, (TURN_MEMORY_SIZE,)),
-            }
-        )
+        self.observation_space = _observation_space(first, iom_rows, memory_size)
         self.scene: Scene = first
         self.state = 0
         self.target = 0
@@ -405,3 +376,47 @@ class ObjectNavEnv(gym.Env):
         from iomnav_sb3.envs.rendering import render_top_down
 
         return render_top_down(self)
+
+
+def _check_arguments(
+    reward: str,
+    render_mode: str | None,
+    render_modes: list[str],
+    max_steps: int | None,
+    room_types: tuple[str, ...] | list[str] | None,
+    targets: tuple[str, ...] | list[str] | None,
+) -> None:
+    """``ValueError`` naming the first of the env's arguments that is not one it takes."""
+    if reward not in REWARDS:
+        raise ValueError(f"Unknown reward {reward!r}; choose from {tuple(REWARDS)}.")
+    if render_mode not in (None, *render_modes):
+        raise ValueError(f"Unknown render_mode {render_mode!r}; choose from {render_modes} or None.")
+    if max_steps is not None and (not isinstance(max_steps, (int, np.integer)) or max_steps < 1):
+        raise ValueError(f"max_steps must be a positive integer or None, got {max_steps!r}.")
+    for name, values in (("room_types", room_types), ("targets", targets)):
+        if values is not None and (isinstance(values, str) or len(values) == 0):
+            raise ValueError(f"{name} must be a non-empty list, or None for all, got {values!r}.")
+    unknown = [t for t in (targets or ()) if t not in CATEGORY_INDEX]
+    if unknown:
+        raise ValueError(f"Unknown target categories {unknown}; choose from {TARGET_CATEGORIES}.")
+
+
+def _observation_space(scene: Scene, iom_rows: int, memory_size: int) -> spaces.Dict:
+    """The observation space (see :class:`ObjectNavEnv`); ``scene`` gives the image feature's shape and bound."""
+    pose_low = [-POSITION_LIMIT, -POSITION_LIMIT, 0.0, -np.pi / 2]
+    pose_high = [POSITION_LIMIT, POSITION_LIMIT, 2 * np.pi, np.pi / 2]
+    iom_low = [-1.0] * NUM_HEADINGS + [-POSITION_LIMIT] * 2
+    iom_high = [1.0] * NUM_HEADINGS + [POSITION_LIMIT] * 2
+    return spaces.Dict(
+        {
+            "image": _box(0.0, scene.image_high, tuple(scene.image_shape)),
+            "objects": _box(0.0, 1.0, (NUM_CATEGORIES, 6)),
+            "iom": _box(iom_low, iom_high, (iom_rows, IOM_ROW_SIZE)),
+            "iom_mask": _box(0.0, 1.0, (iom_rows,)),
+            "target_memory": _box([0.0] * 5 + pose_low, [1.0] * 5 + pose_high, (memory_size, MEMORY_ROW_SIZE)),
+            "target_mask": _box(0.0, 1.0, (memory_size,)),
+            "pose": _box(pose_low, pose_high, (4,)),
+            "goal": _box(0.0, 1.0, (NUM_CATEGORIES,)),
+            "turn_memory": _box(0.0, TURN_MEMORY_CAP, (TURN_MEMORY_SIZE,)),
+        }
+    )
