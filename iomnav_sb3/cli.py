@@ -403,7 +403,7 @@ def cmd_ablate(args: argparse.Namespace) -> None:
         device=args.device,
     )
     if args.storage:
-        from iomnav_sb3.experiments.tuning import run_ablation_worker
+        from iomnav_sb3.experiments.ablation_worker import run_ablation_worker
 
         print(run_ablation_worker(settings, rows, args.seeds, _storage(args)))
     else:
@@ -411,29 +411,31 @@ def cmd_ablate(args: argparse.Namespace) -> None:
 
 
 def cmd_tune(args: argparse.Namespace) -> None:
-    from iomnav_sb3.experiments.tuning import TuneSettings, tune
+    from iomnav_sb3.experiments.tuning import TuneSettings, best_trial_command, tune
+    from iomnav_sb3.training.trainer import TrainSettings
 
-    settings = TuneSettings(
-        out_dir=args.out,
+    base = TrainSettings(
+        run_dir=args.out,
         algo=args.algo,
         env_id=args.env,
-        conf_file=args.conf_file,
+        conf_file=args.conf_file or f"{args.algo}.yml",
         timesteps=args.timesteps,
         n_envs=args.n_envs,
         vec_env=args.vec_env,
         seed=args.seed,
         imitation=_imitation(args),
+        device=args.device,
+    )
+    settings = TuneSettings(
+        base=base,
         metric=args.metric,
         per_room_type=args.episodes,
         repeats=args.repeats,
         n_evaluations=args.n_evaluations,
         fixed=_key_values(args.fixed),
-        device=args.device,
     )
     study = tune(settings, _storage(args), args.n_trials, args.sampler, args.pruner)
-    best = study.best_trial
-    print(f"Best trial {best.number}: {args.metric} {best.value:.4f}, params {best.params}")
-    print(f"Train it: iomnav train --algo {args.algo} --conf-file {best.user_attrs['run_dir']}/config.yml")
+    print(best_trial_command(settings, study, args.study_name))
 
 
 def cmd_plot(args: argparse.Namespace) -> None:

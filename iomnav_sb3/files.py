@@ -4,7 +4,9 @@ names that must stay inside their folder, and one-line messages for the errors o
 from __future__ import annotations
 
 import errno
+import json
 import os
+import re
 import secrets
 import socket
 import tempfile
@@ -12,6 +14,12 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+MAX_JSON_DEPTH = 64  # deeper than any file this package writes; Python's parser fails far deeper
+_JSON_STRINGS = re.compile(rb'"(?:[^"\\]|\\.)*"')
 
 try:
     import fcntl
@@ -168,3 +176,40 @@ def describe_os_error(error: OSError) -> str:
     else:
         fix = "check the path, then run the same command again"
     return f"{reason}{where}; {fix}."
+
+
+def json_depth(text: str | bytes) -> int:
+    """How deeply the arrays and objects of a JSON text nest (0 for a plain value), counted without parsing.
+
+    :param text: the JSON text.
+    """
+    data = text.encode() if isinstance(text, str) else text
+    codes = np.frombuffer(_JSON_STRINGS.sub(b'""', data), dtype=np.uint8)
+    steps = np.isin(codes, (ord("["), ord("{"))).astype(np.int64) - np.isin(codes, (ord("]"), ord("}")))
+    return int(np.cumsum(steps).max(initial=0))
+
+
+def parse_json(text: str, what: str) -> Any:
+    """``json.loads(text)``, refusing nesting deeper than :data:`MAX_JSON_DEPTH` before it parses;
+    ``ValueError`` naming ``what`` for that or for text that is not JSON.
+
+    :param text: the JSON text.
+    :param what: what it is, for the message (e.g. a file and line).
+    """
+    if json_depth(text) > MAX_JSON_DEPTH:
+        raise ValueError(f"{what} nests deeper than {MAX_JSON_DEPTH} levels: not a file this package wrote (damaged?)")
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{what} is not JSON ({error})") from None
+
+
+def read_json(path: str | Path) -> Any:
+    """The JSON value in the file ``path`` (see :func:`parse_json`); ``ValueError`` naming it.
+
+    :param path: the file.
+    """
+    try:
+        return parse_json(Path(path).read_text(), str(path))
+    except (OSError, UnicodeDecodeError) as error:
+        raise ValueError(f"{path} is not readable ({error})") from None

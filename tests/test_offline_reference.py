@@ -3,7 +3,9 @@ the exporter): 1-based DETR labels with 23 as padding, damaged and non-finite co
 
 from __future__ import annotations
 
+import gc
 import json
+import os
 import pickle
 from pathlib import Path
 
@@ -206,7 +208,7 @@ def test_damaged_hdf5_metadata_names_the_file(folder):
 
 def test_deeply_nested_graph_names_the_file(folder):
     (folder / "graph.json").write_text('{"nodes": ' + "[" * 100_000 + "]" * 100_000 + ', "links": []}')
-    with pytest.raises(OfflineDataError, match=f"{SCENE}: graph.json .*nested too deeply"):
+    with pytest.raises(OfflineDataError, match=f"{SCENE}: graph.json .*nests deeper than 64 levels"):
         load_offline_scene(folder)
 
 
@@ -225,3 +227,60 @@ def test_full_maps_are_kept_within_the_cache_budget(folder):
     assert not np.shares_memory(uncached.image_features(0), uncached.image_features(0))
     with pytest.raises(ValueError, match="map_cache_mib"):
         make_offline_loader(folder.parent, image="map", map_cache_mib=-1)
+
+
+def _replace(folder: Path, name: str, key: str, **dataset) -> None:
+    """Replace the dataset of state ``key`` in the HDF5 file ``name`` (``dataset``: h5py's create_dataset
+    arguments, or ``link=`` an h5py link object)."""
+    with h5py.File(folder / name, "a") as file:
+        del file[key]
+        if "link" in dataset:
+            file[key] = dataset["link"]
+        else:
+            file.create_dataset(key, **dataset)
+
+
+@pytest.mark.parametrize(
+    "name, dataset, problem",
+    [
+        ("detr_features_22cls.hdf5", {"shape": (8_000_000, 264), "dtype": "f4"}, "has shape \\(8000000, 264\\)"),
+        ("detr_features_22cls.hdf5", {"link": h5py.ExternalLink("/tmp/elsewhere.hdf5", "/x")}, "external link"),
+        (
+            "resnet18_featuremap.hdf5",
+            {"shape": (512, 7, 7), "maxshape": (None, 7, 7), "chunks": (100_000, 7, 7), "compression": "gzip"},
+            "chunks \\(100000, 7, 7\\) larger than its shape",
+        ),
+        ("resnet18_featuremap.hdf5", {"shape": (512, 7, 7), "dtype": "f4", "external": True}, "external storage"),
+    ],
+)
+def test_hdf5_entries_beyond_the_format_are_refused_before_reading(folder, tmp_path, name, dataset, problem):
+    """Oversized detection tables, chunks that inflate, data kept in other files: refused by shape and
+    layout, nothing read; the first state is checked when the scene loads, the others when first read."""
+    if dataset.pop("external", False):
+        dataset["external"] = [(str(tmp_path / "raw.bin"), 0, 512 * 49 * 4)]
+    key = _key(0.5, 135, 30)
+    _replace(folder, name, key, **dataset)
+    scene = load_offline_scene(folder)
+    read = scene.detection if name.startswith("detr") else scene.image_features
+    with pytest.raises(OfflineDataError, match=f"{SCENE}: {name} .*state '{key}' {problem}"):
+        read(_state(scene, 0.5, 135, 30))
+    read(0)  # the other states read as before
+    del scene, read
+    gc.collect()  # closes the scene's file handles
+    first = next(iter(json.loads((folder / "graph.json").read_text())["nodes"]))["id"]
+    _replace(folder, name, first, **dataset)
+    with pytest.raises(OfflineDataError, match=f"{SCENE}: {name} .*state '{first}' {problem}"):
+        load_offline_scene(folder)
+
+
+def test_only_regular_files_inside_the_scene_folder_are_opened(folder, tmp_path):
+    outside = tmp_path / "elsewhere.json"
+    outside.write_text((folder / "graph.json").read_text())
+    (folder / "graph.json").unlink()
+    (folder / "graph.json").symlink_to(outside)
+    with pytest.raises(OfflineDataError, match=f"{SCENE}: graph.json .*links outside the scene folder"):
+        load_offline_scene(folder)
+    (folder / "graph.json").unlink()
+    os.mkfifo(folder / "graph.json")  # reading it would block for ever
+    with pytest.raises(OfflineDataError, match=f"{SCENE}: graph.json .*not a regular file"):
+        load_offline_scene(folder)

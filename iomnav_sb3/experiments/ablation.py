@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import functools
 import json
+import numbers
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -22,7 +24,7 @@ from iomnav_sb3.evaluation import ModelAgent, evaluate, write_report
 from iomnav_sb3.evaluation.checks import run_checks
 from iomnav_sb3.evaluation.report import PERCENT_KEYS
 from iomnav_sb3.experiments.rows import ROWS
-from iomnav_sb3.files import write_text_atomic
+from iomnav_sb3.files import read_json, write_text_atomic
 from iomnav_sb3.training.trainer import TrainSettings, env_kwargs_of, train
 from iomnav_sb3.training.zoo_config import PACKAGE_CONFIGS
 
@@ -44,6 +46,7 @@ PAPER_RESULTS: dict[str, tuple[float, ...]] = {
 # The paper's RoboTHOR figures (Table 1: its full model only), in the same order.
 PAPER_RESULTS_ROBOTHOR: dict[str, tuple[float, ...]] = {"full": (42.07, 27.47, 24.42, 37.26, 22.23, 25.04)}
 EVALUATION_FILE = "evaluation.json"
+PROTOCOL_FIELDS = {"split": str, "per_room_type": int, "repeats": int}  # how a report was measured, as it records
 
 
 def available_rows() -> list[str]:
@@ -114,18 +117,44 @@ def jobs_for(rows: list[str], seeds: list[int]) -> list[AblationJob]:
 
 
 def job_result(settings: AblationSettings, job: AblationJob) -> dict[str, Any] | None:
-    """The job's evaluation report if it has finished, else None."""
+    """The job's evaluation report if it has finished, else None; ``ValueError`` naming the file
+    when it is not a report of the protocol (its figures and how they were measured)."""
     path = Path(settings.job_settings(job).run_dir) / EVALUATION_FILE
-    return json.loads(path.read_text()) if path.exists() else None
+    if not path.is_file():
+        return None
+    report = read_json(path)
+    mean = report.get("mean") if isinstance(report, dict) else None
+    figures = PERCENT_KEYS + ("collisions",)
+    if not isinstance(mean, dict) or not all(isinstance(mean.get(k), numbers.Real) for k in figures):
+        raise ValueError(
+            f"{path} is not an evaluation report (no mean {', '.join(figures)}); delete it to evaluate again."
+        )
+    if not all(isinstance(report.get(k), t) for k, t in PROTOCOL_FIELDS.items()):
+        raise ValueError(
+            f"{path} does not say how it was measured ({', '.join(PROTOCOL_FIELDS)}); delete it to evaluate again."
+        )
+    return report
 
 
-def run_job(settings: AblationSettings, job: AblationJob, progress_bar: bool = False) -> dict[str, Any]:
-    """Train (or resume) and evaluate one job; a finished job is read back, not rerun."""
+def run_job(
+    settings: AblationSettings,
+    job: AblationJob,
+    progress_bar: bool = False,
+    stop_check: Callable[[], None] | None = None,
+) -> dict[str, Any]:
+    """Train (or resume) and evaluate one job; a finished job is read back, not rerun.
+
+    :param settings: what every job shares.
+    :param job: the (row, seed).
+    :param progress_bar: whether to show the training's progress bar.
+    :param stop_check: raises when the job must stop (see :func:`~iomnav_sb3.training.trainer.train`);
+        also called before the evaluation is written.
+    """
     finished = job_result(settings, job)
     if finished is not None:
         return finished
     train_settings = settings.job_settings(job)
-    model = train(train_settings, progress_bar=progress_bar)
+    model = train(train_settings, progress_bar=progress_bar, stop_check=stop_check)
     env_kwargs = env_kwargs_of(train_settings)
     report = evaluate(
         lambda: ModelAgent(model, job.name),
@@ -136,6 +165,8 @@ def run_job(settings: AblationSettings, job: AblationJob, progress_bar: bool = F
     )
     report["checks"] = run_checks(model, settings.split, settings.per_room_type, env_kwargs)
     run_dir = Path(train_settings.run_dir)
+    if stop_check is not None:
+        stop_check()
     write_report(report, job.name, run_dir)
     write_text_atomic(run_dir / EVALUATION_FILE, json.dumps({k: v for k, v in report.items() if k != "runs"}, indent=1))
     return report
@@ -195,13 +226,30 @@ def _check_lines(settings: AblationSettings, rows: list[str], seeds: list[int]) 
     return lines
 
 
+def _recorded_protocol(settings: AblationSettings, rows: list[str], seeds: list[int]) -> tuple[Any, ...]:
+    """(split, episodes per room type, repeats) as the finished runs' reports record them (the
+    settings' when none has finished); ``ValueError`` naming the runs when they differ."""
+    found: dict[tuple[Any, ...], list[str]] = {}
+    for job in jobs_for(rows, seeds):
+        report = job_result(settings, job)
+        if report is not None:
+            found.setdefault(tuple(report[k] for k in PROTOCOL_FIELDS), []).append(job.name)
+    if len(found) > 1:
+        described = "; ".join(f"{', '.join(names)}: {dict(zip(PROTOCOL_FIELDS, key))}" for key, names in found.items())
+        raise ValueError(
+            f"The runs in {settings.out_dir} were evaluated differently ({described}): one table needs one protocol."
+        )
+    return next(iter(found), (settings.split, settings.per_room_type, settings.repeats))
+
+
 def write_comparison(settings: AblationSettings, rows: list[str], seeds: list[int]) -> str:
     """``comparison.md`` / ``.json``: per row, mean ± std over seeds of each seed's protocol mean,
     beside the paper's figures for the same dataset."""
     robothor = ENV_IDS[settings.env_id].get("dataset") == "robothor"
     dataset, papers = ("RoboTHOR", PAPER_RESULTS_ROBOTHOR) if robothor else ("AI2-THOR", PAPER_RESULTS)
+    split, per_room_type, repeats = _recorded_protocol(settings, rows, seeds)
     lines = [
-        f"{settings.split} split, {settings.per_room_type} episodes per room type x {settings.repeats} runs per seed; "
+        f"{split} split, {per_room_type} episodes per room type x {repeats} runs per seed; "
         f"mean ± std over seeds; paper figures ({dataset}) in brackets.\n",
         "| row | seeds | SR | SPL | SAE | SR L>=5 | SPL L>=5 | SAE L>=5 | collisions/ep | SR per seed |",
         "|---|---|---|---|---|---|---|---|---|---|",

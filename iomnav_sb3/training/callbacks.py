@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -12,11 +13,12 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from iomnav_sb3.envs.metrics import summarize
 from iomnav_sb3.evaluation import ModelAgent, evaluation_episodes, run_episodes
-from iomnav_sb3.files import atomic_path, write_text_atomic
+from iomnav_sb3.files import atomic_path, parse_json, write_text_atomic
 
 T = TypeVar("T")
 
 CHECKPOINT_PREFIX = "model_"
+_CHECKPOINT_NAME = re.compile(rf"{CHECKPOINT_PREFIX}(\d{{1,18}})\.zip")  # model_<steps>.zip; other names are not ours
 
 
 def read_evaluations(path: Path) -> list[dict[str, Any]]:
@@ -31,14 +33,14 @@ def read_evaluations(path: Path) -> list[dict[str, Any]]:
         if not line.strip():
             continue
         try:
-            record = json.loads(line)
-        except json.JSONDecodeError as error:
+            record = parse_json(line, f"{path} line {number}")
+        except ValueError as error:
             if number == len(lines):
                 break
-            raise ValueError(f"{path} line {number} is not a JSON record ({error}); fix or delete that line.") from None
+            raise ValueError(f"{error}; fix or delete that line.") from None
         if not isinstance(record, dict) or not isinstance(record.get("timesteps"), int):
             raise ValueError(
-                f"{path} line {number} is not an evaluation record with timesteps; fix or delete that line."
+                f"{path} line {number} is not an evaluation record (no whole 'timesteps'); fix or delete that line."
             )
         records.append(record)
     return records
@@ -123,19 +125,53 @@ class CheckpointEveryCallback(BaseCallback):
         return True
 
 
+class StopCallback(BaseCallback):
+    """Call ``check`` at every step; once it raises, save a checkpoint of the last update and let the
+    error stop the training (a sweep worker whose trial may have been given to another stops this way).
+    The checkpoint counts the steps learned from, not those of the rollout cut short, so a resumed
+    run trains exactly as many steps as one that was not stopped.
+
+    :param check: raises when the training must stop.
+    :param directory: the run's ``checkpoints`` folder.
+    """
+
+    def __init__(self, check: Callable[[], None], directory: Path) -> None:
+        super().__init__()
+        self.check, self.directory = check, directory
+        self._learned = 0
+
+    def _init_callback(self) -> None:
+        self._learned = self.model.num_timesteps
+
+    def _on_rollout_start(self) -> None:
+        self._learned = self.model.num_timesteps
+
+    def _on_step(self) -> bool:
+        try:
+            self.check()
+        except Exception:
+            self.model.num_timesteps = self._learned
+            save_checkpoint(self.model, self.directory)
+            raise
+        return True
+
+
 def save_checkpoint(model: Any, directory: Path, keep: int = 3) -> Path:
     """Write the model at its current step count, atomically, and prune older checkpoints."""
     directory.mkdir(parents=True, exist_ok=True)
     path = directory / f"{CHECKPOINT_PREFIX}{model.num_timesteps}.zip"
     save_model(model, path)
-    for old in sorted(directory.glob(f"{CHECKPOINT_PREFIX}*[0-9].zip"), key=checkpoint_steps)[:-keep]:
+    for old in checkpoints_newest_first(directory)[keep:]:
         old.unlink()
     return path
 
 
 def checkpoint_steps(path: Path) -> int:
-    """The step count in a checkpoint's name (``model_<steps>.zip``)."""
-    return int(path.stem[len(CHECKPOINT_PREFIX) :])
+    """The step count in a checkpoint's name (``model_<steps>.zip``); ``ValueError`` for another name."""
+    match = _CHECKPOINT_NAME.fullmatch(path.name)
+    if match is None:
+        raise ValueError(f"{path} is not named {CHECKPOINT_PREFIX}<steps>.zip")
+    return int(match[1])
 
 
 def save_model(model: Any, path: Path) -> None:
@@ -149,11 +185,12 @@ def save_model(model: Any, path: Path) -> None:
 
 
 def checkpoints_newest_first(directory: Path) -> list[Path]:
-    """The checkpoints in ``directory``, most steps first.
+    """The checkpoints ``model_<steps>.zip`` in ``directory``, most steps first (other names are skipped).
 
     :param directory: a run's ``checkpoints`` folder.
     """
-    return sorted(directory.glob(f"{CHECKPOINT_PREFIX}*[0-9].zip"), key=checkpoint_steps, reverse=True)
+    found = [path for path in directory.glob("*.zip") if _CHECKPOINT_NAME.fullmatch(path.name)]
+    return sorted(found, key=checkpoint_steps, reverse=True)
 
 
 def load_first_valid(paths: list[Path], load: Callable[[Path], T], what: str) -> tuple[T, Path]:

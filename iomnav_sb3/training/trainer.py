@@ -31,10 +31,11 @@ from tqdm import tqdm
 from iomnav_sb3 import ENV_IDS, pretrained
 from iomnav_sb3.envs import ObjectNavEnv
 from iomnav_sb3.envs.options import from_options
-from iomnav_sb3.files import atomic_path, writable_folder, write_text_atomic, writer_lock
+from iomnav_sb3.files import atomic_path, read_json, writable_folder, write_text_atomic, writer_lock
 from iomnav_sb3.training.callbacks import (
     CheckpointEveryCallback,
     ProtocolEvalCallback,
+    StopCallback,
     checkpoint_steps,
     checkpoints_newest_first,
     load_first_valid,
@@ -50,7 +51,7 @@ from iomnav_sb3.training.imitation import (
     pretrain,
 )
 from iomnav_sb3.training.vec_env import InProcessVecEnv
-from iomnav_sb3.training.zoo_config import load_zoo_config
+from iomnav_sb3.training.zoo_config import load_env_kwargs, load_zoo_config
 
 ALGOS: dict[str, type[BaseAlgorithm]] = {"ppo_lstm": RecurrentPPO, "ppo": PPO}
 VEC_ENVS = {"dummy": InProcessVecEnv, "subproc": SubprocVecEnv}
@@ -96,13 +97,21 @@ class TrainSettings:
         return json.dumps({k: v for k, v in asdict(self).items() if k != "run_dir"}, indent=1)
 
 
-def env_kwargs_of(settings: TrainSettings) -> dict[str, Any]:
+def env_kwargs_of(settings: TrainSettings, as_data: bool = False) -> dict[str, Any]:
     """The ``ObjectNavEnv`` kwargs a run trains with (the registered id's, the config entry's, then
-    overrides): evaluation must use the same."""
+    overrides): evaluation must use the same.
+
+    :param settings: the run.
+    :param as_data: read the config's ``env_kwargs`` as YAML data only, running none of its code
+        (loading a run folder's model; a string of code there is refused).
+    """
     if settings.env_id not in ENV_IDS:
         raise ValueError(f"Unknown env id {settings.env_id!r}; choose from {sorted(ENV_IDS)}.")
-    config = load_zoo_config(settings.conf_file, settings.env_id)
-    return {**ENV_IDS[settings.env_id], **config.env_kwargs, **settings.env_overrides}
+    if as_data:
+        config_kwargs = load_env_kwargs(settings.conf_file, settings.env_id)
+    else:
+        config_kwargs = load_zoo_config(settings.conf_file, settings.env_id).env_kwargs
+    return {**ENV_IDS[settings.env_id], **config_kwargs, **settings.env_overrides}
 
 
 def read_settings(run_dir: Path) -> TrainSettings | None:
@@ -116,12 +125,15 @@ def read_settings(run_dir: Path) -> TrainSettings | None:
     if not path.exists():
         return None
     try:
-        stored = json.loads(path.read_text())
+        stored = read_json(path)
         if not isinstance(stored, dict):
             raise TypeError(f"expected a JSON object, got {type(stored).__name__}")
         stored.pop("run_dir", None)
-        return from_options(TrainSettings, {**stored, "run_dir": str(run_dir)}, f"{path} field")
-    except (json.JSONDecodeError, TypeError) as error:
+        settings = from_options(TrainSettings, {**stored, "run_dir": str(run_dir)}, f"{path} field")
+        if settings.algo not in ALGOS:
+            raise TypeError(f"unknown algo {settings.algo!r}, expected one of {sorted(ALGOS)}")
+        return settings
+    except (ValueError, TypeError) as error:
         raise ValueError(
             f"{path} is damaged ({error}); restore it, or delete it to train this folder with the settings given now."
         ) from None
@@ -262,7 +274,9 @@ def _finished_or_latest(
     return model, False
 
 
-def train(settings: TrainSettings, progress_bar: bool = True) -> BaseAlgorithm:
+def train(
+    settings: TrainSettings, progress_bar: bool = True, stop_check: Callable[[], None] | None = None
+) -> BaseAlgorithm:
     """Run (or resume) a training run; returns the trained model, saved as ``<run_dir>/model.zip``.
 
     Every setting is checked before anything is written. One process at a time trains a run
@@ -272,6 +286,11 @@ def train(settings: TrainSettings, progress_bar: bool = True) -> BaseAlgorithm:
     imitation resumes from its last finished phase and is skipped once ``imitation.zip`` exists.
     Ctrl-C or SIGTERM saves a checkpoint before stopping. Every file is written through a
     temporary file, so a crash never leaves one half written.
+
+    :param settings: the run.
+    :param progress_bar: whether to show SB3's progress bar.
+    :param stop_check: called at every step; when it raises, a checkpoint of the last update is saved
+        and the error propagates (a sweep worker that may have lost its trial stops this way).
     """
     config, env_kwargs, total = _validated(settings)
     run_dir = writable_folder(settings.run_dir, "the run folder")
@@ -306,7 +325,8 @@ def train(settings: TrainSettings, progress_bar: bool = True) -> BaseAlgorithm:
             if model is None:
                 model = fresh
                 _prepare_fresh(model, settings, env_kwargs, run_dir, progress_bar)
-            return _learn(model, config, settings, env_kwargs, run_dir, max(total, steps), progress_bar)
+            stop = [StopCallback(stop_check, run_dir / "checkpoints")] if stop_check else []
+            return _learn(model, config, settings, env_kwargs, run_dir, max(total, steps), progress_bar, stop)
     finally:
         vec_env.close()
 
@@ -340,6 +360,7 @@ def _learn(
     run_dir: Path,
     total: int,
     progress_bar: bool,
+    extra_callbacks: list[Any],
 ) -> BaseAlgorithm:
     """RL up to ``total`` steps (the evaluation due at a checkpoint first), then ``model.zip``."""
     checkpoints = run_dir / "checkpoints"
@@ -347,7 +368,12 @@ def _learn(
         settings.eval_freq, env_kwargs, settings.eval_episodes_per_room_type, log_path=run_dir / "evaluations.jsonl"
     )
     callbacks = CallbackList(
-        [*config.callbacks, CheckpointEveryCallback(settings.checkpoint_freq, checkpoints), evaluation]
+        [
+            *config.callbacks,
+            CheckpointEveryCallback(settings.checkpoint_freq, checkpoints),
+            evaluation,
+            *extra_callbacks,
+        ]
     )
     model.set_logger(_tensorboard_logger(run_dir / "tensorboard", model.num_timesteps))
     remaining = max(total - model.num_timesteps, 0)
@@ -460,7 +486,8 @@ def _imitation_phase(
 def load_run_model(path: str | Path, device: str = "cpu") -> tuple[BaseAlgorithm, dict[str, Any], str]:
     """Load a model: a shipped one (``pretrained:NAME``), a ``.zip``, or a run folder's newest one
     that loads (``model.zip``, then the checkpoints, most steps first). Loading unpickles code stored
-    in the file: load only models you trust.
+    in the file: load only models you trust. Nothing else of a run folder runs: ``run.json`` and the
+    ``env_kwargs`` of the config it names are read as data.
 
     :param path: ``pretrained:NAME``, a run folder or a model ``.zip`` (its folder's ``run.json``
         gives algo and env).
@@ -477,7 +504,7 @@ def load_run_model(path: str | Path, device: str = "cpu") -> tuple[BaseAlgorithm
         run_dir = Path(path) if Path(path).is_dir() else Path(path).parent
         settings = read_settings(run_dir)
         if settings is not None:
-            algo, env_kwargs, env_id = settings.algo, env_kwargs_of(settings), settings.env_id
+            algo, env_kwargs, env_id = settings.algo, env_kwargs_of(settings, as_data=True), settings.env_id
         else:
             algo, env_id = "ppo_lstm", "ObjectNav-IOM-v0"
             env_kwargs = dict(ENV_IDS[env_id])

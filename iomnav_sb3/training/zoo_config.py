@@ -64,6 +64,28 @@ def resolve_config_path(conf_file: str | Path) -> Path:
     raise ValueError(f"Config file {conf_file!r} not found (looked there and in {PACKAGE_CONFIGS}).")
 
 
+def load_env_kwargs(conf_file: str | Path, env_id: str) -> dict[str, Any]:
+    """The ``env_kwargs`` of the ``env_id`` entry of ``conf_file``, read as YAML data only: nothing of
+    the file is evaluated or imported (a run folder's model is loaded this way); ``ValueError`` when
+    they are a string of code, which only :func:`load_zoo_config` (training) evaluates.
+
+    :param conf_file: a zoo config file (see :func:`resolve_config_path`).
+    :param env_id: its entry.
+    """
+    path = resolve_config_path(conf_file)
+    entries = yaml.safe_load(path.read_text()) or {}
+    entry = entries.get(env_id) if isinstance(entries, dict) else None
+    if not isinstance(entry, dict):
+        raise ValueError(f"{path} has no entry for {env_id!r}.")
+    env_kwargs = entry.get("env_kwargs") or {}
+    if not isinstance(env_kwargs, dict):
+        raise ValueError(
+            f"{path} [{env_id}]: env_kwargs is {type(env_kwargs).__name__} {env_kwargs!r}, not a YAML mapping; "
+            "loading a run folder evaluates no code: write them as a mapping."
+        )
+    return env_kwargs
+
+
 def load_zoo_config(conf_file: str | Path, env_id: str) -> ZooConfig:
     """The ``env_id`` entry of ``conf_file``, converted as rl_zoo3 converts it."""
     path = resolve_config_path(conf_file)

@@ -40,6 +40,7 @@ OLD_METADATA_FILE = "metadata.json"  # older releases: state key -> object metad
 
 RESNET_SHAPE = (512, 7, 7)
 DETR_ROWS = 100
+MAX_DETECTION_ROWS = 1024  # rows a detection dataset may declare (DETR writes 100, the older files 22)
 _KEY = re.compile(r"(-?\d+\.\d+)\|(-?\d+\.\d+)\|(-?\d+)\|(-?\d+)")
 
 

@@ -23,7 +23,7 @@ dataset that is present but unreadable (e.g. truncated data) raises ``OSError`` 
 from __future__ import annotations
 
 import functools
-import json
+import stat
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -36,6 +36,7 @@ from iomnav_sb3.envs.offline.format import (
     DETECTION_LAYOUTS,
     DETR_FILE,
     GRAPH_FILE,
+    MAX_DETECTION_ROWS,
     OLD_DETECTION_FILE,
     OLD_METADATA_FILE,
     REFERENCE_LABEL_BASE,
@@ -57,17 +58,27 @@ from iomnav_sb3.envs.offline.tables import (
     MapCache,
     ResNetFeatureTable,
     image_shape,
+    open_dataset,
 )
 from iomnav_sb3.envs.scene_graph import SceneGraph
 from iomnav_sb3.envs.scenes import parse_scene
+from iomnav_sb3.files import parse_json
 
 __all__ = ["OfflineDataError", "load_offline_scene", "make_offline_loader"]
 
 
 def _require(scene: str, folder: Path, *names: str) -> Path:
+    """The first of ``names`` present in ``folder``; it must be a regular file inside the folder (a
+    FIFO or device would block or never end, a link out of the folder reads what it was not given)."""
     for name in names:
-        if (folder / name).is_file():
-            return folder / name
+        path = folder / name
+        if not (path.exists() or path.is_symlink()):
+            continue
+        if not path.resolve().is_relative_to(folder.resolve()):
+            raise OfflineDataError(scene, path, "links outside the scene folder: refused (copy the file in)")
+        if not stat.S_ISREG(path.stat().st_mode):
+            raise OfflineDataError(scene, path, "not a regular file (a FIFO, device or folder): refused")
+        return path
     raise OfflineDataError(
         scene, folder / names[0], "missing" + (f" (nor {', '.join(names[1:])})" if names[1:] else "")
     )
@@ -75,13 +86,9 @@ def _require(scene: str, folder: Path, *names: str) -> Path:
 
 def _read_json(scene: str, path: Path) -> Any:
     try:
-        return json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        return parse_json(path.read_text(), "the file")
+    except (OSError, UnicodeDecodeError, ValueError) as error:
         raise OfflineDataError(scene, path, f"not readable JSON: {error}") from error
-    except RecursionError as error:
-        raise OfflineDataError(
-            scene, path, "not readable JSON: nested too deeply to parse (a damaged file?)"
-        ) from error
 
 
 def _open_hdf5(scene: str, path: Path) -> h5py.File:
@@ -115,8 +122,8 @@ def _check_file(scene: str, path: Path, keys: list[str], shape: tuple[int, ...] 
     with _open_hdf5(scene, path) as file:
         try:
             stored = set(file.keys())
-            actual = file[keys[0]].shape if keys[0] in stored else None
-        except (OSError, RuntimeError, KeyError, ValueError) as error:  # h5py's errors for damaged metadata
+            actual = open_dataset(scene, path, file, keys[0]).shape if keys[0] in stored else None
+        except (OSError, RuntimeError, KeyError) as error:  # h5py's errors for damaged metadata
             raise OfflineDataError(scene, path, f"not a readable HDF5 file (damaged metadata?): {error}") from error
         missing = [key for key in keys if key not in stored]
         if missing:
@@ -125,11 +132,12 @@ def _check_file(scene: str, path: Path, keys: list[str], shape: tuple[int, ...] 
             )
         if shape is not None and actual != shape:
             raise OfflineDataError(scene, path, f"state {keys[0]!r} has shape {actual}, expected {shape}")
-        if shape is None and (len(actual) != 2 or actual[1] not in DETECTION_LAYOUTS):
+        if shape is None and (len(actual) != 2 or actual[1] not in DETECTION_LAYOUTS or actual[0] > MAX_DETECTION_ROWS):
             raise OfflineDataError(
                 scene,
                 path,
-                f"state {keys[0]!r} has shape {actual}, expected (rows, w) with w in {sorted(DETECTION_LAYOUTS)}",
+                f"state {keys[0]!r} has shape {actual}, expected (rows, w) with rows <= {MAX_DETECTION_ROWS} "
+                f"and w in {sorted(DETECTION_LAYOUTS)}",
             )
 
 

@@ -16,12 +16,13 @@ from pathlib import Path
 
 import h5py
 import numpy as np
-from h5py import h5d, h5s
+from h5py import h5d, h5l, h5s
 
 from iomnav_sb3.constants import IMAGE_SIZE, NUM_CATEGORIES
 from iomnav_sb3.envs.offline.format import (
     DETECTION_LAYOUTS,
     LABEL_BASES,
+    MAX_DETECTION_ROWS,
     REFERENCE_LABEL_BASE,
     RESNET_SHAPE,
     OfflineDataError,
@@ -77,6 +78,33 @@ def best_per_category(
     return table
 
 
+def open_dataset(scene: str, path: Path, file: h5py.File, key: str) -> h5d.DatasetID:
+    """The dataset of state ``key`` in ``file``, refused (:class:`OfflineDataError`) unless its data
+    lies in this file in chunks no larger than the dataset: no external link, external raw storage or
+    virtual dataset (they read other files), no chunk that would inflate beyond what the shape declares.
+
+    :param scene: the scene, for the message.
+    :param path: the file's path, for the message.
+    :param file: the open HDF5 file.
+    :param key: the state key naming the dataset.
+    """
+    name = key.encode()
+
+    def refused(problem: str) -> OfflineDataError:
+        return OfflineDataError(scene, path, f"state {key!r} {problem}: refused")
+
+    if file.id.links.get_info(name).type not in (h5l.TYPE_HARD, h5l.TYPE_SOFT):
+        raise refused("is an external link to another file")
+    dataset = h5d.open(file.id, name)
+    plist = dataset.get_create_plist()
+    layout = plist.get_layout()
+    if layout == h5d.VIRTUAL or plist.get_external_count():
+        raise refused("keeps its data in other files (virtual dataset or external storage)")
+    if layout == h5d.CHUNKED and any(c > max(d, 1) for c, d in zip(plist.get_chunk(), dataset.shape)):
+        raise refused(f"has chunks {plist.get_chunk()} larger than its shape {dataset.shape}")
+    return dataset
+
+
 class MapCache:
     """Full ResNet maps kept in memory, the least recently used dropped beyond ``mib`` MiB.
 
@@ -118,7 +146,6 @@ class _StateTable:
 
     def __init__(self, scene: str, path: Path, keys: list[str], cache: MapCache | None = None):
         self.scene, self.path, self.keys = scene, path, keys
-        self._names = [key.encode() for key in keys]
         self._file: h5py.File | None = None
         self._pid = -1
         self._cache: dict[tuple[str, int], np.ndarray] | MapCache = {} if cache is None else cache
@@ -146,7 +173,7 @@ class _StateTable:
             self._file, self._pid = h5py.File(self.path, "r"), os.getpid()
         key = self.keys[state]
         try:
-            raw = self._read(h5d.open(self._file.id, self._names[state]), key)
+            raw = self._read(open_dataset(self.scene, self.path, self._file, key), key)
         except OfflineDataError:
             raise
         except (OSError, KeyError, RuntimeError, ValueError) as error:  # what h5py raises for damaged data
@@ -222,10 +249,12 @@ class DetectionTable(_StateTable):
 
     def _read(self, dataset: h5d.DatasetID, key: str) -> np.ndarray:
         shape = dataset.shape
-        layout = DETECTION_LAYOUTS.get(shape[-1]) if len(shape) == 2 and shape[0] > 0 else None
+        layout = DETECTION_LAYOUTS.get(shape[-1]) if len(shape) == 2 and 0 < shape[0] <= MAX_DETECTION_ROWS else None
         if layout is None:
             raise self._error(
-                key, f"has shape {shape}, expected (rows, w) with rows > 0 and w in {sorted(DETECTION_LAYOUTS)}"
+                key,
+                f"has shape {shape}, expected (rows, w) with 0 < rows <= {MAX_DETECTION_ROWS} "
+                f"and w in {sorted(DETECTION_LAYOUTS)}",
             )
         if self._whole_rows is None:  # decided once per file, from its first dataset
             self._whole_rows = dataset.get_create_plist().get_layout() != h5d.CHUNKED

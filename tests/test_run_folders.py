@@ -1,0 +1,68 @@
+"""What a run folder is trusted with: its model files are code (SB3 unpickles them); everything
+else (run.json, evaluations.jsonl, the config it names, checkpoint names) is read as bounded data."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from iomnav_sb3.training.callbacks import checkpoints_newest_first, read_evaluations
+from iomnav_sb3.training.trainer import TrainSettings, load_run_model, read_settings
+
+
+def _run_folder(tmp_path, **fields) -> None:
+    (tmp_path / "run.json").write_text(json.dumps({**json.loads(TrainSettings(str(tmp_path)).to_json()), **fields}))
+
+
+def test_malformed_checkpoint_names_are_skipped(tmp_path):
+    for name in ("model_a1.zip", "model_.zip", "model_12.zip.bak", "model_99999999999999999999999.zip", "model_3.zip"):
+        (tmp_path / name).write_bytes(b"")
+    (tmp_path / "model_20.zip").write_bytes(b"")
+    assert [p.name for p in checkpoints_newest_first(tmp_path)] == ["model_20.zip", "model_3.zip"]
+
+
+def test_deeply_nested_json_names_the_file(tmp_path):
+    (tmp_path / "run.json").write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(ValueError, match=r"run.json is damaged .*nests deeper than 64 levels"):
+        read_settings(tmp_path)
+    log = tmp_path / "evaluations.jsonl"
+    log.write_text('{"timesteps": 1}\n' + "[" * 50_000 + "]" * 50_000 + '\n{"timesteps": 2}\n')
+    with pytest.raises(ValueError, match=r"evaluations.jsonl line 2 nests deeper than 64 levels"):
+        read_evaluations(log)
+    log.write_text('{"timesteps": 1}\n["not", "a record"]\n')
+    with pytest.raises(ValueError, match=r"evaluations.jsonl line 2 is not an evaluation record"):
+        read_evaluations(log)
+
+
+def test_unknown_algo_names_the_file(tmp_path):
+    _run_folder(tmp_path, algo="a2c")
+    with pytest.raises(ValueError, match=r"run.json is damaged \(unknown algo 'a2c'"):
+        read_settings(tmp_path)
+
+
+def test_loading_a_run_folder_runs_no_code_of_its_config(tmp_path):
+    """Only model.zip is code: the config named by run.json is read for its env kwargs, as data."""
+    marker = tmp_path / "ran"
+    config = tmp_path / "config.yml"
+    config.write_text(
+        "ObjectNav-IOM-v0:\n"
+        "  policy: iomnav_sb3.policies.IOMLstmPolicy\n"
+        f"  policy_kwargs: \"__import__('pathlib').Path('{marker}').touch() or dict()\"\n"
+        f"  callback: \"os.system('touch {marker}')\"\n"
+        "  n_timesteps: 64\n"
+        "  env_kwargs:\n    reward: sparse\n"
+    )
+    _run_folder(tmp_path, conf_file=str(config))
+    (tmp_path / "model.zip").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="Could not load a RecurrentPPO model"):
+        load_run_model(tmp_path)
+    assert not marker.exists()
+    config.write_text(
+        config.read_text().replace("  env_kwargs:\n    reward: sparse\n", "  env_kwargs: dict(reward='sparse')\n")
+    )
+    with pytest.raises(
+        ValueError, match=r"env_kwargs is str .* not a YAML mapping; loading a run folder evaluates no code"
+    ):
+        load_run_model(tmp_path)
+    assert not marker.exists()
