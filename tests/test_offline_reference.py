@@ -247,7 +247,13 @@ def _replace(folder: Path, name: str, key: str, **dataset) -> None:
         ("detr_features_22cls.hdf5", {"link": h5py.ExternalLink("/tmp/elsewhere.hdf5", "/x")}, "external link"),
         (
             "resnet18_featuremap.hdf5",
-            {"shape": (512, 7, 7), "maxshape": (None, 7, 7), "chunks": (100_000, 7, 7), "compression": "gzip"},
+            {
+                "shape": (512, 7, 7),
+                "dtype": "f4",
+                "maxshape": (None, 7, 7),
+                "chunks": (100_000, 7, 7),
+                "compression": "gzip",
+            },
             "chunks \\(100000, 7, 7\\) larger than its shape",
         ),
         ("resnet18_featuremap.hdf5", {"shape": (512, 7, 7), "dtype": "f4", "external": True}, "external storage"),
