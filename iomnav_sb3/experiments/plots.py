@@ -10,7 +10,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,7 +33,7 @@ from iomnav_sb3.envs.simulator.geometry import CELL, FLOOR, LOW, TALL, WALL  # n
 from iomnav_sb3.evaluation import ModelAgent, evaluation_episodes, reference_agent  # noqa: E402
 from iomnav_sb3.evaluation.agents import Agent  # noqa: E402
 from iomnav_sb3.evaluation.episodes import EpisodeSpec, protocol_env_kwargs  # noqa: E402
-from iomnav_sb3.files import atomic_path  # noqa: E402
+from iomnav_sb3.files import atomic_path, read_json  # noqa: E402
 from iomnav_sb3.training.callbacks import read_evaluations  # noqa: E402
 
 GIF_FRAME_MS = 150  # per step; the last frame stays 2 s
@@ -338,7 +337,7 @@ def plot_attention(args: argparse.Namespace) -> list[Path]:
 
 def plot_collisions(args: argparse.Namespace) -> list[Path]:
     """Grouped bars: collisions per episode by room type, one bar per evaluation JSON file."""
-    reports = {Path(p).stem: json.loads(Path(p).read_text()) for p in args.inputs}
+    reports = {Path(p).stem: read_json(p) for p in args.inputs}
     rooms = sorted({room for report in reports.values() for room in report["room_types"]})
     width = 0.8 / max(len(reports), 1)
     figure, axis = plt.subplots(figsize=(8, 4))
