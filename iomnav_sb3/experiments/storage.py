@@ -313,7 +313,8 @@ class InvalidEntry(ValueError):
 
 def refuse_other_run(settings: TrainSettings, free: tuple[str, ...] = ()) -> None:
     """``ValueError`` naming the first field in which the run stored in ``settings.run_dir`` differs
-    from ``settings`` (besides ``run_dir`` and ``free``), before anything is written there.
+    from ``settings`` (besides :data:`MACHINE_FIELDS` and ``free``), before anything is written there:
+    a job of a study trains only a folder of that study's settings.
 
     :param settings: the run about to train.
     :param free: fields that may differ (a tuning trial extends ``timesteps`` chunk by chunk).
@@ -323,7 +324,7 @@ def refuse_other_run(settings: TrainSettings, free: tuple[str, ...] = ()) -> Non
         return
     ours, theirs = asdict(settings), asdict(stored)
     for name in ours:
-        if name not in ("run_dir", *free) and ours[name] != theirs[name]:
+        if name not in (*MACHINE_FIELDS, *free) and ours[name] != theirs[name]:
             raise ValueError(
                 f"{settings.run_dir} holds a run with {name}={theirs[name]!r}, this job has {name}={ours[name]!r}: refused"
             )
