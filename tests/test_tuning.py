@@ -429,6 +429,24 @@ def test_hostile_ablation_entries_are_refused_and_the_other_jobs_finish(
     ]
 
 
+def test_a_run_folder_of_other_settings_is_refused_and_kept(tmp_path, rows_dir, monkeypatch, capsys):
+    """A job whose run folder holds another run (other steps) is failed with one line naming the field;
+    the folder is left as it was, and the worker exits non-zero after the table."""
+    monkeypatch.setattr(ablation, "ABLATION_DIR", rows_dir)
+    settings = AblationSettings(out_dir=str(tmp_path / "out"), timesteps=64, split="val", per_room_type=1, repeats=1)
+    other = replace(settings.job_settings(AblationJob("tiny_none", 0)), timesteps=4096)
+    run_json = Path(other.run_dir) / "run.json"
+    run_json.parent.mkdir(parents=True)
+    run_json.write_text(other.to_json())
+    storage = StorageSettings(str(tmp_path / "journal.log"), "ablation")
+    with pytest.raises(ValueError, match=r"1 of 1 jobs not finished .*\['tiny_none_seed0'\]"):
+        run_ablation_worker(settings, ["tiny_none"], [0], storage)
+    assert "holds a run with timesteps=4096, this job has timesteps=64: refused" in capsys.readouterr().out
+    assert run_json.read_text() == other.to_json() and sorted(p.name for p in run_json.parent.iterdir()) == ["run.json"]
+    [trial] = load_study(storage).get_trials()
+    assert trial.state == TrialState.FAIL and "timesteps=4096" in trial.user_attrs["error"]
+
+
 def test_hostile_tune_entries_are_refused_and_the_worker_goes_on(tmp_path, capsys):
     storage = StorageSettings(str(tmp_path / "journal.log"), "tiny")
     fixed = {"n_steps": 64, "batch_size": 64, "n_epochs": 2, "features_dim": 64, "lstm_hidden_size": 32}
