@@ -1,6 +1,6 @@
 """Test session set-up: a private scene cache, so tests never read or write the user's, and one
 torch thread (small networks on a small CPU: faster, and immune to oversubscription); the policy
-tests' ``env`` and ``batch`` fixtures."""
+tests' ``env`` and ``batch`` fixtures, and the sweep tests' ``postgres`` and ``rows_dir`` (in sweeps.py)."""
 
 import os
 import sys
@@ -17,6 +17,7 @@ th.set_num_threads(1)
 
 
 from helpers import make_env, random_motion_batch  # noqa: E402  (after the cache is set)
+from sweeps import postgres, rows_dir  # noqa: E402, F401  (fixtures)
 
 
 @pytest.fixture(scope="module")

@@ -25,13 +25,12 @@ from iomnav_sb3.experiments.ablation import (
     run_job,
     write_comparison,
 )
-from iomnav_sb3.experiments.storage import (
+from iomnav_sb3.experiments.storage import StorageSettings, join_study
+from iomnav_sb3.experiments.trials import (
     ERROR_ATTR,
     Heartbeat,
     InvalidEntry,
-    StorageSettings,
     fail_dead_local_trials,
-    join_study,
     refuse_other_run,
     run_owned_trial,
     worker_name,

@@ -23,15 +23,8 @@ from optuna.storages import fail_stale_trials
 from optuna.trial import TrialState
 
 from iomnav_sb3.evaluation import ModelAgent, evaluate
-from iomnav_sb3.experiments.storage import (
-    Heartbeat,
-    InvalidEntry,
-    StorageSettings,
-    join_study,
-    refuse_other_run,
-    run_owned_trial,
-    worker_name,
-)
+from iomnav_sb3.experiments.storage import StorageSettings, join_study
+from iomnav_sb3.experiments.trials import Heartbeat, InvalidEntry, refuse_other_run, run_owned_trial, worker_name
 from iomnav_sb3.files import plain_name, write_text_atomic
 from iomnav_sb3.training.trainer import TrainSettings, env_kwargs_of, train
 from iomnav_sb3.training.zoo_config import load_zoo_config
