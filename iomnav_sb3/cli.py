@@ -283,11 +283,11 @@ def _evaluate_and_report(
     print(f"Wrote {json_path} and {md_path}")
 
 
-def cmd_train(args: argparse.Namespace) -> None:
-    from iomnav_sb3.evaluation import ModelAgent
-    from iomnav_sb3.training.trainer import TrainSettings, env_kwargs_of, train
+def _run_settings(args: argparse.Namespace, **more: Any) -> Any:
+    """The ``TrainSettings`` of the options that ``_add_run_arguments`` built (train, tune), and ``more``."""
+    from iomnav_sb3.training.trainer import TrainSettings
 
-    settings = TrainSettings(
+    return TrainSettings(
         run_dir=args.out,
         algo=args.algo,
         env_id=args.env,
@@ -295,15 +295,25 @@ def cmd_train(args: argparse.Namespace) -> None:
         timesteps=args.timesteps,
         n_envs=args.n_envs,
         seed=args.seed,
+        imitation=_imitation(args),
+        vec_env=args.vec_env,
+        device=args.device,
+        **more,
+    )
+
+
+def cmd_train(args: argparse.Namespace) -> None:
+    from iomnav_sb3.evaluation import ModelAgent
+    from iomnav_sb3.training.trainer import env_kwargs_of, train
+
+    settings = _run_settings(
+        args,
         env_overrides=_key_values(args.env_kwarg),
         policy_overrides=_key_values(args.policy_kwarg),
-        imitation=_imitation(args),
         eval_freq=args.eval_freq,
         eval_episodes_per_room_type=args.eval_episodes,
         checkpoint_freq=args.checkpoint_freq,
         torch_threads=args.torch_threads,
-        vec_env=args.vec_env,
-        device=args.device,
     )
     model = train(settings, progress_bar=not args.no_progress)
     print(f"{Path(args.out) / 'model.zip'} holds the model")
@@ -412,22 +422,9 @@ def cmd_ablate(args: argparse.Namespace) -> None:
 
 def cmd_tune(args: argparse.Namespace) -> None:
     from iomnav_sb3.experiments.tuning import TuneSettings, best_trial_command, tune
-    from iomnav_sb3.training.trainer import TrainSettings
 
-    base = TrainSettings(
-        run_dir=args.out,
-        algo=args.algo,
-        env_id=args.env,
-        conf_file=args.conf_file or f"{args.algo}.yml",
-        timesteps=args.timesteps,
-        n_envs=args.n_envs,
-        vec_env=args.vec_env,
-        seed=args.seed,
-        imitation=_imitation(args),
-        device=args.device,
-    )
     settings = TuneSettings(
-        base=base,
+        base=_run_settings(args),
         metric=args.metric,
         per_room_type=args.episodes,
         repeats=args.repeats,
