@@ -228,7 +228,7 @@ def _add_storage_arguments(parser: argparse.ArgumentParser, study_name: str, sto
 
 
 def _storage(args: argparse.Namespace) -> Any:
-    from iomnav_sb3.experiments.tuning import StorageSettings
+    from iomnav_sb3.experiments.storage import StorageSettings
 
     return StorageSettings(args.storage, args.study_name, args.heartbeat_interval, args.grace_period, args.max_retry)
 

@@ -20,7 +20,10 @@ from iomnav_sb3.envs.simulator import SimulatorConfig, load_scene
 from iomnav_sb3.envs.simulator.cache import TABLES, cache_folder, read_tables
 from iomnav_sb3.envs.thor import ThorSetupError, make_thor_loader
 from iomnav_sb3.experiments.ablation import AblationSettings
-from iomnav_sb3.experiments.tuning import StorageSettings, TuneSettings, ablation_objective, load_study, trial_run_dir
+from iomnav_sb3.experiments.ablation_worker import ablation_objective
+from iomnav_sb3.experiments.storage import StorageSettings, load_study
+from iomnav_sb3.experiments.trials import InvalidEntry, run_owned_trial
+from iomnav_sb3.experiments.tuning import trial_folder
 from iomnav_sb3.training.callbacks import checkpoints_newest_first, read_evaluations
 from iomnav_sb3.training.trainer import load_run_model, read_settings
 
@@ -245,19 +248,19 @@ def test_hostile_study_entries_cannot_leave_out_or_run_code(tmp_path, monkeypatc
         "  policy_kwargs: \"__import__('pathlib').Path('PWNED').touch() or dict()\"\n"
     )
     out = tmp_path / "a" / "b" / "c" / "out"
-    study = load_study(StorageSettings(str(tmp_path / "journal.log"), "hostile"))
-    study.enqueue_trial({}, user_attrs={"row": "../../../../elsewhere/evilrow", "seed": 0})
-    study.optimize(ablation_objective(AblationSettings(out_dir=str(out)), study), n_trials=1, catch=(Exception,))
-    assert study.trials[0].state == TrialState.FAIL
+    storage = StorageSettings(str(tmp_path / "journal.log"), "hostile")
+    study = load_study(storage)
+    study.enqueue_trial({}, user_attrs={"job": "x", "row": "../../../../elsewhere/evilrow", "seed": 0})
+    run_owned_trial(study, storage, ablation_objective(AblationSettings(out_dir=str(out)), study))
+    assert study.trials[0].state == TrialState.FAIL and "InvalidEntry" in study.trials[0].user_attrs["error"]
     assert not (tmp_path / "PWNED").exists() and not (tmp_path / "a").exists()
 
-    settings = TuneSettings(out_dir=str(out), conf_file=TINY, timesteps=64)
-    study.enqueue_trial({}, user_attrs={"run_dir": str(elsewhere)})  # an old attribute: no longer read
-    assert trial_run_dir(settings, "hostile", study.ask()) == out / "hostile" / "trial_1"
-    for folder in ("../../escape", "/somewhere", "trial_2/../../x", 7):
+    study.enqueue_trial({}, user_attrs={"run_dir": str(elsewhere)})  # an old attribute: never read
+    assert trial_folder(study, study.ask()) == "trial_1"
+    for folder in ("../../escape", "/somewhere", "trial_2/../../x", 7, "trial_0"):
         study.enqueue_trial({}, user_attrs={"run_folder": folder})
-        with pytest.raises(ValueError, match="not trial_<n>: refused"):
-            trial_run_dir(settings, "hostile", study.ask())
+        with pytest.raises(InvalidEntry, match="names the run folder .*: refused"):
+            trial_folder(study, study.ask())
 
 
 def test_evaluate_name_cannot_leave_out(tmp_path, capsys):
