@@ -67,7 +67,8 @@ def test_workers_ride_out_a_database_outage(postgres, tmp_path, rows_dir):
     joined = "\n".join(outputs)
     # each lost trial was stopped by its own worker (which never told its result) before it was retried
     assert joined.count("stopped, left to the worker that takes it over") == len(failed)
-    assert joined.count("Resuming from") >= len(failed) and "its result is not told" not in joined
+    taken_over = joined.count("Resuming from") + joined.count("holds a finished run")  # stopped while evaluating
+    assert taken_over >= len(failed) and "its result is not told" not in joined
     for output in outputs:
         assert "study database unreachable, retrying: postgresql+psycopg2://postgres@127.0.0.1" in output
         assert "study database reachable again" in output and "Traceback" not in output
