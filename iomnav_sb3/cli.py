@@ -90,20 +90,24 @@ def _key_values(pairs: list[str] | None) -> dict[str, Any]:
     return result
 
 
-def _imitation(args: argparse.Namespace) -> dict[str, Any] | None:
-    from iomnav_sb3.training.imitation import RECIPE
+def _imitation(args: argparse.Namespace) -> Any:
+    """The ``ImitationConfig`` of the imitation options (None for ``--imitation-episodes 0``); the DAgger
+    sizes are the config's defaults where DAgger is off, so that they mean nothing there."""
+    from iomnav_sb3.training.imitation import RECIPE, ImitationConfig
 
     if args.imitation_episodes == 0:
         return None
-    imitation = {"episodes": args.imitation_episodes, "epochs": args.imitation_epochs, "exploration": args.exploration}
     rounds = RECIPE.dagger_rounds if args.dagger_rounds is None else args.dagger_rounds
-    if rounds:  # only then: the settings of runs without DAgger stay as they were (and resume)
-        imitation.update(
+    dagger = {}
+    if rounds:
+        dagger = dict(
             dagger_rounds=rounds,
             dagger_episodes=args.dagger_episodes or RECIPE.dagger_episodes,
             dagger_epochs=args.dagger_epochs or RECIPE.dagger_epochs,
         )
-    return imitation
+    return ImitationConfig(
+        episodes=args.imitation_episodes, epochs=args.imitation_epochs, exploration=args.exploration, **dagger
+    )
 
 
 def home_of(model: str) -> Path:
@@ -283,22 +287,28 @@ def _evaluate_and_report(
     print(f"Wrote {json_path} and {md_path}")
 
 
-def _run_settings(args: argparse.Namespace, **more: Any) -> Any:
-    """The ``TrainSettings`` of the options that ``_add_run_arguments`` built (train, tune), and ``more``."""
+def _training_settings(args: argparse.Namespace, run_dir: str, **more: Any) -> Any:
+    """The ``TrainSettings`` of the options that ``_add_training_arguments`` built (train, ablate, tune), and
+    ``more``."""
     from iomnav_sb3.training.trainer import TrainSettings
 
     return TrainSettings(
-        run_dir=args.out,
-        algo=args.algo,
+        run_dir=run_dir,
         env_id=args.env,
-        conf_file=args.conf_file or f"{args.algo}.yml",
         timesteps=args.timesteps,
         n_envs=args.n_envs,
-        seed=args.seed,
-        imitation=_imitation(args),
         vec_env=args.vec_env,
+        imitation=_imitation(args),
         device=args.device,
         **more,
+    )
+
+
+def _run_settings(args: argparse.Namespace, **more: Any) -> Any:
+    """The ``TrainSettings`` of the options that ``_add_run_arguments`` built (train, tune): those of
+    :func:`_training_settings`, the algorithm, config and seed, and ``more``."""
+    return _training_settings(
+        args, args.out, algo=args.algo, conf_file=args.conf_file or f"{args.algo}.yml", seed=args.seed, **more
     )
 
 
@@ -400,17 +410,10 @@ def cmd_ablate(args: argparse.Namespace) -> None:
 
     rows = args.rows or available_rows()
     settings = AblationSettings(
-        out_dir=args.out,
-        env_id=args.env,
-        timesteps=args.timesteps,
-        n_envs=args.n_envs,
-        vec_env=args.vec_env,
-        imitation=_imitation(args),
+        _training_settings(args, args.out, eval_freq=args.eval_freq, checkpoint_freq=args.eval_freq),
         split=args.split,
         per_room_type=args.episodes,
         repeats=args.repeats,
-        eval_freq=args.eval_freq,
-        device=args.device,
     )
     if args.storage:
         from iomnav_sb3.experiments.ablation_worker import run_ablation_worker

@@ -8,6 +8,9 @@ converted.
 
 * No machine paths: ``run.json``'s ``run_dir`` and a model's ``tensorboard_log`` held the run
   folder's absolute path; both are dropped.
+* Imitation settings: ``run.json`` stored only the imitation fields its command set; it holds every
+  field of ``ImitationConfig`` now, the others at the values those runs used (the defaults then, the
+  run's seed).
 * Extractor kwargs: ``obstacle_memory="iom", iom_encoding="paper"`` became ``obstacle_memory="iom_paper"``
   when the extractor's parts became registries.
 """
@@ -17,10 +20,12 @@ from __future__ import annotations
 import json
 import sys
 import zipfile
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 from iomnav_sb3.files import atomic_path, write_text_atomic
+from iomnav_sb3.training.imitation import ImitationConfig
 
 
 def drop_run_dir(settings: dict[str, Any]) -> bool:
@@ -42,7 +47,18 @@ def extractor_kwargs_as_registry_names(data: dict[str, Any]) -> bool:
     return encoding is not None
 
 
-RUN_FILE_CONVERSIONS = (drop_run_dir,)
+def complete_imitation(settings: dict[str, Any]) -> bool:
+    """Give a ``run.json``'s imitation settings every field: the ones it lacks were the defaults, and the
+    seed the run's; whether anything changed."""
+    imitation = settings.get("imitation")
+    if imitation is None:
+        return False
+    complete = {**asdict(ImitationConfig(seed=settings["seed"])), **imitation}
+    settings["imitation"] = complete
+    return complete != imitation
+
+
+RUN_FILE_CONVERSIONS = (drop_run_dir, complete_imitation)
 MODEL_CONVERSIONS = (drop_tensorboard_log, extractor_kwargs_as_registry_names)
 
 

@@ -8,12 +8,15 @@ import socket
 import subprocess
 import sys
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 import yaml
 
 from iomnav_sb3.experiments import rows
+from iomnav_sb3.experiments.ablation import AblationSettings
+from iomnav_sb3.training.trainer import TrainSettings
 
 TINY = Path(__file__).parent / "configs" / "tiny.yml"
 FAST = [
@@ -175,3 +178,10 @@ def rows_dir(tmp_path, monkeypatch):
         (tmp_path / "rows").mkdir(exist_ok=True)
         (tmp_path / "rows" / f"{row}.yml").write_text(yaml.safe_dump(base))
     return tmp_path / "rows"
+
+
+def tiny_ablation(out: Path, **base: object) -> AblationSettings:
+    """The settings that ``ablate`` gives its workers (64 steps, no imitation, one val episode per room
+    type; evaluations and checkpoints every ``--eval-freq``, 50,000 steps by default), with ``base``."""
+    train = TrainSettings(str(out), timesteps=64, imitation=None, eval_freq=50_000, checkpoint_freq=50_000)
+    return AblationSettings(replace(train, **base), split="val", per_room_type=1, repeats=1)

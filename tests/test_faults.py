@@ -25,7 +25,7 @@ from iomnav_sb3.experiments.storage import StorageSettings, load_study
 from iomnav_sb3.experiments.trials import InvalidEntry, run_owned_trial
 from iomnav_sb3.experiments.tuning import trial_folder
 from iomnav_sb3.training.callbacks import checkpoints_newest_first, read_evaluations
-from iomnav_sb3.training.trainer import load_run_model, read_settings
+from iomnav_sb3.training.trainer import TrainSettings, load_run_model, read_settings
 
 REPOSITORY = Path(__file__).resolve().parents[1]
 TINY = str(Path(__file__).parent / "configs" / "tiny.yml")
@@ -251,7 +251,7 @@ def test_hostile_study_entries_cannot_leave_out_or_run_code(tmp_path, monkeypatc
     storage = StorageSettings(str(tmp_path / "journal.log"), "hostile")
     study = load_study(storage)
     study.enqueue_trial({}, user_attrs={"job": "x", "row": "../../../../elsewhere/evilrow", "seed": 0})
-    run_owned_trial(study, storage, ablation_objective(AblationSettings(out_dir=str(out)), study))
+    run_owned_trial(study, storage, ablation_objective(AblationSettings(TrainSettings(str(out))), study))
     assert study.trials[0].state == TrialState.FAIL and "InvalidEntry" in study.trials[0].user_attrs["error"]
     assert not (tmp_path / "PWNED").exists() and not (tmp_path / "a").exists()
 

@@ -15,11 +15,12 @@ from sweeps import (
     ablate,
     finish,
     start,
+    tiny_ablation,
 )
 
 from iomnav_sb3.cli import main
 from iomnav_sb3.experiments import ablation
-from iomnav_sb3.experiments.ablation import AblationJob, AblationSettings
+from iomnav_sb3.experiments.ablation import AblationJob
 from iomnav_sb3.experiments.ablation_worker import run_ablation_worker
 from iomnav_sb3.experiments.storage import StorageSettings, join_study, load_study
 from iomnav_sb3.experiments.tuning import TuneSettings, best_trial_command, tune
@@ -82,7 +83,7 @@ def test_a_worker_with_other_settings_is_refused_atstart(postgres, tmp_path, row
     url = postgres("settings")
     monkeypatch.setattr(ablation, "ABLATION_DIR", rows_dir)
     out = tmp_path / "out"
-    recorded = AblationSettings(out_dir=str(out), timesteps=64, split="val", per_room_type=1, repeats=1)
+    recorded = tiny_ablation(out)
     join_study(StorageSettings(url, "ablation", 1, GRACE_S), recorded)  # the study's first worker
     arguments = ablate(rows_dir, out, url, ["tiny_none"], ["0"])[4:]
     for extra, field, theirs, ours in (
@@ -115,7 +116,7 @@ def test_hostile_ablation_entries_are_refused_and_the_other_jobsfinish(
     url = postgres("hostile")
     monkeypatch.setattr(ablation, "ABLATION_DIR", rows_dir)
     storage = StorageSettings(url, "ablation", 1, GRACE_S)
-    settings = AblationSettings(out_dir=str(tmp_path / "out"), timesteps=64, split="val", per_room_type=1, repeats=1)
+    settings = tiny_ablation(tmp_path / "out")
     study = join_study(storage, settings)
     hostile = (
         {"job": "tiny_none_seedx", "row": "tiny_none", "seed": "x"},
@@ -154,7 +155,7 @@ def test_a_run_folder_of_other_settings_is_refused_and_kept(tmp_path, rows_dir, 
     """A job whose run folder holds another run (other steps) is failed with one line naming the field;
     the folder is left as it was, and the worker exits non-zero after the table."""
     monkeypatch.setattr(ablation, "ABLATION_DIR", rows_dir)
-    settings = AblationSettings(out_dir=str(tmp_path / "out"), timesteps=64, split="val", per_room_type=1, repeats=1)
+    settings = tiny_ablation(tmp_path / "out")
     other = replace(settings.job_settings(AblationJob("tiny_none", 0)), timesteps=4096)
     run_json = Path(other.run_dir) / "run.json"
     run_json.parent.mkdir(parents=True)

@@ -20,6 +20,7 @@ from sweeps import (
     finish,
     free_port,
     start,
+    tiny_ablation,
 )
 
 from iomnav_sb3.cli import main
@@ -106,7 +107,7 @@ def test_two_ablation_workers_run_each_job_once(postgres, tmp_path, rows_dir, mo
     assert "| tiny_full | 2 |" in table and "| tiny_none | 2 |" in table
 
     monkeypatch.setattr(ablation, "ABLATION_DIR", rows_dir)  # a rerun, in this process
-    settings = AblationSettings(out_dir=str(tmp_path / "out"), timesteps=64, split="val", per_room_type=1, repeats=1)
+    settings = tiny_ablation(tmp_path / "out")
     assert (
         run_ablation_worker(settings, ["tiny_full", "tiny_none"], [0, 1], StorageSettings(url, "ablation", 1, GRACE_S))
         == table
@@ -153,7 +154,7 @@ def test_killed_worker_job_is_retried_by_another(postgres, tmp_path, rows_dir):
 def test_journal_storage_requeues_jobs_of_dead_local_workers(tmp_path):
     """A journal file has no heartbeats: a job whose worker process is gone is queued again."""
     storage = StorageSettings(str(tmp_path / "journal.log"), "jobs")
-    settings = AblationSettings(out_dir=str(tmp_path / "out"))
+    settings = AblationSettings(TrainSettings(str(tmp_path / "out")))
     study = load_study(storage)
     jobs = [AblationJob("full", 0), AblationJob("full", 1)]
     assert enqueue_jobs(study, jobs, settings) == jobs and enqueue_jobs(study, jobs, settings) == []

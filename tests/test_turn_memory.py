@@ -20,7 +20,7 @@ from iomnav_sb3.evaluation.episodes import evaluation_episodes
 from iomnav_sb3.evaluation.evaluator import run_episodes
 from iomnav_sb3.policies import IOMLstmPolicy, IOMNavExtractor
 from iomnav_sb3.policies.turn_memory import TURN_MEMORY_KEY
-from iomnav_sb3.training.trainer import load_run_model
+from iomnav_sb3.training.trainer import TrainSettings, load_run_model
 
 COMMITTED_RUN = Path(__file__).resolve().parents[1] / "results" / "dagger" / "runs" / "full_seed0"
 
@@ -153,7 +153,7 @@ def test_comparison_shows_the_turn_memory_check(tmp_path):
     from iomnav_sb3.evaluation.evaluator import METRIC_KEYS
     from iomnav_sb3.experiments.ablation import AblationSettings, write_comparison
 
-    settings = AblationSettings(out_dir=str(tmp_path), split="val", per_room_type=1, repeats=1)
+    settings = AblationSettings(TrainSettings(str(tmp_path)), split="val", per_room_type=1, repeats=1)
     figures = {key: 0.5 for key in METRIC_KEYS}
     for row, checks in (("full", ("sampled", "iom_zeroed", "turn_memory_zeroed")), ("baseline", ("sampled",))):
         run = tmp_path / "runs" / f"{row}_seed0"

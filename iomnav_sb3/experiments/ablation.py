@@ -13,7 +13,7 @@ import functools
 import json
 import numbers
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -68,19 +68,19 @@ class AblationJob:
 
 @dataclass(frozen=True)
 class AblationSettings:
-    """What every job shares."""
+    """What every job shares.
 
-    out_dir: str
-    env_id: str = "ObjectNav-IOM-v0"
-    timesteps: int | None = None
-    n_envs: int | None = None
-    vec_env: str = "dummy"
-    imitation: dict[str, Any] | None = None
+    :param base: the training of every job: its ``run_dir`` is the folder of ``comparison.md`` and of
+        ``runs/<row>_seed<k>``; a job takes its row's config and its own seed (:meth:`job_settings`).
+    :param split: scenes of the protocol's evaluation.
+    :param per_room_type: its episodes per room type.
+    :param repeats: its runs on different episode lists.
+    """
+
+    base: TrainSettings
     split: str = "test"
     per_room_type: int = 250
     repeats: int = 3
-    eval_freq: int = 50_000
-    device: str = "cpu"
 
     def job_settings(self, job: AblationJob) -> TrainSettings:
         """The training run of ``job``; ``ValueError`` unless its row is one of :func:`available_rows`
@@ -90,19 +90,11 @@ class AblationSettings:
         """
         if job.row not in available_rows():
             raise ValueError(f"Unknown ablation row {job.row!r}; rows: {available_rows()}.")
-        config = ABLATION_DIR / f"{job.row}.yml"
-        return TrainSettings(
-            run_dir=str(Path(self.out_dir) / "runs" / job.name),
-            env_id=self.env_id,
-            conf_file=_config_name(config),
-            timesteps=self.timesteps,
-            n_envs=self.n_envs,
-            vec_env=self.vec_env,
+        return replace(
+            self.base,
+            run_dir=str(Path(self.base.run_dir) / "runs" / job.name),
+            conf_file=_config_name(ABLATION_DIR / f"{job.row}.yml"),
             seed=job.seed,
-            imitation=self.imitation,
-            eval_freq=self.eval_freq,
-            checkpoint_freq=self.eval_freq,
-            device=self.device,
         )
 
 
@@ -237,7 +229,7 @@ def _recorded_protocol(settings: AblationSettings, rows: list[str], seeds: list[
     if len(found) > 1:
         described = "; ".join(f"{', '.join(names)}: {dict(zip(PROTOCOL_FIELDS, key))}" for key, names in found.items())
         raise ValueError(
-            f"The runs in {settings.out_dir} were evaluated differently ({described}): one table needs one protocol."
+            f"The runs in {settings.base.run_dir} were evaluated differently ({described}): one table needs one protocol."
         )
     return next(iter(found), (settings.split, settings.per_room_type, settings.repeats))
 
@@ -245,7 +237,7 @@ def _recorded_protocol(settings: AblationSettings, rows: list[str], seeds: list[
 def write_comparison(settings: AblationSettings, rows: list[str], seeds: list[int]) -> str:
     """``comparison.md`` / ``.json``: per row, mean ± std over seeds of each seed's protocol mean,
     beside the paper's figures for the same dataset."""
-    robothor = ENV_IDS[settings.env_id].get("dataset") == "robothor"
+    robothor = ENV_IDS[settings.base.env_id].get("dataset") == "robothor"
     dataset, papers = ("RoboTHOR", PAPER_RESULTS_ROBOTHOR) if robothor else ("AI2-THOR", PAPER_RESULTS)
     split, per_room_type, repeats = _recorded_protocol(settings, rows, seeds)
     lines = [
@@ -269,7 +261,7 @@ def write_comparison(settings: AblationSettings, rows: list[str], seeds: list[in
         cells.append(", ".join(f"{100 * sr:.2f}" for sr in figures["sr"]))
         lines.append(f"| {row} | {len(reports)} | " + " | ".join(cells) + " |")
     lines += _check_lines(settings, rows, seeds)
-    out = Path(settings.out_dir)
+    out = Path(settings.base.run_dir)
     text = "\n".join(lines) + "\n"
     write_text_atomic(out / "comparison.md", text)
     write_text_atomic(out / "comparison.json", json.dumps(table, indent=1))

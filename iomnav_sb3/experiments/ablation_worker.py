@@ -181,7 +181,7 @@ def run_ablation_worker(settings: AblationSettings, rows: list[str], seeds: list
     done = {_valid_job(t) for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))}
     elsewhere = [job.name for job in jobs if job in done and not finished_here(settings, job)]
     if elsewhere:
-        print(f"Finished by workers whose run folders are not in {Path(settings.out_dir)}: {elsewhere}")
+        print(f"Finished by workers whose run folders are not in {Path(settings.base.run_dir)}: {elsewhere}")
     unfinished = [job.name for job in jobs if job not in done]
     if unfinished:
         print(table)

@@ -12,7 +12,7 @@ import threading
 import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -79,7 +79,7 @@ class TrainSettings:
     seed: int = 0
     env_overrides: dict[str, Any] = field(default_factory=dict)
     policy_overrides: dict[str, Any] = field(default_factory=dict)
-    imitation: dict[str, Any] | None = None  # ImitationConfig fields, or None to skip
+    imitation: ImitationConfig | None = None  # None: no imitation pre-training; its seed is always the run's
     eval_freq: int = 20_000
     eval_episodes_per_room_type: int = 10
     checkpoint_freq: int = 20_000
@@ -91,6 +91,10 @@ class TrainSettings:
     # "cpu": the embedded simulator's inputs are small, and a GPU's transfers cost more than they save;
     # "cuda" / "auto" for the offline backend's ResNet maps or live AI2-THOR on a GPU machine.
     device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        if self.imitation is not None and self.imitation.seed != self.seed:  # each run seeds its own expert data
+            self.imitation = replace(self.imitation, seed=self.seed)
 
     def to_json(self) -> str:
         """The settings as ``run.json`` holds them: without the run folder, which is where the file is."""
@@ -129,14 +133,36 @@ def read_settings(run_dir: Path) -> TrainSettings | None:
         if not isinstance(stored, dict):
             raise TypeError(f"expected a JSON object, got {type(stored).__name__}")
         stored.pop("run_dir", None)
+        if stored.get("imitation") is not None:
+            stored["imitation"] = _stored_imitation(stored["imitation"], path)
         settings = from_options(TrainSettings, {**stored, "run_dir": str(run_dir)}, f"{path} field")
         if settings.algo not in ALGOS:
             raise TypeError(f"unknown algo {settings.algo!r}, expected one of {sorted(ALGOS)}")
         return settings
+    except OlderRunFormatError:
+        raise
     except (ValueError, TypeError) as error:
         raise ValueError(
             f"{path} is damaged ({error}); restore it, or delete it to train this folder with the settings given now."
         ) from None
+
+
+class OlderRunFormatError(ValueError):
+    """A run folder written by an older version of iomnav, in a format this one does not read."""
+
+
+def _stored_imitation(stored: Any, path: Path) -> ImitationConfig:
+    """The imitation settings of a ``run.json`` (every field of :class:`ImitationConfig`): those of a file
+    written by an older version, which stored only some, are refused with what to do."""
+    if not isinstance(stored, dict):
+        raise TypeError(f"imitation is {type(stored).__name__}, expected an object")
+    missing = sorted({f.name for f in fields(ImitationConfig)} - set(stored))
+    if missing:
+        raise OlderRunFormatError(
+            f"{path} was written by an older version of iomnav (its imitation settings lack {missing}); convert it "
+            "with scripts/convert_committed_runs.py of the iomnav-sb3 repository, or train in a new --out"
+        )
+    return from_options(ImitationConfig, stored, f"{path} imitation field")
 
 
 def _check_resumable(run_dir: Path, settings: TrainSettings) -> None:
@@ -169,8 +195,6 @@ def _validated(settings: TrainSettings) -> tuple[Any, dict[str, Any], int]:
         raise ValueError(
             f"The env settings {settings.env_overrides} are refused: {error} Fix or remove that --env-kwarg."
         ) from None
-    if settings.imitation is not None:
-        ImitationConfig(**{"seed": settings.seed, **settings.imitation})
     total = settings.timesteps if settings.timesteps is not None else config.n_timesteps
     return config, env_kwargs, total
 
@@ -425,7 +449,7 @@ def _imitation_phase(
 ) -> None:
     """Imitation pre-training, then the DAgger rounds; each phase leaves a point in
     ``imitation_points/`` (the policy's weights, written atomically) that a rerun goes on from."""
-    config = ImitationConfig(**{"seed": settings.seed, **settings.imitation})  # each run seed its own expert data
+    config = settings.imitation
     points = run_dir / IMITATION_POINTS
     latest = latest_imitation_point(points)
     done = min(latest[0], config.dagger_rounds) if latest else -1  # the phases finished before
