@@ -32,10 +32,12 @@ from latency import inference_latency_ms
 
 ROOT = Path(__file__).resolve().parents[1]
 MODEL = ROOT / "results" / "dagger" / "runs" / "full_seed0" / "model.zip"
-FIGURES = ("inference", "evaluation", "imitation", "dagger", "headline")
+FIGURES = ("inference", "startup", "evaluation", "imitation", "dagger", "headline")
 HIGHER_IS_BETTER = {"imitation"}
+NO_RATIO = {"startup"}  # nothing to record in the baseline where it has no traces
 UNITS = {
-    "inference": "ms per decision (batch 1)",
+    "inference": "ms per decision (batch 1, median over 10 episodes, after 1,100 calls)",
+    "startup": "s the batch-1 trace adds, once per process (recording and first optimised runs)",
     "evaluation": "s per episode (200 test episodes)",
     "imitation": "episodes/s (one epoch over 1,000 expert episodes)",
     "dagger": "s per DAgger round (300 learner episodes, 2 epochs over 1,300)",
@@ -46,6 +48,7 @@ WORKER_TIMEOUT = 1200  # seconds for one measurement; a hung worker stops the ru
 
 def measure(figure: str) -> float:
     """One measurement of ``figure`` with the ``iomnav_sb3`` this process imports."""
+    import numpy as np
     import torch as th
 
     th.set_num_threads(1)
@@ -60,8 +63,20 @@ def measure(figure: str) -> float:
     from iomnav_sb3.training.trainer import load_run_model
 
     model, env_kwargs, _ = load_run_model(MODEL)
-    if figure == "inference":
-        return inference_latency_ms(model, ObjectNavEnv(**env_kwargs), episodes=10)[0]
+    if figure == "inference":  # a long-running agent's steady state: after the calls a trace waits for
+        env = ObjectNavEnv(**env_kwargs)
+        obs, _ = env.reset(seed=0)
+        for _ in range(1100):
+            model.predict(obs, episode_start=np.ones(1, bool), deterministic=True)
+        return inference_latency_ms(model, env, episodes=10)[0]
+    if figure == "startup":  # seconds the batch-1 predict call that records the trace (and the next two) add
+        obs, _ = ObjectNavEnv(**env_kwargs).reset(seed=0)
+        seconds = []
+        for _ in range(1100):
+            begin = time.perf_counter()
+            model.predict(obs, episode_start=np.ones(1, bool), deterministic=True)
+            seconds.append(time.perf_counter() - begin)
+        return float(np.sum(seconds[1000:1003]) - 3 * np.median(seconds[1010:]))
     if figure == "evaluation":
         evaluate(lambda: ModelAgent(model), per_room_type=2, repeats=1, env_kwargs=env_kwargs)  # warm-up
         report = evaluate(lambda: ModelAgent(model), per_room_type=50, repeats=1, env_kwargs=env_kwargs)
@@ -97,7 +112,7 @@ def run_worker(figure: str, source: Path) -> float:
     with tempfile.TemporaryDirectory() as out:
         command = [sys.executable, __file__, "--worker", figure, "--worker-out", out]
         try:
-            done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=WORKER_TIMEOUT)
+            done = subprocess.run(command, cwd=source, env=env, capture_output=True, text=True, timeout=WORKER_TIMEOUT)
         except subprocess.TimeoutExpired:
             sys.exit(f"The {figure} measurement of {source} ran over {WORKER_TIMEOUT} s; is the machine overloaded?")
     if done.returncode:
@@ -106,8 +121,10 @@ def run_worker(figure: str, source: Path) -> float:
 
 
 def export_baseline(ref: str, into: Path) -> Path:
-    """``ref``'s ``iomnav_sb3`` exported into ``into`` (the folder to put on PYTHONPATH)."""
-    archive = subprocess.run(["git", "archive", ref, "iomnav_sb3"], cwd=ROOT, capture_output=True, check=True)
+    """``ref``'s ``iomnav_sb3`` and ``zoo_configs`` exported into ``into`` (the folder to put on PYTHONPATH)."""
+    archive = subprocess.run(
+        ["git", "archive", ref, "iomnav_sb3", "zoo_configs"], cwd=ROOT, capture_output=True, check=True
+    )
     subprocess.run(["tar", "-x", "-C", str(into)], input=archive.stdout, check=True)
     return into
 
@@ -152,12 +169,17 @@ def main() -> None:
             values: dict[str, list[float]] = {"this tree": [], args.baseline: []}
             for _ in range(args.rounds):
                 values["this tree"].append(run_worker(figure, ROOT))
-                values[args.baseline].append(run_worker(figure, baseline))
-            ours, theirs = (statistics.median(v) for v in values.values())
+                if figure not in NO_RATIO:
+                    values[args.baseline].append(run_worker(figure, baseline))
+            ours, theirs = (statistics.median(v) if v else float("nan") for v in values.values())
+            rounds = ", ".join(f"{v:.4g}" for v in values["this tree"])
+            if figure in NO_RATIO:
+                print(f"{figure}: {ours:.4g} here ({UNITS[figure]}; rounds {rounds})", flush=True)
+                continue
             gain = ours / theirs if figure in HIGHER_IS_BETTER else theirs / ours
             print(
                 f"{figure}: {ours:.4g} here, {theirs:.4g} at {args.baseline} ({UNITS[figure]}): {gain:.2f}x "
-                f"(rounds here {', '.join(f'{v:.4g}' for v in values['this tree'])})",
+                f"(rounds here {rounds})",
                 flush=True,
             )
 

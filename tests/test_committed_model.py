@@ -39,16 +39,21 @@ def _digest(episodes: list[tuple[dict[str, np.ndarray], np.ndarray]], keys: list
 
 
 def played_episodes() -> dict[str, Any]:
-    """What the committed model does on a short evaluation and a DAgger collection, and the expert's episodes."""
+    """What the committed model does on a short evaluation and a DAgger collection (its steps traced from
+    the first: traced steps must play what eager ones played), and the expert's episodes."""
+    from unittest import mock
+
     from iomnav_sb3.envs import ObjectNavEnv
     from iomnav_sb3.evaluation import ModelAgent, evaluate
+    from iomnav_sb3.policies import traced
     from iomnav_sb3.training.imitation import ImitationConfig, collect_expert_episodes, collect_learner_episodes
     from iomnav_sb3.training.trainer import load_run_model
 
     model, env_kwargs, _ = load_run_model(MODEL)
-    report = evaluate(lambda: ModelAgent(model), per_room_type=PER_ROOM_TYPE, repeats=1, env_kwargs=env_kwargs)
-    learner_envs = [ObjectNavEnv(**env_kwargs) for _ in range(4)]
-    learner = collect_learner_episodes(model.policy, learner_envs, LEARNER_EPISODES, seed=123)
+    with mock.patch.object(traced, "TRACE_AFTER", 0):
+        report = evaluate(lambda: ModelAgent(model), per_room_type=PER_ROOM_TYPE, repeats=1, env_kwargs=env_kwargs)
+        learner_envs = [ObjectNavEnv(**env_kwargs) for _ in range(4)]
+        learner = collect_learner_episodes(model.policy, learner_envs, LEARNER_EPISODES, seed=123)
     expert = collect_expert_episodes(ObjectNavEnv(**env_kwargs), ImitationConfig(episodes=EXPERT_EPISODES, seed=5))
     keys = list(model.observation_space.spaces)
     return {

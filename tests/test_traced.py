@@ -8,8 +8,13 @@ import torch as th
 from helpers import corridor_env
 from sb3_contrib import RecurrentPPO
 
-from iomnav_sb3.policies import IOMLstmPolicy
+from iomnav_sb3.policies import IOMLstmPolicy, traced
 from iomnav_sb3.policies.traced import _TRACES
+
+
+@pytest.fixture(autouse=True)
+def trace_at_once(monkeypatch):
+    monkeypatch.setattr(traced, "TRACE_AFTER", 0)
 
 
 @pytest.fixture()
@@ -70,3 +75,13 @@ def test_training_mode_and_gradients_take_the_eager_step(model):
     states = tuple(th.zeros(1, 2, 64) for _ in range(2))
     logits, _ = policy._step("_decision_step", obs, states, th.ones(2))
     assert logits.requires_grad and policy not in _TRACES
+
+
+def test_a_step_is_traced_after_its_eager_calls(model, monkeypatch):
+    monkeypatch.setattr(traced, "TRACE_AFTER", 3)
+    obs = observations(model.env.envs[0].unwrapped, 2)
+    actions = [model.predict(obs, deterministic=True)[0] for _ in range(3)]
+    assert _TRACES[model.policy][("_decision_step", 2)] == 3  # eager so far
+    actions.append(model.predict(obs, deterministic=True)[0])
+    assert isinstance(_TRACES[model.policy][("_decision_step", 2)], th.jit.ScriptModule)
+    assert all((each == actions[0]).all() for each in actions)
