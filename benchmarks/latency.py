@@ -10,10 +10,14 @@ import gymnasium as gym
 import numpy as np
 
 
-def inference_latency_ms(model: Any, env: gym.Env, episodes: int = 5) -> tuple[float, float]:
+def inference_latency_ms(model: Any, env: gym.Env, episodes: int = 5, warmup: int = 1100) -> tuple[float, float]:
     """Median and best over ``episodes`` of the mean wall time of one ``predict`` call (batch 1,
     deterministic, recurrent state carried) on an episode's observations, recorded beforehand so that
-    only ``predict`` is timed; episode ``i`` is reset with seed ``i``."""
+    only ``predict`` is timed; episode ``i`` is reset with seed ``i``. First ``warmup`` calls on one
+    observation: a long-running agent's steady state (IOMLstmPolicy traces its step after 1,000 calls)."""
+    obs, _ = env.reset(seed=0)
+    for _ in range(warmup):
+        model.predict(obs, episode_start=np.ones(1, bool), deterministic=True)
     means = []
     for episode in range(episodes):
         obs, _ = env.reset(seed=episode)

@@ -63,12 +63,8 @@ def measure(figure: str) -> float:
     from iomnav_sb3.training.trainer import load_run_model
 
     model, env_kwargs, _ = load_run_model(MODEL)
-    if figure == "inference":  # a long-running agent's steady state: after the calls a trace waits for
-        env = ObjectNavEnv(**env_kwargs)
-        obs, _ = env.reset(seed=0)
-        for _ in range(1100):
-            model.predict(obs, episode_start=np.ones(1, bool), deterministic=True)
-        return inference_latency_ms(model, env, episodes=10)[0]
+    if figure == "inference":
+        return inference_latency_ms(model, ObjectNavEnv(**env_kwargs), episodes=10)[0]
     if figure == "startup":  # seconds the batch-1 predict call that records the trace (and the next two) add
         obs, _ = ObjectNavEnv(**env_kwargs).reset(seed=0)
         seconds = []
