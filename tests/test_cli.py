@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 import zipfile
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -214,21 +215,15 @@ def test_installed_wheel_trains_outside_the_repository(tmp_path):
 @pytest.mark.parametrize("command", ["train", "ablate"])
 def test_no_flags_train_the_headline_recipe(command):
     from iomnav_sb3.cli import _imitation
-    from iomnav_sb3.training.imitation import RECIPE, RECIPE_TIMESTEPS
+    from iomnav_sb3.training.imitation import RECIPE, RECIPE_TIMESTEPS, ImitationConfig
 
     args = build_parser(command).parse_args([command])
     assert args.timesteps == RECIPE_TIMESTEPS
-    assert _imitation(args) == {
-        "episodes": RECIPE.episodes,
-        "epochs": RECIPE.epochs,
-        "exploration": RECIPE.exploration,
-        "dagger_rounds": RECIPE.dagger_rounds,
-        "dagger_episodes": RECIPE.dagger_episodes,
-        "dagger_epochs": RECIPE.dagger_epochs,
-    }
+    assert _imitation(args) == RECIPE
     assert RECIPE.dagger_rounds > 0
     no_dagger = build_parser(command).parse_args([command, "--dagger-rounds", "0"])
-    assert "dagger_rounds" not in _imitation(no_dagger)  # stored as runs without DAgger always were
+    sizes_unused = dict(dagger_episodes=ImitationConfig.dagger_episodes, dagger_epochs=ImitationConfig.dagger_epochs)
+    assert _imitation(no_dagger) == replace(RECIPE, dagger_rounds=0, **sizes_unused)  # DAgger's sizes mean nothing
     assert _imitation(build_parser(command).parse_args([command, "--imitation-episodes", "0"])) is None
 
 

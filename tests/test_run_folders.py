@@ -4,11 +4,15 @@ else (run.json, evaluations.jsonl, the config it names, checkpoint names) is rea
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
 from iomnav_sb3.training.callbacks import checkpoints_newest_first, read_evaluations
-from iomnav_sb3.training.trainer import TrainSettings, load_run_model, read_settings
+from iomnav_sb3.training.imitation import ImitationConfig
+from iomnav_sb3.training.trainer import OlderRunFormatError, TrainSettings, load_run_model, read_settings
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _run_folder(tmp_path, **fields) -> None:
@@ -66,3 +70,24 @@ def test_loading_a_run_folder_runs_no_code_of_its_config(tmp_path):
     ):
         load_run_model(tmp_path)
     assert not marker.exists()
+
+
+def test_imitation_settings_round_trip_as_their_config_with_the_runs_seed(tmp_path):
+    settings = TrainSettings(str(tmp_path), seed=7, imitation=ImitationConfig(episodes=12, dagger_rounds=1))
+    assert settings.imitation.seed == 7  # the run's seed seeds its expert data
+    (tmp_path / "run.json").write_text(settings.to_json())
+    assert read_settings(tmp_path) == settings
+
+
+def test_a_run_json_of_the_older_imitation_format_is_refused_with_what_to_do(tmp_path):
+    _run_folder(tmp_path, imitation={"episodes": 8000, "epochs": 30, "exploration": 0.25})
+    with pytest.raises(OlderRunFormatError, match=r"older version .*lack \['batch_episodes'.*convert_committed_runs"):
+        read_settings(tmp_path)
+
+
+def test_every_committed_run_folder_reads_in_the_current_format():
+    folders = sorted(path.parent for path in (ROOT / "results").rglob("run.json"))
+    assert len(folders) >= 45
+    for folder in folders:
+        settings = read_settings(folder)
+        assert settings.imitation is None or settings.imitation.seed == settings.seed, folder

@@ -64,7 +64,9 @@ def test_workers_ride_out_a_database_outage(postgres, tmp_path, rows_dir):
     failed = [t for t in trials if t.state == TrialState.FAIL]
     assert sorted(t.user_attrs["job"] for t in done) == jobs  # each job finished exactly once
     assert not [t for t in trials if t.state in (TrialState.RUNNING, TrialState.WAITING)]
-    assert failed and sorted(t.number for t in failed) == sorted(t.system_attrs["failed_trial"] for t in done)
+    # every trial lost in the outage was retried once (a job that finished before its lease ran out was not lost)
+    retried = [t.system_attrs["failed_trial"] for t in done if "failed_trial" in t.system_attrs]
+    assert sorted(t.number for t in failed) == sorted(retried)
     joined = "\n".join(outputs)
     # each lost trial was stopped by its own worker (which never told its result) before it was retried
     assert joined.count("stopped, left to the worker that takes it over") == len(failed)
@@ -87,9 +89,9 @@ def test_a_worker_with_other_settings_is_refused_atstart(postgres, tmp_path, row
     join_study(StorageSettings(url, "ablation", 1, GRACE_S), recorded)  # the study's first worker
     arguments = ablate(rows_dir, out, url, ["tiny_none"], ["0"])[4:]
     for extra, field, theirs, ours in (
-        (["--timesteps", "2048"], "timesteps", 64, 2048),
+        (["--timesteps", "2048"], "base.timesteps", 64, 2048),
         (["--episodes", "7"], "per_room_type", 1, 7),
-        (["--imitation-episodes", "20"], "imitation", None, "{'episodes': 20"),
+        (["--imitation-episodes", "20"], "base.imitation", None, "{'episodes': 20"),
     ):
         begin = time.monotonic()
         assert main([*arguments, *extra]) == 2

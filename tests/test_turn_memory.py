@@ -158,7 +158,8 @@ def test_comparison_shows_the_turn_memory_check(tmp_path):
     for row, checks in (("full", ("sampled", "iom_zeroed", "turn_memory_zeroed")), ("baseline", ("sampled",))):
         run = tmp_path / "runs" / f"{row}_seed0"
         run.mkdir(parents=True)
-        report = {"mean": figures, "checks": {name: dict(figures) for name in checks}}
+        report = {"split": "val", "per_room_type": 1, "repeats": 1, "mean": figures}
+        report["checks"] = {name: dict(figures) for name in checks}
         report["checks"].get("turn_memory_zeroed", {}).update(sr=0.7, ending_timeout_spinning=0.22)
         (run / "evaluation.json").write_text(json.dumps(report))
     lines = write_comparison(settings, ["full", "baseline"], [0]).splitlines()

@@ -489,22 +489,28 @@ def _imitation_phase(
                 bar.update(1)
 
             dagger(model.policy, learner_envs, episodes, config, progress=report_round, first_round=max(done, 0))
-    held_out = collect_expert_episodes(
-        env, ImitationConfig(**{**asdict(config), "episodes": 100, "seed": config.seed + 1})
-    )
+    _finish_imitation(model, env, config, run_dir, losses, dagger_losses)
+
+
+def _finish_imitation(
+    model: BaseAlgorithm,
+    env: ObjectNavEnv,
+    config: ImitationConfig,
+    run_dir: Path,
+    losses: list[float],
+    dagger_losses: list[float],
+) -> None:
+    """Measure the imitation policy on 100 held-out expert episodes, write ``imitation.json`` and
+    ``imitation.zip``, and drop the phases' points."""
+    held_out = collect_expert_episodes(env, replace(config, episodes=100, seed=config.seed + 1))
     accuracy = expert_accuracy(model.policy, held_out)
     print(
         f"Imitation: losses per epoch {[round(loss, 3) for loss in losses]}, accuracy on 100 held-out episodes {accuracy:.3f}"
     )
-    write_text_atomic(
-        run_dir / "imitation.json",
-        json.dumps(
-            {"losses": losses, "dagger_losses": dagger_losses, "held_out_accuracy": accuracy, "config": asdict(config)},
-            indent=1,
-        ),
-    )
+    record = {"losses": losses, "dagger_losses": dagger_losses, "held_out_accuracy": accuracy, "config": asdict(config)}
+    write_text_atomic(run_dir / "imitation.json", json.dumps(record, indent=1))
     save_model(model, run_dir / IMITATION_CHECKPOINT)
-    shutil.rmtree(points, ignore_errors=True)
+    shutil.rmtree(run_dir / IMITATION_POINTS, ignore_errors=True)
 
 
 def load_run_model(path: str | Path, device: str = "cpu") -> tuple[BaseAlgorithm, dict[str, Any], str]:
