@@ -12,6 +12,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from iomnav_sb3 import ENV_IDS
 from iomnav_sb3.constants import EPISODES_PER_ROOM_TYPE, REFERENCE_AGENTS
 from iomnav_sb3.files import describe_os_error, plain_name, writable_folder
 from iomnav_sb3.pretrained import PREFIX as PRETRAINED
@@ -128,12 +129,7 @@ def home_of(model: str) -> Path:
 def _add_training_arguments(parser: argparse.ArgumentParser) -> None:
     from iomnav_sb3.training.imitation import RECIPE, RECIPE_TIMESTEPS  # loads torch: only for commands that train
 
-    parser.add_argument(
-        "--env",
-        default="ObjectNav-IOM-v0",
-        choices=("ObjectNav-IOM-v0", "ObjectNav-IOM-RoboTHOR-v0"),
-        help="registered env id",
-    )
+    parser.add_argument("--env", default="ObjectNav-IOM-v0", choices=tuple(ENV_IDS), help="registered env id")
     parser.add_argument(
         "--timesteps",
         type=whole_number(0, "0: imitation only"),

@@ -5,6 +5,7 @@ from __future__ import annotations
 ACTIONS: tuple[str, ...] = ("MoveAhead", "RotateLeft", "RotateRight", "LookDown", "LookUp", "Done")
 MOVE_AHEAD, ROTATE_LEFT, ROTATE_RIGHT, LOOK_DOWN, LOOK_UP, DONE = range(len(ACTIONS))
 NUM_MOTION_ACTIONS = DONE  # every action but Done moves the simulator
+TURNS = (ROTATE_LEFT, ROTATE_RIGHT)  # the actions that change the heading
 
 TARGET_CATEGORIES: tuple[str, ...] = (
     "AlarmClock",

@@ -19,10 +19,9 @@ from iomnav_sb3.constants import (
     MOVE_AHEAD,
     NUM_CATEGORIES,
     NUM_HEADINGS,
-    ROTATE_LEFT,
-    ROTATE_RIGHT,
     ROTATION_STEP,
     TARGET_CATEGORIES,
+    TURNS,
 )
 from iomnav_sb3.envs.backends import SceneLoader, make_scene_loader
 from iomnav_sb3.envs.memories import (
@@ -294,7 +293,7 @@ class ObjectNavEnv(gym.Env):
                 self._update_pose()
             self.trajectory.append(self.state)
             self._remember_target()
-            turned = action in (ROTATE_LEFT, ROTATE_RIGHT)
+            turned = action in TURNS
             self.turn_memory.record(
                 float(self._pose[0]), float(self._pose[1]), self._heading(), moved, collided, turned
             )
