@@ -196,6 +196,14 @@ def test_compiled_scenes_are_cached_on_disk(tmp_path, monkeypatch):
     assert np.array_equal(cached.detections, compiled.detections) and np.array_equal(
         cached.optimal_length, compiled.optimal_length
     )
+    with np.load(files[0]) as data:  # NaN images under a checksum its writer recomputed
+        tables = {key: data[key] for key in cache.TABLES}
+    tables["image"][0, 0] = np.nan
+    cache.write_tables("FloorPlan405", SimulatorConfig(), tables)
+    load_scene.cache_clear()
+    with pytest.warns(RuntimeWarning, match=r"\['image'\] tables hold NaN"):
+        with pytest.raises(AssertionError, match="compiled again"):
+            load_scene("FloorPlan405")
     files[0].write_bytes(b"damaged")
     monkeypatch.undo()
     monkeypatch.setenv(cache.CACHE_ENV_VAR, str(tmp_path))

@@ -4,8 +4,9 @@ Files live in ``$IOMNAV_CACHE_DIR`` (default ``~/.cache/iomnav_sb3/scenes``; set
 disable), in a folder named after a digest of the simulator's source code and the
 ``SimulatorConfig``: changing either starts a fresh folder, so a stale scene is never read.
 Each file carries a checksum of its scene name, folder and tables: a file that is damaged (cut
-short, zero length, flipped bytes) or holds other content (another scene's tables, edited arrays) is
-reported in a warning, compiled again and rewritten.
+short, zero length, flipped bytes), holds other content (another scene's tables, edited arrays), or
+holds NaN or infinite poses, images or detections under a checksum its writer recomputed, is reported
+in a warning, compiled again and rewritten.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from iomnav_sb3.files import atomic_path
 CACHE_ENV_VAR = "IOMNAV_CACHE_DIR"
 TABLES = ("poses", "next_state", "image", "detections", "visible", "target_distance")
 DIGEST_KEY = "digest"
+FINITE_TABLES = ("poses", "image", "detections")  # observations: never NaN (target_distance is inf where unreachable)
 _SOURCES = ("build.py", "cache.py", "config.py", "geometry.py", "layout.py", "perception.py")
 
 
@@ -75,9 +77,13 @@ def read_tables(name: str, config: SimulatorConfig) -> dict[str, np.ndarray] | N
     except Exception as error:  # whatever damage raises: BadZipFile, EOFError, bad CRC, missing key, ...
         reason = f"{type(error).__name__}: {error}"
     else:
-        if stored == _digest(folder, name, tables):
+        non_finite = [key for key in FINITE_TABLES if not np.isfinite(tables[key]).all()]
+        if stored != _digest(folder, name, tables):
+            reason = "its content does not match its checksum (another scene's tables, or edited)"
+        elif non_finite:  # a checksum its writer recomputed proves nothing about the values
+            reason = f"its {non_finite} tables hold NaN or infinite values"
+        else:
             return tables
-        reason = "its content does not match its checksum (another scene's tables, or edited)"
     warnings.warn(
         f"Scene cache file {path} is unusable ({reason}); compiling {name} again and rewriting it.",
         RuntimeWarning,
