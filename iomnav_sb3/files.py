@@ -99,8 +99,8 @@ def writer_lock(folder: str | Path, fix: str = "wait for it to end, or choose an
     path = folder / LOCK_FILE
     while True:
         descriptor = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
-        if not _try_lock(descriptor):
-            holder = _read_holder(descriptor)
+        holder = _other_holder(descriptor)
+        if holder is not None:
             os.close(descriptor)
             raise FolderInUseError(f"{folder} is being written by another process ({holder}); {fix}.")
         try:
@@ -119,22 +119,38 @@ def writer_lock(folder: str | Path, fix: str = "wait for it to end, or choose an
         os.close(descriptor)
 
 
-def _try_lock(descriptor: int) -> bool:
+def refuse_if_written(folder: str | Path, fix: str = "wait for it to end, or choose another --out") -> None:
+    """:class:`FolderInUseError` when another process holds ``folder``'s writer lock, at once and
+    creating nothing (a quick look before slower checks; :func:`writer_lock` takes the lock).
+
+    :param folder: the folder.
+    :param fix: what the refused writer can do, for the message.
+    """
+    try:
+        descriptor = os.open(Path(folder) / LOCK_FILE, os.O_RDWR)
+    except OSError:  # no lock file: nobody holds it (or the folder is no folder: said elsewhere)
+        return
+    try:
+        holder = _other_holder(descriptor)
+    finally:
+        os.close(descriptor)  # and with it the lock, if it was taken
+    if holder is not None:
+        raise FolderInUseError(f"{folder} is being written by another process ({holder}); {fix}.")
+
+
+def _other_holder(descriptor: int) -> str | None:
+    """Take the lock of an open lock file: None, or who holds it (what it says) when another does."""
     try:
         if fcntl is not None:
             fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
         else:
             msvcrt.locking(descriptor, msvcrt.LK_NBLCK, 1)
     except OSError:
-        return False
-    return True
-
-
-def _read_holder(descriptor: int) -> str:
-    try:
-        return os.pread(descriptor, 200, 0).decode(errors="replace").strip() or "a process starting up"
-    except OSError:
-        return "a process that did not say which"
+        try:
+            return os.pread(descriptor, 200, 0).decode(errors="replace").strip() or "a process starting up"
+        except OSError:
+            return "a process that did not say which"
+    return None
 
 
 def writable_folder(path: str | Path, what: str) -> Path:

@@ -31,7 +31,7 @@ from tqdm import tqdm
 from iomnav_sb3 import ENV_IDS, pretrained
 from iomnav_sb3.envs import ObjectNavEnv
 from iomnav_sb3.envs.options import from_options
-from iomnav_sb3.files import atomic_path, read_json, writable_folder, write_text_atomic, writer_lock
+from iomnav_sb3.files import atomic_path, read_json, refuse_if_written, writable_folder, write_text_atomic, writer_lock
 from iomnav_sb3.training.callbacks import (
     CheckpointEveryCallback,
     ProtocolEvalCallback,
@@ -316,8 +316,9 @@ def train(
     :param stop_check: called at every step; when it raises, a checkpoint of the last update is saved
         and the error propagates (a sweep worker that may have lost its trial stops this way).
     """
+    run_dir = writable_folder(settings.run_dir, "--out")
+    refuse_if_written(run_dir)  # at once, before the slower checks
     config, env_kwargs, total = _validated(settings)
-    run_dir = writable_folder(settings.run_dir, "the run folder")
     th.set_num_threads(settings.torch_threads)
     _check_resumable(run_dir, settings)
     tensorboard = run_dir / "tensorboard"
