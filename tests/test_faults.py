@@ -107,6 +107,7 @@ def _train_argv(run: Path, timesteps: int = 320, imitation: int = 0) -> list[str
 
 def _paused_child(marker: Path, moment: str, count: int, argv: list[str]) -> subprocess.Popen:
     """``iomnav argv`` in a child, once it waits at the ``count``-th ``moment``."""
+    marker.unlink(missing_ok=True)  # left by a child killed there before
     child = subprocess.Popen(
         [sys.executable, "-c", CHILD, str(marker), moment, str(count), *argv],
         cwd=REPOSITORY,

@@ -429,15 +429,18 @@ def latest_imitation_point(folder: Path) -> tuple[int, Path] | None:
 
 
 def _save_point(folder: Path, phase: int, model: BaseAlgorithm, losses: list[float]) -> None:
+    """The weights after ``phase``, its losses, and torch's random state (NTMA's dropout draws from it)."""
     with atomic_path(folder / f"{POINT_PREFIX}{phase}.pt") as partial:
-        th.save({"policy": model.policy.state_dict(), "losses": losses}, partial)
+        th.save({"policy": model.policy.state_dict(), "losses": losses, "torch_rng": th.get_rng_state()}, partial)
 
 
 def _load_point(folder: Path, phase: int, model: BaseAlgorithm) -> list[float]:
+    """Back to where ``phase`` ended (weights and random state); returns its losses."""
     path = folder / f"{POINT_PREFIX}{phase}.pt"
     try:
         point = th.load(path, map_location=model.device, weights_only=True)
         model.policy.load_state_dict(point["policy"])
+        th.set_rng_state(point["torch_rng"].cpu())
     except Exception as error:  # a damaged file
         raise ValueError(
             f"{path} is damaged ({type(error).__name__}: {error}); delete it to redo that phase."
