@@ -1,6 +1,7 @@
 """The iomnav command line as a user meets it: checks at parse time, help, default output folders."""
 
 import json
+import os
 import subprocess
 import sys
 import zipfile
@@ -165,22 +166,36 @@ def test_installed_wheel_trains_outside_the_repository(tmp_path):
         if p.is_file() and "__pycache__" not in p.parts
     }
     assert shipped == expected
+    models = {name for name in zipfile.ZipFile(wheel).namelist() if name.startswith("iomnav_sb3/pretrained/")}
+    assert {"iomnav_sb3/pretrained/models.json", "iomnav_sb3/pretrained/full.zip"} <= models
     venv = tmp_path / "venv"
-    subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", "--without-pip", str(venv)], check=True)
-    python = venv / "bin" / "python"
+    python = _venv_seeing_these_packages(venv)
     subprocess.run(
-        [sys.executable, "-m", "pip", "--python", str(python), "install", "--no-deps", "-q", str(wheel)],
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "--python",
+            str(python),
+            "install",
+            "--no-deps",
+            "--ignore-installed",
+            "-q",
+            str(wheel),
+        ],
         check=True,
         capture_output=True,
     )
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}  # the wheel's iomnav_sb3, not this tree's
     where = subprocess.run(
         [str(python), "-c", "import iomnav_sb3.training.zoo_config as z; print(z.PACKAGE_CONFIGS)"],
         cwd=elsewhere,
         check=True,
         capture_output=True,
         text=True,
+        env=env,
     ).stdout.strip()
     assert (
         Path(where)
@@ -208,8 +223,19 @@ def test_installed_wheel_trains_outside_the_repository(tmp_path):
         cwd=elsewhere,
         check=True,
         capture_output=True,
+        env=env,
     )
     assert (elsewhere / "run" / "model.zip").exists()
+    evaluated = subprocess.run(
+        [str(venv / "bin" / "iomnav"), "evaluate", "pretrained:full", "--episodes", "1", "--repeats", "1"],
+        cwd=elsewhere,
+        capture_output=True,
+        text=True,
+        env=env,
+    )
+    assert evaluated.returncode == 0, evaluated.stderr
+    assert "**pretrained_full** on the test split" in evaluated.stdout
+    assert (elsewhere / "runs" / "pretrained_full" / "evaluation.json").exists()
 
 
 @pytest.mark.parametrize("command", ["train", "ablate"])
@@ -236,3 +262,143 @@ def test_dagger_sizes_need_dagger_rounds(capsys):
         with pytest.raises(SystemExit):
             _check(parser, parser.parse_args(["train", "--dagger-episodes", "500", *off]))
         assert "--dagger-episodes has no effect without DAgger rounds" in capsys.readouterr().err
+
+
+def _venv_seeing_these_packages(venv: Path) -> Path:
+    """A new virtualenv whose own site-packages comes first and then the packages this interpreter
+    sees (from a venv too: ``--system-site-packages`` would see the base interpreter's instead);
+    returns its python."""
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
+    (own,) = (venv / "lib").glob("python*/site-packages")
+    seen = [p for p in sys.path if Path(p).name in ("site-packages", "dist-packages") and Path(p).is_dir()]
+    (own / "these_packages.pth").write_text("".join(f"{p}\n" for p in seen))
+    return venv / "bin" / "python"
+
+
+def test_every_trajectory_episode_has_its_own_file(in_tmp, capsys):
+    assert main(["plot", "trajectory", "oracle", "--count", "3", "--room-type", "bathroom"]) == 0
+    written = [line.removeprefix("Wrote ") for line in capsys.readouterr().out.splitlines() if line.startswith("Wrote")]
+    assert len(written) == len(set(written)) == 3 and all(Path(p).exists() for p in written)
+    assert [Path(p).name[:14] for p in written] == ["trajectory_000", "trajectory_001", "trajectory_002"]
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["train", "--dagger-episodes", "5", "--dagger-rounds", "0"], "--dagger-episodes has no effect"),
+        (["ablate", "--dagger-epochs", "2", "--dagger-rounds", "0"], "--dagger-epochs has no effect"),
+        (["plot", "trajectory", "oracle", "--episode", "100000"], "--episode plus --count must be at most 1000"),
+        (["train", "--seed", str(2**32)], "must be below 4294967296"),
+        (["evaluate", "oracle", "--device", "tpu"], "invalid choice: 'tpu'"),
+    ],
+)
+def test_options_that_would_be_ignored_or_run_for_minutes_are_refused_at_once(argv, message, in_tmp, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2 and message in capsys.readouterr().err and not any(in_tmp.iterdir())
+
+
+def test_evaluate_refuses_an_env_kwarg_that_would_choose_the_scenes(in_tmp, capsys):
+    assert main(["evaluate", "oracle", "--env-kwarg", "scenes=[FloorPlan1]", "--episodes", "1"]) == 2
+    assert "--env-kwarg scenes: the evaluation protocol chooses the scenes by --split" in capsys.readouterr().err
+    assert not any(in_tmp.iterdir())
+
+
+TINY = str(ROOT / "tests" / "configs" / "tiny.yml")
+
+
+def test_no_progress_means_no_bars_and_run_folders_hold_no_machine_paths(in_tmp, capsys):
+    argv = ["train", "--conf-file", TINY, "--out", str(in_tmp / "run"), "--timesteps", "64", "--no-progress"]
+    argv += ["--imitation-episodes", "2", "--imitation-epochs", "1", "--dagger-rounds", "1", "--dagger-episodes", "2"]
+    assert main(argv) == 0
+    printed = capsys.readouterr()
+    assert "expert episodes" not in printed.err and "DAgger rounds" not in printed.err and "it/s" not in printed.err
+    run = in_tmp / "run"
+    assert "run_dir" not in json.loads((run / "run.json").read_text())
+    for model in [run / "model.zip", run / "imitation.zip", *(run / "checkpoints").iterdir()]:
+        data = zipfile.ZipFile(model).read("data").decode()
+        assert "tensorboard_log" not in data and str(in_tmp) not in data, model
+    moved = in_tmp / "moved"
+    (run).rename(moved)  # a run folder moved elsewhere goes on there
+    assert main([*argv[:4], str(moved), *argv[5:6], "128", *argv[7:]]) == 0
+    assert json.loads((moved / "run.json").read_text())["timesteps"] == 128
+
+
+@pytest.mark.skipif(not (ROOT / "results").is_dir(), reason="no results/ in this tree")
+def test_no_committed_run_folder_holds_an_absolute_path():
+    for settings in (ROOT / "results").rglob("run.json"):
+        text = settings.read_text()
+        assert '": "/' not in text and "run_dir" not in text, settings
+    for model in (ROOT / "results").rglob("model.zip"):
+        assert b"tensorboard_log" not in zipfile.ZipFile(model).read("data"), model
+
+
+def test_a_model_trained_on_one_device_loads_on_another(in_tmp):
+    import torch as th
+
+    from iomnav_sb3.training.trainer import check_device, load_run_model
+
+    run = in_tmp / "run"
+    argv = ["train", "--conf-file", TINY, "--out", str(run), "--timesteps", "64", "--imitation-episodes", "0"]
+    assert main([*argv, "--no-progress", "--device", "cpu"]) == 0
+    assert main(["evaluate", str(run), "--episodes", "1", "--repeats", "1", "--device", "auto"]) == 0
+    assert load_run_model(run, "auto")[0].device.type == ("cuda" if th.cuda.is_available() else "cpu")
+    if not th.cuda.is_available():
+        with pytest.raises(ValueError, match="--device cuda: torch sees no CUDA GPU here; give --device cpu"):
+            check_device("cuda")
+
+
+@pytest.mark.skipif(not __import__("torch").cuda.is_available(), reason="no CUDA GPU here")
+def test_a_model_trained_on_the_gpu_plays_the_same_on_the_cpu(in_tmp):
+    import numpy as np
+
+    from iomnav_sb3.envs import ObjectNavEnv
+    from iomnav_sb3.training.trainer import load_run_model
+
+    run = in_tmp / "run"
+    argv = ["train", "--conf-file", TINY, "--out", str(run), "--timesteps", "128", "--no-progress"]
+    assert main([*argv, "--imitation-episodes", "2", "--imitation-epochs", "1", "--device", "cuda"]) == 0
+    on_gpu, _, _ = load_run_model(run, "cuda")
+    on_cpu, _, _ = load_run_model(run, "cpu")
+    assert on_gpu.device.type == "cuda" and on_cpu.device.type == "cpu"
+
+    env = ObjectNavEnv(scenes=["FloorPlan401"])
+    observation, _ = env.reset(seed=0)
+    states, starts = [None, None], np.ones(1, dtype=bool)
+    for _ in range(20):  # the same actions, step after step (the LSTM state carried on each device)
+        batch = {key: value[None] for key, value in observation.items()}
+        played = []
+        for index, model in enumerate((on_gpu, on_cpu)):
+            action, states[index] = model.predict(batch, states[index], starts, deterministic=True)
+            played.append(int(action[0]))
+        assert played[0] == played[1]
+        starts[:] = False
+        observation, _, terminated, truncated, _ = env.step(played[0])
+        if terminated or truncated:
+            break
+
+
+def test_pretrained_models_by_name(in_tmp, capsys):
+    from sb3_contrib import RecurrentPPO
+
+    import iomnav_sb3
+    from iomnav_sb3.pretrained import pretrained_models
+
+    assert main(["pretrained"]) == 0
+    listed = capsys.readouterr().out
+    names = set(pretrained_models())
+    assert {"full", "baseline", "robothor_full", "robothor_baseline"} <= names
+    for name, entry in pretrained_models().items():
+        assert f"| {name} | {entry['env_id']} | {100 * entry['figures']['sr']:.2f} |" in listed
+        assert entry["command"].startswith("iomnav ") and entry["figures"]["split"] == "test"
+    model = iomnav_sb3.load_pretrained("full")
+    assert isinstance(model, RecurrentPPO)
+    source = ROOT / pretrained_models()["full"]["source"] / "model.zip"
+    if source.exists():  # the shipped weights are the run's
+        shipped = model.policy.state_dict()
+        original = RecurrentPPO.load(source, device="cpu").policy.state_dict()
+        assert shipped.keys() == original.keys() and all((shipped[k] == original[k]).all() for k in shipped)
+    with pytest.raises(ValueError, match="No pretrained model 'fuller'; the shipped ones are"):
+        iomnav_sb3.load_pretrained("fuller")
+    assert main(["plot", "trajectory", "pretrained:robothor_full", "--count", "1"]) == 0
+    assert len(list((in_tmp / "runs" / "pretrained_robothor_full" / "plots").glob("*.png"))) == 1
