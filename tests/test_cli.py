@@ -357,7 +357,12 @@ def test_a_model_trained_on_the_gpu_plays_the_same_on_the_cpu(in_tmp):
 
     run = in_tmp / "run"
     argv = ["train", "--conf-file", TINY, "--out", str(run), "--timesteps", "128", "--no-progress"]
-    assert main([*argv, "--imitation-episodes", "2", "--imitation-epochs", "1", "--device", "cuda"]) == 0
+    assert (
+        main(
+            [*argv, "--imitation-episodes", "2", "--imitation-epochs", "1", "--dagger-rounds", "0", "--device", "cuda"]
+        )
+        == 0
+    )
     on_gpu, _, _ = load_run_model(run, "cuda")
     on_cpu, _, _ = load_run_model(run, "cpu")
     assert on_gpu.device.type == "cuda" and on_cpu.device.type == "cpu"
