@@ -10,6 +10,7 @@ import signal
 import sys
 import threading
 import warnings
+import zipfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -268,33 +269,42 @@ def _tensorboard_logger(tensorboard: Path, steps: int) -> Logger:
     return Logger(str(folder), [output])
 
 
+def saved_steps(path: Path) -> int | None:
+    """The steps a saved SB3 model had trained, read from its ``data`` (nothing is unpickled, and
+    the model need not fit today's env); None for a file that is damaged or no SB3 model.
+
+    :param path: a model ``.zip``.
+    """
+    try:
+        with zipfile.ZipFile(path) as archive:
+            return int(json.loads(archive.read("data"))["num_timesteps"])
+    except (OSError, zipfile.BadZipFile, KeyError, ValueError, TypeError):
+        return None
+
+
 def _finished_or_latest(
-    run_dir: Path, load: Callable[[Path], BaseAlgorithm], total: int
+    run_dir: Path, load: Callable[[Path], BaseAlgorithm], load_alone: Callable[[Path], BaseAlgorithm], total: int
 ) -> tuple[BaseAlgorithm | None, bool]:
     """The model to go on from: ``model.zip`` or the checkpoint with the most steps, whichever has
-    more, and whether it is finished (``model.zip`` with ``total`` steps or more). (None, False):
-    nothing to go on from."""
+    more (loaded by ``load``), and whether it is finished: ``model.zip`` with ``total`` steps or more,
+    decided by what the file says and loaded without the env by ``load_alone`` (a finished run is
+    never trained again, even where its spaces are not today's env's). (None, False): nothing to go
+    on from."""
     final = run_dir / FINAL_MODEL
+    steps = saved_steps(final) if final.exists() else None
+    if steps is not None and steps >= total:
+        return load_alone(final), True
+    if final.exists() and steps is None:
+        warnings.warn(f"Skipped {final}: not a readable SB3 model.", RuntimeWarning, stacklevel=3)
     saved = checkpoints_newest_first(run_dir / "checkpoints")
-    model = None
-    if final.exists():
-        try:
-            model = load(final)
-        except Exception as error:  # damaged: the checkpoints decide, as load_first_valid does
-            warnings.warn(f"Skipped {final} ({type(error).__name__}: {error}).", RuntimeWarning, stacklevel=3)
-        else:
-            if model.num_timesteps >= total:
-                return model, True
-            saved = [path for path in saved if checkpoint_steps(path) > model.num_timesteps]
-    if saved:
-        model, resume_from = load_first_valid(
-            saved + ([final] if model is not None else []),
-            load,
-            f"a checkpoint of {run_dir} to resume from (delete the damaged ones, or choose another --out)",
-        )
-        print(f"Resuming from {resume_from} ({model.num_timesteps} steps done)")
-    elif model is not None:
-        print(f"Resuming from {final} ({model.num_timesteps} steps done)")
+    if steps is not None:
+        saved = [path for path in saved if checkpoint_steps(path) > steps] + [final]
+    if not saved:
+        return None, False
+    model, resume_from = load_first_valid(
+        saved, load, f"a checkpoint of {run_dir} to resume from (delete the damaged ones, or choose another --out)"
+    )
+    print(f"Resuming from {resume_from} ({model.num_timesteps} steps done)")
     return model, False
 
 
@@ -336,7 +346,10 @@ def train(
         with writer_lock(run_dir), _sigterm_as_interrupt():
             _check_resumable(run_dir, settings)  # again: another process may have started it meanwhile
             model, finished = _finished_or_latest(
-                run_dir, lambda path: _load(algo, path, vec_env, settings, tensorboard), total
+                run_dir,
+                lambda path: _load(algo, path, vec_env, settings, tensorboard),
+                lambda path: algo.load(path, device=settings.device),
+                total,
             )
             if finished:
                 print(
