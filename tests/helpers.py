@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import warnings
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -88,3 +89,15 @@ def minibatches(buffer: PaddedDictRolloutBuffer, batch_size: int, bucketed: bool
     buffer.sequence_batches = bucketed
     np.random.seed(0)
     return list(buffer.get(batch_size))
+
+
+def recurrent_model(n_envs: int, n_steps: int, batch_size: int, seed: int = 0, **policy_kwargs: Any) -> Any:
+    """RecurrentPPO with ``IOMLstmPolicy`` on ``n_envs`` copies of :func:`make_env`, on the CPU."""
+    from sb3_contrib import RecurrentPPO
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from iomnav_sb3.policies import IOMLstmPolicy
+
+    env = make_vec_env(make_env, n_envs=n_envs, seed=seed)
+    kwargs = dict(policy_kwargs=policy_kwargs) if policy_kwargs else {}
+    return RecurrentPPO(IOMLstmPolicy, env, n_steps=n_steps, batch_size=batch_size, seed=seed, device="cpu", **kwargs)

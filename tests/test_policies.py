@@ -6,7 +6,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from helpers import make_env, minibatches
+from helpers import make_env, minibatches, recurrent_model
 from sb3_contrib import RecurrentPPO
 from sb3_contrib.common.recurrent.policies import (
     RecurrentMultiInputActorCriticPolicy,
@@ -50,15 +50,7 @@ def stock_twin(policy: IOMLstmPolicy, **policy_kwargs) -> RecurrentMultiInputAct
 def test_rollout_forward_matches_the_stock_policy(policy_kwargs):
     """forward and predict_values (rollout collection): the stock policy's actions, values, log-probs and
     LSTM states."""
-    model = RecurrentPPO(
-        IOMLstmPolicy,
-        make_vec_env(make_env, n_envs=3, seed=0),
-        n_steps=16,
-        batch_size=48,
-        policy_kwargs=policy_kwargs,
-        seed=0,
-        device="cpu",
-    )
+    model = recurrent_model(3, n_steps=16, batch_size=48, **policy_kwargs)
     policy, env = model.policy.eval(), model.env
     stock = stock_twin(policy, **policy_kwargs)
     obs, states = env.reset(), None
@@ -226,15 +218,7 @@ def test_fast_predict_matches_sb3(env, algo, policy, sb3_class):
 def test_shared_lstm_critic_sends_no_gradient_into_the_actor_lstm():
     """With shared_lstm the critic reads the actor's LSTM output detached (as the parent does): the value
     alone gives the LSTM no gradient, on a SequenceBatch and on a padded batch."""
-    model = RecurrentPPO(
-        IOMLstmPolicy,
-        make_vec_env(make_env, n_envs=2, seed=0),
-        n_steps=32,
-        batch_size=32,
-        policy_kwargs=dict(shared_lstm=True, enable_critic_lstm=False),
-        seed=0,
-        device="cpu",
-    )
+    model = recurrent_model(2, n_steps=32, batch_size=32, shared_lstm=True, enable_critic_lstm=False)
     model.learn(64, callback=FastSequenceBuffer())
     policy = model.policy
     for sequence_batches in (True, False):

@@ -5,14 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch as th
-from helpers import make_env, minibatches
-from sb3_contrib import RecurrentPPO
+from helpers import minibatches, recurrent_model
 from sb3_contrib.common.recurrent.buffers import RecurrentDictRolloutBuffer
 from sb3_contrib.common.recurrent.policies import (
     RecurrentActorCriticPolicy,
     RecurrentMultiInputActorCriticPolicy,
 )
-from stable_baselines3.common.env_util import make_vec_env
 from torch import nn
 
 import iomnav_sb3  # noqa: F401  (registers the envs)
@@ -74,15 +72,7 @@ def test_training_batches_match_the_stock_policy(policy_kwargs, monkeypatch):
     padded or bucketed observations: the values, log-probs, entropies and gradients of the stock pass
     (extractor on every row, per-step LSTM) on the padded batch."""
     monkeypatch.setattr(sequences, "CALL_COST_IN_ROWS", 1)  # many buckets, to exercise their bookkeeping
-    model = RecurrentPPO(
-        IOMLstmPolicy,
-        make_vec_env(make_env, n_envs=2, seed=0),
-        n_steps=64,
-        batch_size=48,
-        policy_kwargs=policy_kwargs,
-        seed=0,
-        device="cpu",
-    )
+    model = recurrent_model(2, n_steps=64, batch_size=48, **policy_kwargs)
     model.learn(128, callback=FastSequenceBuffer())
     assert model.rollout_buffer.sequence_batches
     policy = model.policy
@@ -113,9 +103,7 @@ def test_training_batches_match_the_stock_policy(policy_kwargs, monkeypatch):
 
 
 def test_bucketed_observations_are_the_real_rows_in_bucket_order():
-    model = RecurrentPPO(
-        IOMLstmPolicy, make_vec_env(make_env, n_envs=2, seed=0), n_steps=40, batch_size=32, seed=0, device="cpu"
-    )
+    model = recurrent_model(2, n_steps=40, batch_size=32)
     model.learn(80, callback=FastSequenceBuffer())
     for padded, bucketed in zip(*(minibatches(model.rollout_buffer, 32, bucketed) for bucketed in (False, True))):
         rows = bucketed.observations.buckets.rows
@@ -168,9 +156,7 @@ def test_length_buckets_refuse_gaps():
 
 
 def test_padded_buffer_gives_the_stock_minibatches():
-    model = RecurrentPPO(
-        IOMLstmPolicy, make_vec_env(make_env, n_envs=3, seed=0), n_steps=40, batch_size=32, seed=0, device="cpu"
-    )
+    model = recurrent_model(3, n_steps=40, batch_size=32)
     model.learn(120, callback=FastSequenceBuffer())
     buffer = model.rollout_buffer
     assert type(buffer) is PaddedDictRolloutBuffer
