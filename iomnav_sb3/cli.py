@@ -72,6 +72,7 @@ def share(text: str) -> float:
 
 POSITIVE = whole_number(1)
 SEED = whole_number(0, "seeds are non-negative", below=2**32)  # numpy's seeds
+DEVICES = ("cpu", "cuda", "auto")  # --device (trainer.check_device also takes cuda:N)
 DEVICE_HELP = (
     "torch device: cpu (fastest for the embedded simulator's small inputs), cuda, or auto (a GPU where there is one)"
 )
@@ -180,7 +181,7 @@ def _add_training_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help=f"passes over all episodes so far after each DAgger round (default: {RECIPE.dagger_epochs})",
     )
-    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda", "auto"), help=DEVICE_HELP)
+    parser.add_argument("--device", default="cpu", choices=DEVICES, help=DEVICE_HELP)
 
 
 def _add_run_arguments(parser: argparse.ArgumentParser, config_help: str, out: str, out_help: str) -> None:
@@ -510,7 +511,7 @@ def _evaluate_options(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="write <out>/<name>.json and .md (default: evaluation.json and .md in the run folder; in runs/<name> for random/oracle)",
     )
-    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda", "auto"), help=DEVICE_HELP)
+    parser.add_argument("--device", default="cpu", choices=DEVICES, help=DEVICE_HELP)
 
 
 def _ablate_options(parser: argparse.ArgumentParser) -> None:

@@ -278,10 +278,10 @@ class ObjectNavEnv(gym.Env):
         else:
             previous = self.state
             self.state = self.scene.transition(previous, action)
+            heading = self._heading()  # after the action (a MoveAhead keeps it)
             if action == MOVE_AHEAD:
                 self.move_aheads += 1
                 x, z = float(self._pose[0]), float(self._pose[1])
-                heading = self._heading()  # MoveAhead keeps the heading
                 moved = self.state != previous
                 collided = not moved
                 escaped = moved and self.iom.has_impassable(x, z)
@@ -293,10 +293,8 @@ class ObjectNavEnv(gym.Env):
                 self._update_pose()
             self.trajectory.append(self.state)
             self._remember_target()
-            turned = action in TURNS
-            self.turn_memory.record(
-                float(self._pose[0]), float(self._pose[1]), self._heading(), moved, collided, turned
-            )
+            x, z = float(self._pose[0]), float(self._pose[1])
+            self.turn_memory.record(x, z, heading, moved, collided, turned=action in TURNS)
         self.outcomes.append("moved" if moved else "collided" if collided else "turned")
         approached = self.scene.distance_to(self.state, self.target) < distance
         observation = self._observe()

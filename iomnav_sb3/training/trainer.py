@@ -62,7 +62,6 @@ IMITATION_POINTS = "imitation_points"  # <run>/imitation_points/phase_<k>.pt unt
 POINT_PREFIX = "phase_"
 DAGGER_ENVS = 16  # learner episodes played together in DAgger rounds
 FINAL_MODEL = "model.zip"
-DEVICES = ("cpu", "cuda", "auto")
 # may differ when a run is resumed: it may be extended, moved, or go on on another device
 FREE_ON_RESUME = ("timesteps", "run_dir", "device")
 
