@@ -1,6 +1,7 @@
 """One-time conversions of the committed run folders under ``results/`` to the current formats.
 
-Run from the repository root: ``python scripts/convert_committed_runs.py [results]``. Each conversion
+Run from the repository root: ``python scripts/convert_committed_runs.py [FOLDER ...]`` (default
+``results``; any folder of run folders or model zips, ``iomnav_sb3/pretrained`` too). Each conversion
 changes only what it names (a key of ``run.json``, or of the ``data`` member of a model zip: the
 other members, the weights among them, are copied byte for byte, so the figures the folders were
 evaluated to do not change), writes through a temporary file, and does nothing to a folder already
@@ -13,6 +14,10 @@ converted.
   run's seed).
 * Extractor kwargs: ``obstacle_memory="iom", iom_encoding="paper"`` became ``obstacle_memory="iom_paper"``
   when the extractor's parts became registries.
+* Where the agent is on the IOM: the env's observation gained ``heading`` and ``iom_current`` (which the
+  egocentric IOM encoder used to derive from ``pose``); they are added to a model's stored observation
+  space, and the observation SB3 keeps for a later ``learn()`` (``_last_obs``, which lacks them) is dropped,
+  as SB3's ``load(env=...)`` does anyway: that ``learn()`` resets the env.
 """
 
 from __future__ import annotations
@@ -24,7 +29,12 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from gymnasium import spaces
+from stable_baselines3.common.save_util import data_to_json
+
+from iomnav_sb3.envs.objectnav_env import CELL_KEYS, cell_spaces
 from iomnav_sb3.files import atomic_path, write_text_atomic
+from iomnav_sb3.training.callbacks import stored_observation_space
 from iomnav_sb3.training.imitation import ImitationConfig
 
 
@@ -47,6 +57,18 @@ def extractor_kwargs_as_registry_names(data: dict[str, Any]) -> bool:
     return encoding is not None
 
 
+def add_cell_keys(data: dict[str, Any]) -> bool:
+    """Add ``heading`` and ``iom_current`` to a model's stored observation space (and drop its ``_last_obs``);
+    whether anything changed."""
+    space = stored_observation_space(data)
+    if not isinstance(space, spaces.Dict) or all(key in space.spaces for key in CELL_KEYS):
+        return False
+    converted = spaces.Dict({**cell_spaces(space["iom"].shape[0]), **space.spaces})
+    data["observation_space"] = json.loads(data_to_json({"observation_space": converted}))["observation_space"]
+    data["_last_obs"] = None
+    return True
+
+
 def complete_imitation(settings: dict[str, Any]) -> bool:
     """Give a ``run.json``'s imitation settings every field: the ones it lacks were the defaults, and the
     seed the run's; whether anything changed."""
@@ -59,7 +81,7 @@ def complete_imitation(settings: dict[str, Any]) -> bool:
 
 
 RUN_FILE_CONVERSIONS = (drop_run_dir, complete_imitation)
-MODEL_CONVERSIONS = (drop_tensorboard_log, extractor_kwargs_as_registry_names)
+MODEL_CONVERSIONS = (drop_tensorboard_log, extractor_kwargs_as_registry_names, add_cell_keys)
 
 
 def convert_run_file(path: Path) -> bool:
@@ -91,4 +113,5 @@ def main(root: Path) -> None:
 
 
 if __name__ == "__main__":
-    main(Path(sys.argv[1] if len(sys.argv) > 1 else "results"))
+    for folder in sys.argv[1:] or ["results"]:
+        main(Path(folder))

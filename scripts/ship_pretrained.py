@@ -19,7 +19,7 @@ from pathlib import Path
 from iomnav_sb3.files import atomic_path, write_text_atomic
 from iomnav_sb3.pretrained import FOLDER, INDEX
 from iomnav_sb3.training.callbacks import read_evaluations, save_model
-from iomnav_sb3.training.trainer import ALGOS, FINAL_MODEL, env_kwargs_of, read_settings
+from iomnav_sb3.training.trainer import ALGOS, FINAL_MODEL, env_kwargs_of, load_current, read_settings
 
 FIGURES = ("sr", "spl", "sae", "sr_long", "spl_long", "collisions")
 
@@ -32,7 +32,7 @@ def last_val(run: Path) -> tuple[float, float]:
 def ship(name: str, runs: list[Path], command: str) -> dict:
     run = max(runs, key=last_val)
     settings = read_settings(run)
-    model = ALGOS[settings.algo].load(run / FINAL_MODEL, device="cpu")
+    model = load_current(ALGOS[settings.algo], run / FINAL_MODEL, device="cpu")
     policy = model.policy
     policy.optimizer = policy.optimizer_class(policy.parameters(), lr=model.lr_schedule(1), **policy.optimizer_kwargs)
     target = FOLDER / f"{name}.zip"

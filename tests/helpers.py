@@ -10,6 +10,7 @@ import numpy as np
 import torch as th
 
 import iomnav_sb3  # noqa: F401  (registers the envs)
+from iomnav_sb3.constants import GRID_SIZE, IOM_POSITION, NUM_HEADINGS
 from iomnav_sb3.envs import ObjectNavEnv
 from iomnav_sb3.envs.scene_graph import SceneGraph
 from iomnav_sb3.envs.simulator import SimulatorConfig, compile_layout
@@ -101,3 +102,19 @@ def recurrent_model(n_envs: int, n_steps: int, batch_size: int, seed: int = 0, *
     env = make_vec_env(make_env, n_envs=n_envs, seed=seed)
     kwargs = dict(policy_kwargs=policy_kwargs) if policy_kwargs else {}
     return RecurrentPPO(IOMLstmPolicy, env, n_steps=n_steps, batch_size=batch_size, seed=seed, device="cpu", **kwargs)
+
+
+def assert_cell_keys_follow_the_pose(env: gym.Env, steps: int = 120, seed: int = 0) -> None:
+    """Over a random walk (no Done), ``heading`` is the one-hot round(yaw / 45 degrees) and ``iom_current``
+    marks the one filled IOM row at the agent's position (no other filled row within half a grid step)."""
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    for _ in range(steps):
+        heading = round(float(obs["pose"][2]) / (2 * np.pi / NUM_HEADINGS)) % NUM_HEADINGS
+        assert obs["heading"].tolist() == np.eye(NUM_HEADINGS)[heading].tolist()
+        near = np.abs(obs["iom"][:, IOM_POSITION] - obs["pose"][:2]).max(-1) < GRID_SIZE / 2
+        assert obs["iom_current"].tolist() == (near & (obs["iom_mask"] > 0)).astype(np.float32).tolist()
+        assert obs["iom_current"].sum() == 1.0
+        obs, _, terminated, truncated, _ = env.step(int(rng.integers(5)))
+        if terminated or truncated:
+            obs, _ = env.reset()

@@ -27,8 +27,7 @@ EXPERT_EPISODES = 6
 
 
 def _digest(episodes: list[tuple[dict[str, np.ndarray], np.ndarray]], keys: list[str]) -> list[dict[str, Any]]:
-    """Each episode's labels and a hash of its observations (exact bytes) under ``keys`` (the model's: keys
-    the env gained since are not part of what the model played)."""
+    """Each episode's labels and a hash of its observations (exact bytes) under ``keys``."""
     rows = []
     for observations, labels in episodes:
         digest = hashlib.sha256()
@@ -38,9 +37,13 @@ def _digest(episodes: list[tuple[dict[str, np.ndarray], np.ndarray]], keys: list
     return rows
 
 
-def played_episodes() -> dict[str, Any]:
+def played_episodes(keys: list[str] | None = None) -> dict[str, Any]:
     """What the committed model does on a short evaluation and a DAgger collection (its steps traced from
-    the first: traced steps must play what eager ones played), and the expert's episodes."""
+    the first: traced steps must play what eager ones played), and the expert's episodes.
+
+    :param keys: the observation keys the hashes cover: the reference's (keys the env and the model gained
+        since, derived from these, are not hashed); None: the model's.
+    """
     from unittest import mock
 
     from iomnav_sb3.envs import ObjectNavEnv
@@ -55,8 +58,9 @@ def played_episodes() -> dict[str, Any]:
         learner_envs = [ObjectNavEnv(**env_kwargs) for _ in range(4)]
         learner = collect_learner_episodes(model.policy, learner_envs, LEARNER_EPISODES, seed=123)
     expert = collect_expert_episodes(ObjectNavEnv(**env_kwargs), ImitationConfig(episodes=EXPERT_EPISODES, seed=5))
-    keys = list(model.observation_space.spaces)
+    keys = sorted(keys or model.observation_space.spaces)
     return {
+        "observation_keys": keys,
         "evaluation": report["runs"][0]["episodes"],
         "learner": _digest(learner, keys),
         "expert": _digest(expert, keys),
@@ -64,13 +68,13 @@ def played_episodes() -> dict[str, Any]:
 
 
 @pytest.fixture(scope="module")
-def played() -> dict[str, Any]:
-    return played_episodes()
+def reference() -> dict[str, Any]:
+    return json.loads(REFERENCE.read_text())
 
 
 @pytest.fixture(scope="module")
-def reference() -> dict[str, Any]:
-    return json.loads(REFERENCE.read_text())
+def played(reference) -> dict[str, Any]:
+    return played_episodes(reference["observation_keys"])
 
 
 @pytest.mark.parametrize("part", ["evaluation", "learner", "expert"])

@@ -7,7 +7,7 @@ import sys
 import gymnasium as gym
 import numpy as np
 import pytest
-from helpers import check_env_allowing_2d_keys
+from helpers import assert_cell_keys_follow_the_pose, check_env_allowing_2d_keys, corridor_env
 from stable_baselines3.common.vec_env import SubprocVecEnv
 
 import iomnav_sb3
@@ -58,6 +58,17 @@ def test_observation_layout():
     assert np.array_equal(obs["objects"][:, 5], obs["goal"])  # the is-target column
     assert obs["pose"][:2].tolist() == [0.0, 0.0]  # positions are relative to the episode start
     assert info["target"] in iomnav_sb3.constants.TARGET_CATEGORIES
+
+
+@pytest.mark.parametrize("retention", ["nearest", "recent"])
+def test_heading_and_current_row_follow_the_pose(retention):
+    assert_cell_keys_follow_the_pose(ObjectNavEnv(**SMALL, iom_rows=5, iom_retention=retention), steps=200)
+    assert_cell_keys_follow_the_pose(corridor_env(iom_rows=3, iom_retention=retention), steps=60)
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_every_registered_env_gives_the_heading_and_current_row(env_id):
+    assert_cell_keys_follow_the_pose(gym.make(env_id, scenes=first_scene(env_id)), steps=60)
 
 
 def _rollout(env, seed, steps=150):

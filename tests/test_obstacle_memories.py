@@ -30,19 +30,22 @@ def test_iom_empty_rows_contribute_nothing(batch):
 def test_egocentric_iom_ignores_empty_rows_and_row_order(batch):
     th.manual_seed(0)
     encoder = EgocentricIOMEncoder()
-    iom, mask, pose = batch["iom"], batch["iom_mask"], batch["pose"]
-    expected = encoder(iom, mask, pose)
+    iom, mask, pose, heading, current = (batch[key] for key in EgocentricIOMEncoder.keys)
+    expected = encoder(iom, mask, pose, heading, current)
     order = th.randperm(iom.shape[1])
-    th.testing.assert_close(encoder(iom[:, order], mask[:, order], pose), expected, rtol=1e-5, atol=1e-6)
+    reordered = encoder(iom[:, order], mask[:, order], pose, heading, current[:, order])
+    th.testing.assert_close(reordered, expected, rtol=1e-5, atol=1e-6)
     garbage = th.where(mask[..., None] > 0, iom, th.randn_like(iom))
-    th.testing.assert_close(encoder(garbage, mask, pose), expected)
-    assert (encoder(iom, th.zeros_like(mask), pose) == 0).all()
+    th.testing.assert_close(encoder(garbage, mask, pose, heading, current), expected)
+    empty = th.zeros_like(mask)
+    assert (encoder(iom, empty, pose, heading, empty) == 0).all()
     assert (mask.sum(1) > 1).any()  # some samples pool several rows
 
 
 def rotated_world(iom: th.Tensor, pose: th.Tensor, steps: int) -> tuple[th.Tensor, th.Tensor]:
     """The same IOM and pose with the world turned ``steps`` x 45 degrees clockwise about the origin
-    (only whole multiples of 90 degrees keep the positions on the grid)."""
+    (only whole multiples of 90 degrees keep the positions on the grid); the agent's one-hot heading turns
+    with it (``heading.roll(steps, -1)``)."""
     angle = steps * th.pi / 4
     sin, cos = np.sin(angle), np.cos(angle)
 
@@ -58,9 +61,10 @@ def rotated_world(iom: th.Tensor, pose: th.Tensor, steps: int) -> tuple[th.Tenso
 def test_egocentric_iom_is_unchanged_by_turning_world_and_agent_together(batch, steps):
     th.manual_seed(0)
     encoder = EgocentricIOMEncoder()
-    iom, mask, pose = batch["iom"], batch["iom_mask"], batch["pose"]
+    iom, mask, pose, heading, current = (batch[key] for key in EgocentricIOMEncoder.keys)
     turned_iom, turned_pose = rotated_world(iom, pose, steps)
-    th.testing.assert_close(encoder(turned_iom, mask, turned_pose), encoder(iom, mask, pose), rtol=1e-5, atol=1e-5)
+    turned = encoder(turned_iom, mask, turned_pose, heading.roll(steps, -1), current)
+    th.testing.assert_close(turned, encoder(iom, mask, pose, heading, current), rtol=1e-5, atol=1e-5)
     paper = IOMEncoder(iom.shape[1])  # the paper's world-frame codes change with the world
     assert not th.allclose(paper(turned_iom, mask, turned_pose), paper(iom, mask, pose))
 
@@ -69,7 +73,7 @@ def test_egocentric_iom_tells_blocked_ahead_from_free_ahead():
     """A scripted set: the agent at a cell whose code for its own heading is -1 (blocked) or +1 (free),
     every heading, with other rows around: the current-cell part of M_t separates the two exactly, and a
     rotation of the agent alone changes which code is ahead."""
-    iom, mask, pose, blocked = [], [], [], []
+    iom, mask, pose, headings, blocked = [], [], [], [], []
     for heading in range(8):
         for ahead in (-1.0, 1.0):
             table = th.zeros(14, 10)
@@ -80,14 +84,17 @@ def test_egocentric_iom_tells_blocked_ahead_from_free_ahead():
             iom.append(table)
             mask.append(th.tensor([1.0, 1.0] + [0.0] * 12))
             pose.append(th.tensor([0.0, 0.0, heading * th.pi / 4, 0.0]))
+            headings.append(th.eye(8)[heading])
             blocked.append(ahead < 0)
     iom, mask, pose, blocked = th.stack(iom), th.stack(mask), th.stack(pose), th.tensor(blocked)
-    features = EgocentricIOMEncoder()(iom, mask, pose)
+    heading, current = th.stack(headings), th.eye(14)[[0] * len(iom)]  # the current cell: row 0
+    features = EgocentricIOMEncoder()(iom, mask, pose, heading, current)
     ahead_code = features[:, -8]  # the current cell's code 0: the heading the agent faces
     assert (ahead_code[blocked] == -1).all() and (ahead_code[~blocked] == 1).all()
     turned = pose.clone()
     turned[:, 2] += th.pi / 4  # one RotateRight: now code 0 is the next heading, which is unknown
-    assert (EgocentricIOMEncoder()(iom, mask, turned)[:, -8] == 0).all()
+    assert (EgocentricIOMEncoder()(iom, mask, turned, heading.roll(1, -1), current)[:, -8] == 0).all()
+    assert (EgocentricIOMEncoder()(iom, mask, pose, heading, th.zeros_like(current))[:, -8:] == 0).all()
 
 
 @pytest.mark.parametrize("encoder_class", [IOMEncoder, EgocentricIOMEncoder, GridMapEncoder])
@@ -100,7 +107,7 @@ def test_obstacle_memory_is_translation_invariant(batch, encoder_class):
     moved_iom[..., 8:] += offset * mask.unsqueeze(-1)
     moved_pose = pose.clone()
     moved_pose[:, :2] += offset
-    th.testing.assert_close(encoder(moved_iom, mask, moved_pose), encoder(iom, mask, pose))
+    th.testing.assert_close(encoder.read({**batch, "iom": moved_iom, "pose": moved_pose}), encoder.read(batch))
 
 
 def test_grid_map_marks_blocked_neighbour_cells():

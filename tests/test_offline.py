@@ -10,7 +10,7 @@ import gymnasium as gym
 import h5py
 import numpy as np
 import pytest
-from helpers import check_env_allowing_2d_keys
+from helpers import assert_cell_keys_follow_the_pose, check_env_allowing_2d_keys
 
 import iomnav_sb3  # noqa: F401  (registers the environments)
 from iomnav_sb3.constants import LOOK_DOWN, LOOK_UP, MOVE_AHEAD, ROTATE_LEFT, ROTATE_RIGHT
@@ -140,6 +140,11 @@ def test_both_backends_play_the_same_episodes(data_dir):
             _, _, terminated, truncated, info = env.step(env.unwrapped.optimal_action())
             done = terminated or truncated
         assert info["is_success"] and info["episode_metrics"]["path_length"] == length
+
+
+def test_offline_env_gives_the_heading_and_current_row(data_dir):
+    env = gym.make("ObjectNav-IOM-v0", scenes=[SCENE], backend="offline", data_dir=str(data_dir))
+    assert_cell_keys_follow_the_pose(env, steps=150)
 
 
 def test_scenes_are_loaded_once_per_process_and_the_env_pickles(data_dir):

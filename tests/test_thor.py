@@ -10,7 +10,7 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
-from helpers import check_env_allowing_2d_keys
+from helpers import assert_cell_keys_follow_the_pose, check_env_allowing_2d_keys
 from stand_in_player import write_launcher
 
 import iomnav_sb3  # noqa: F401  (registers the environments)
@@ -148,6 +148,10 @@ def test_env_resets_steps_collides_and_ends_on_done(env):
 
 def test_thor_env_passes_sb3_and_gymnasium_checks(env):
     check_env_allowing_2d_keys(env.unwrapped)
+
+
+def test_thor_env_gives_the_heading_and_current_row(env):
+    assert_cell_keys_follow_the_pose(env, steps=40)
 
 
 # ---------------------------------------------------------------------------------------- setup errors

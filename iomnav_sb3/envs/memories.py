@@ -61,6 +61,7 @@ class ImplicitObstacleMap:
         self.retention = retention
         self.table = np.zeros((rows, IOM_ROW_SIZE), dtype=np.float32)
         self.mask = np.zeros(rows, dtype=np.float32)  # 1 for the filled rows (a prefix)
+        self._here = (0, 0)  # the agent's cell: where it was reset to or last moved to (it always has a row)
         self._keys: list[tuple[int, int]] = []
         self._index: dict[tuple[int, int], int] = {}
 
@@ -73,6 +74,7 @@ class ImplicitObstacleMap:
         self.mask.fill(0.0)
         self._keys.clear()
         self._index.clear()
+        self._here = cell_of(x, z)
         self.visit(x, z)
 
     def visit(self, x: float, z: float) -> None:
@@ -110,7 +112,16 @@ class ImplicitObstacleMap:
             return
         if slot is not None:
             self.table[slot, heading] = PASSABLE
+        self._here = cell_of(new_x, new_z)
         self.visit(new_x, new_z)
+
+    def current(self) -> np.ndarray:
+        """(rows,) float32: 1 for the row of the agent's cell, 0 elsewhere (all 0 if that cell has no row)."""
+        current = np.zeros(self.rows, dtype=np.float32)
+        slot = self._index.get(self._here)
+        if slot is not None:
+            current[slot] = 1.0
+        return current
 
     def has_impassable(self, x: float, z: float) -> bool:
         """Whether the row of (x, z) holds an impassable heading."""

@@ -40,6 +40,8 @@ from iomnav_sb3.envs.scenes import APARTMENT, parse_scene, split_scenes
 POSITION_LIMIT = 50.0  # metres from the episode start; bounds of every position in the observation
 LONG_ROOM_TYPES = ("living_room", APARTMENT)
 DEFAULT_MAX_STEPS, LONG_MAX_STEPS = 100, 200
+CELL_KEYS = ("heading", "iom_current")  # where the agent is on the IOM: its heading and its cell's row
+_HEADINGS = np.eye(NUM_HEADINGS, dtype=np.float32)  # row k: the one-hot ``heading`` observation of heading k
 
 
 def _box(low: Any, high: Any, shape: tuple[int, ...]) -> spaces.Box:
@@ -57,9 +59,10 @@ class ObjectNavEnv(gym.Env):
     Observation (a Dict of float32 Boxes): ``image`` features; ``objects`` (22 x [bbox/300, confidence,
     is-target]); ``iom`` (``iom_rows`` x [8 heading codes, x, z]); ``target_memory`` (``memory_size`` x
     D_t); ``target_mask``; ``pose`` (x, z from the episode start in metres, yaw, pitch in radians);
-    ``iom_mask`` (1 for the filled IOM rows); ``goal`` (one-hot target category); ``turn_memory`` (what
-    the agent did at its current cell: headings faced, turns, steps since it moved, visits; see
-    :class:`~iomnav_sb3.envs.memories.TurnMemory`).
+    ``heading`` (one-hot world heading index k: yaw k x 45 degrees); ``iom_mask`` (1 for the filled IOM
+    rows); ``iom_current`` (1 for the IOM row of the agent's cell); ``goal`` (one-hot target category);
+    ``turn_memory`` (what the agent did at its current cell: headings faced, turns, steps since it moved,
+    visits; see :class:`~iomnav_sb3.envs.memories.TurnMemory`).
 
     :param dataset: ``"ithor"`` or ``"robothor"``: which scene names ``split`` means.
     :param split: ``"train"``, ``"val"`` or ``"test"`` (ignored when ``scenes`` is given).
@@ -129,6 +132,7 @@ class ObjectNavEnv(gym.Env):
         self._goal = np.zeros(NUM_CATEGORIES, dtype=np.float32)
         self._origin = np.zeros(2, dtype=np.float32)
         self._pose = np.zeros(4, dtype=np.float32)
+        self._heading = 0  # world heading index of the current state
         self.trajectory: list[int] = []
         self._ended = False
         self._reset_counters()
@@ -201,7 +205,7 @@ class ObjectNavEnv(gym.Env):
         self._origin = np.array(pose[:2], dtype=np.float32)
         self._update_pose()
         self.iom.reset(0.0, 0.0)
-        self.turn_memory.reset(0.0, 0.0, self._heading())
+        self.turn_memory.reset(0.0, 0.0, self._heading)
         self.target_memory.reset()
         self._remember_target()
         self._reset_counters()
@@ -247,15 +251,13 @@ class ObjectNavEnv(gym.Env):
 
     # ----------------------------------------------------------------------------- stepping
     def _update_pose(self) -> None:
+        """The observed pose and the world heading index (yaw / 45 degrees) of the current state."""
         pose = self.scene.pose(self.state)
         self._pose[0] = pose[0] - self._origin[0]
         self._pose[1] = pose[1] - self._origin[1]
         self._pose[2] = np.radians(pose[2])
         self._pose[3] = np.radians(pose[3])
-
-    def _heading(self) -> int:
-        """The world heading index of the current state (yaw / 45 degrees)."""
-        return int(round(float(self.scene.pose(self.state)[2]) / ROTATION_STEP)) % NUM_HEADINGS
+        self._heading = int(round(float(pose[2]) / ROTATION_STEP)) % NUM_HEADINGS
 
     @property
     def max_episode_steps(self) -> int:
@@ -276,25 +278,22 @@ class ObjectNavEnv(gym.Env):
         if action == DONE:
             success = self.scene.is_visible(self.state, self.target)
         else:
-            previous = self.state
+            previous, x, z = self.state, float(self._pose[0]), float(self._pose[1])
             self.state = self.scene.transition(previous, action)
-            heading = self._heading()  # after the action (a MoveAhead keeps it)
+            self._update_pose()
+            heading = self._heading  # after the action (a MoveAhead keeps it)
+            new_x, new_z = float(self._pose[0]), float(self._pose[1])
             if action == MOVE_AHEAD:
                 self.move_aheads += 1
-                x, z = float(self._pose[0]), float(self._pose[1])
                 moved = self.state != previous
                 collided = not moved
                 escaped = moved and self.iom.has_impassable(x, z)
                 self.repeat_collisions += collided and self.iom.is_impassable(x, z, heading)
-                self._update_pose()
-                self.iom.record_move(x, z, heading, float(self._pose[0]), float(self._pose[1]), moved)
+                self.iom.record_move(x, z, heading, new_x, new_z, moved)
                 self.collisions += collided
-            else:
-                self._update_pose()
             self.trajectory.append(self.state)
             self._remember_target()
-            x, z = float(self._pose[0]), float(self._pose[1])
-            self.turn_memory.record(x, z, heading, moved, collided, turned=action in TURNS)
+            self.turn_memory.record(new_x, new_z, heading, moved, collided, turned=action in TURNS)
         self.outcomes.append("moved" if moved else "collided" if collided else "turned")
         approached = self.scene.distance_to(self.state, self.target) < distance
         observation = self._observe()
@@ -349,9 +348,11 @@ class ObjectNavEnv(gym.Env):
             "objects": objects,
             "iom": self.iom.table.copy(),
             "iom_mask": self.iom.mask.copy(),
+            "iom_current": self.iom.current(),
             "target_memory": self.target_memory.table.copy(),
             "target_mask": self.target_memory.mask.copy(),
             "pose": self._pose.copy(),
+            "heading": _HEADINGS[self._heading].copy(),
             "goal": self._goal.copy(),
             "turn_memory": self.turn_memory.features.copy(),
         }
@@ -398,6 +399,11 @@ def _check_arguments(
         raise ValueError(f"Unknown target categories {unknown}; choose from {TARGET_CATEGORIES}.")
 
 
+def cell_spaces(iom_rows: int) -> dict[str, spaces.Box]:
+    """The spaces of the keys ``CELL_KEYS``, which say where the agent is on the IOM."""
+    return dict(zip(CELL_KEYS, (_box(0.0, 1.0, (NUM_HEADINGS,)), _box(0.0, 1.0, (iom_rows,)))))
+
+
 def _observation_space(scene: Scene, iom_rows: int, memory_size: int) -> spaces.Dict:
     """The observation space (see :class:`ObjectNavEnv`); ``scene`` gives the image feature's shape and bound."""
     pose_low = [-POSITION_LIMIT, -POSITION_LIMIT, 0.0, -np.pi / 2]
@@ -415,5 +421,6 @@ def _observation_space(scene: Scene, iom_rows: int, memory_size: int) -> spaces.
             "pose": _box(pose_low, pose_high, (4,)),
             "goal": _box(0.0, 1.0, (NUM_CATEGORIES,)),
             "turn_memory": _box(0.0, TURN_MEMORY_CAP, (TURN_MEMORY_SIZE,)),
+            **cell_spaces(iom_rows),
         }
     )

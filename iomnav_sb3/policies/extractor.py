@@ -14,7 +14,7 @@ from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
-from iomnav_sb3.checks import check_choice
+from iomnav_sb3.checks import CONVERSION, OlderRunFormatError, check_choice
 from iomnav_sb3.policies.grid_map import GridMapEncoder
 from iomnav_sb3.policies.image import ImageEncoder
 from iomnav_sb3.policies.iom import EgocentricIOMEncoder, IOMEncoder
@@ -53,12 +53,21 @@ def build_part(table: dict[str, type[ExtractorPart] | None], name: str, observat
     """
     check_choice(option, name, tuple(table))
     part = table[name]
-    return None if part is None else part.from_space(observation_space)
+    if part is None:
+        return None
+    missing = [key for key in part.keys if key not in observation_space.spaces]
+    if missing:
+        raise OlderRunFormatError(
+            f"{option}={name!r} reads observation key(s) {missing}, which this observation space lacks. A model saved "
+            f"by an older version of iomnav: {CONVERSION}; otherwise use an env of this version."
+        )
+    return part.from_space(observation_space)
 
 
 class IOMNavExtractor(BaseFeaturesExtractor):
     """Features for the IOM observation Dict (keys image, objects, iom, iom_mask, target_memory, target_mask,
-    pose, goal, and turn_memory where the turn memory is on).
+    pose, goal, heading and iom_current where the obstacle memory is ``"iom"``, and turn_memory where the turn
+    memory is on).
 
     s_t = ReLU(cat(image embedding, weighted object embedding, M_t, F_t, heading, turn memory) W_a); a part
     that is ``"none"`` (or ``heading_features=False``) is left out of the concatenation.

@@ -1,7 +1,8 @@
 """IOM encoders: M_t from the implicit obstacle map.
 
-Two encodings of the same observation (``iom`` rows ``[8 world-heading codes, x, z]``, ``iom_mask``,
-``pose``), registered as the extractor's ``obstacle_memory`` options ``"iom"`` and ``"iom_paper"``:
+Two encodings of the IOM (``iom`` rows ``[8 world-heading codes, x, z]``, ``iom_mask``, ``pose``; ours also
+reads where the agent is on it: ``heading`` and ``iom_current``), registered as the extractor's
+``obstacle_memory`` options ``"iom"`` and ``"iom_paper"``:
 
 * :class:`EgocentricIOMEncoder` (``"iom"``, our default): every row in the agent's frame (codes
   rotated so that code 0 is the current heading, positions as forward/lateral offsets), pooled by an
@@ -13,19 +14,19 @@ Two encodings of the same observation (``iom`` rows ``[8 world-heading codes, x,
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import torch as th
 from gymnasium import spaces
 from torch import nn
 
-from iomnav_sb3.constants import GRID_SIZE, IOM_CODES, IOM_POSITION, NUM_HEADINGS
+from iomnav_sb3.constants import IOM_CODES, IOM_POSITION, NUM_HEADINGS
 from iomnav_sb3.policies import geometry
 from iomnav_sb3.policies.layers import softmax
 from iomnav_sb3.policies.parts import IOM_KEYS, ExtractorPart
 
 _MASKED_SCORE = 1e9  # subtracted from the scores of empty rows: finite, so an empty map stays NaN-free
+EGOCENTRIC_IOM_KEYS = (*IOM_KEYS, "heading", "iom_current")  # what the egocentric encoder reads
 
 
 class IOMEncoder(ExtractorPart):
@@ -62,14 +63,14 @@ class EgocentricIOMEncoder(ExtractorPart):
     Each filled row becomes [its 8 codes rotated to the agent's heading, forward and lateral offset of
     its cell from the agent (m)], embedded by Linear + ReLU; a Linear score per row, softmax over the
     filled rows, weights the embeddings (so rotating the world together with the agent, or reordering
-    the rows, leaves M_t unchanged). The current cell is the row within half a grid step of the agent;
-    its rotated codes (zeros if it has no row) come last: index 0 tells whether the heading ahead is
-    known to be blocked (-1) or passable (+1).
+    the rows, leaves M_t unchanged). The rotated codes of the agent's cell (the env's ``iom_current`` row;
+    zeros if it has none) come last: index 0 tells whether the heading ahead is known to be blocked (-1)
+    or passable (+1).
 
     :param embed_dim: size of the pooled row embedding.
     """
 
-    keys = IOM_KEYS
+    keys = EGOCENTRIC_IOM_KEYS
 
     def __init__(self, embed_dim: int = 32) -> None:
         super().__init__()
@@ -77,26 +78,24 @@ class EgocentricIOMEncoder(ExtractorPart):
         self.row_layer = nn.Linear(NUM_HEADINGS + 2, embed_dim)
         self.score = nn.Linear(embed_dim, 1)
 
-    def forward(self, iom: th.Tensor, mask: th.Tensor, pose: th.Tensor) -> th.Tensor:
-        codes, offsets = egocentric_rows(iom, pose)
+    def forward(
+        self, iom: th.Tensor, mask: th.Tensor, pose: th.Tensor, heading: th.Tensor, current: th.Tensor
+    ) -> th.Tensor:
+        codes, offsets = egocentric_rows(iom, pose, heading)
         embedded = th.relu(self.row_layer(th.cat((codes, offsets), -1)))  # (B, e, embed_dim)
         scores = self.score(embedded)[..., 0] + (mask - 1.0) * _MASKED_SCORE  # mask: 0 or 1
         weights = softmax(scores, -1) * mask  # an empty map: zeros
         pooled = (weights[..., None] * embedded).sum(1)
-        current = (mask * (offsets.abs().amax(-1) < GRID_SIZE / 2))[..., None]  # (B, e, 1): at most one row
-        return th.cat((pooled, (current * codes).sum(1)), -1)
+        return th.cat((pooled, (current[..., None] * codes).sum(1)), -1)
 
 
-def egocentric_rows(iom: th.Tensor, pose: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+def egocentric_rows(iom: th.Tensor, pose: th.Tensor, heading: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
     """IOM rows in the agent's frame: codes (B, e, 8) rotated so that code k is the heading k steps of
-    45 degrees clockwise from the agent's, and (forward, lateral) offsets (B, e, 2) of each row's cell.
-
-    Heading k of a row is yaw k * 45 degrees (yaw 0 faces +z, yaw 90 faces +x), so the agent's heading
-    index is round(yaw / 45 degrees) and forward is (sin yaw, cos yaw) in (x, z).
+    45 degrees clockwise from the agent's (``heading``, one-hot (B, 8)), and (forward, lateral) offsets
+    (B, e, 2) of each row's cell; forward is (sin yaw, cos yaw) in (x, z) (yaw 0 faces +z, yaw 90 faces +x).
     """
     yaw = pose[:, 2:3]  # (B, 1)
-    heading = th.round(yaw / (2 * math.pi / NUM_HEADINGS)).long()
-    order = (heading + th.arange(NUM_HEADINGS, device=iom.device)) % NUM_HEADINGS  # (B, 8)
+    order = (heading.argmax(-1, keepdim=True) + th.arange(NUM_HEADINGS, device=iom.device)) % NUM_HEADINGS  # (B, 8)
     codes = iom[..., IOM_CODES].gather(-1, order[:, None, :].expand(-1, iom.shape[1], -1))
     sin, cos = th.sin(yaw), th.cos(yaw)
     rotation = th.cat((sin, cos, cos, -sin), -1).view(-1, 2, 2)  # (dx, dz) @ rotation = (forward, lateral)

@@ -5,13 +5,18 @@ from __future__ import annotations
 import json
 import re
 import warnings
+import zipfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
+from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.save_util import json_to_data
 
+from iomnav_sb3.checks import CONVERSION, OlderRunFormatError
 from iomnav_sb3.envs.metrics import summarize
+from iomnav_sb3.envs.objectnav_env import CELL_KEYS
 from iomnav_sb3.evaluation import ModelAgent, evaluation_episodes, run_episodes
 from iomnav_sb3.files import atomic_path, parse_json, write_text_atomic
 
@@ -193,9 +198,29 @@ def checkpoints_newest_first(directory: Path) -> list[Path]:
     return sorted(found, key=checkpoint_steps, reverse=True)
 
 
+def stored_observation_space(data: dict[str, Any]) -> spaces.Space:
+    """The observation space of a model zip's ``data`` member (as JSON data: SB3 stores it cloudpickled)."""
+    return json_to_data(json.dumps({"observation_space": data["observation_space"]}))["observation_space"]
+
+
+def check_observation_keys(path: Path) -> None:
+    """``OlderRunFormatError`` for a model saved before the env gave the keys ``CELL_KEYS``.
+
+    :param path: a model zip.
+    """
+    with zipfile.ZipFile(path) as archive:
+        stored = stored_observation_space(json.loads(archive.read("data")))
+    missing = [key for key in CELL_KEYS if isinstance(stored, spaces.Dict) and key not in stored.spaces]
+    if missing:
+        raise OlderRunFormatError(
+            f"{path} was saved by an older version of iomnav (its observation space lacks {missing}); {CONVERSION}."
+        )
+
+
 def load_first_valid(paths: list[Path], load: Callable[[Path], T], what: str) -> tuple[T, Path]:
     """The first of ``paths`` that ``load`` can read, and its path; a ``RuntimeWarning`` names each
-    damaged one passed over, and ``ValueError`` lists them all when none can be read.
+    damaged one passed over, and ``ValueError`` lists them all when none can be read. A file of an older
+    format (``OlderRunFormatError``) stops the search: the others of its run are of that format too.
 
     :param paths: model files, the preferred first.
     :param load: reads one (e.g. ``RecurrentPPO.load``).
@@ -205,6 +230,8 @@ def load_first_valid(paths: list[Path], load: Callable[[Path], T], what: str) ->
     for path in paths:
         try:
             loaded = load(path)
+        except OlderRunFormatError:
+            raise
         except Exception as error:  # whatever a damaged zip raises: BadZipFile, EOFError, "No data found", ...
             errors.append(f"{path} ({type(error).__name__}: {error})")
             continue

@@ -30,6 +30,7 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 from iomnav_sb3 import ENV_IDS, pretrained
+from iomnav_sb3.checks import CONVERSION, OlderRunFormatError
 from iomnav_sb3.envs import ObjectNavEnv
 from iomnav_sb3.envs.options import from_options
 from iomnav_sb3.files import atomic_path, read_json, refuse_if_written, writable_folder, write_text_atomic, writer_lock
@@ -37,6 +38,7 @@ from iomnav_sb3.training.callbacks import (
     CheckpointEveryCallback,
     ProtocolEvalCallback,
     StopCallback,
+    check_observation_keys,
     checkpoint_steps,
     checkpoints_newest_first,
     load_first_valid,
@@ -147,10 +149,6 @@ def read_settings(run_dir: Path) -> TrainSettings | None:
         ) from None
 
 
-class OlderRunFormatError(ValueError):
-    """A run folder written by an older version of iomnav, in a format this one does not read."""
-
-
 def _stored_imitation(stored: Any, path: Path) -> ImitationConfig:
     """The imitation settings of a ``run.json`` (every field of :class:`ImitationConfig`): those of a file
     written by an older version, which stored only some, are refused with what to do."""
@@ -159,8 +157,8 @@ def _stored_imitation(stored: Any, path: Path) -> ImitationConfig:
     missing = sorted({f.name for f in fields(ImitationConfig)} - set(stored))
     if missing:
         raise OlderRunFormatError(
-            f"{path} was written by an older version of iomnav (its imitation settings lack {missing}); convert it "
-            "with scripts/convert_committed_runs.py of the iomnav-sb3 repository, or train in a new --out"
+            f"{path} was written by an older version of iomnav (its imitation settings lack {missing}); {CONVERSION}, "
+            "or train in a new --out"
         )
     return from_options(ImitationConfig, stored, f"{path} imitation field")
 
@@ -236,8 +234,19 @@ def _new_model(
         ) from None
 
 
+def load_current(algo: type[BaseAlgorithm], path: Path, **kwargs: Any) -> BaseAlgorithm:
+    """``algo.load(path, **kwargs)`` for a model of this version's format; ``OlderRunFormatError`` (before
+    SB3 compares its spaces with an env's, which would not say what to do) for an older one.
+
+    :param algo: the model's class.
+    :param path: a model zip.
+    """
+    check_observation_keys(path)
+    return algo.load(path, **kwargs)
+
+
 def _load(algo: type[BaseAlgorithm], path: Path, vec_env: Any, settings: TrainSettings, tensorboard: Path) -> Any:
-    return algo.load(path, env=vec_env, device=settings.device, tensorboard_log=str(tensorboard))
+    return load_current(algo, path, env=vec_env, device=settings.device, tensorboard_log=str(tensorboard))
 
 
 @contextmanager
@@ -347,7 +356,7 @@ def train(
             model, finished = _finished_or_latest(
                 run_dir,
                 lambda path: _load(algo, path, vec_env, settings, tensorboard),
-                lambda path: algo.load(path, device=settings.device),
+                lambda path: load_current(algo, path, device=settings.device),
                 total,
             )
             if finished:
@@ -556,7 +565,7 @@ def load_run_model(path: str | Path, device: str = "cpu") -> tuple[BaseAlgorithm
             env_kwargs = dict(ENV_IDS[env_id])
     model, _ = load_first_valid(
         candidates,
-        lambda candidate: ALGOS[algo].load(candidate, device=device),
+        lambda candidate: load_current(ALGOS[algo], candidate, device=device),
         f"a {ALGOS[algo].__name__} model (a damaged file, or a model of another algo)",
     )
     return model, env_kwargs, env_id

@@ -1,0 +1,103 @@
+"""Models of an older observation format: refused with what to do, and converted once by
+``scripts/convert_committed_runs.py`` with their weights and actions unchanged."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+from helpers import make_env
+from sb3_contrib import RecurrentPPO
+from stable_baselines3.common.save_util import data_to_json
+
+from iomnav_sb3.envs.objectnav_env import CELL_KEYS
+from iomnav_sb3.policies import IOMLstmPolicy
+from iomnav_sb3.training.callbacks import check_observation_keys, save_model, stored_observation_space
+from iomnav_sb3.training.trainer import OlderRunFormatError, load_run_model
+
+ROOT = Path(__file__).resolve().parents[1]
+SPEC = importlib.util.spec_from_file_location("convert_committed_runs", ROOT / "scripts" / "convert_committed_runs.py")
+convert = importlib.util.module_from_spec(SPEC)
+SPEC.loader.exec_module(convert)
+
+
+def _members(path: Path) -> dict[str, bytes]:
+    with zipfile.ZipFile(path) as archive:
+        return {info.filename: archive.read(info) for info in archive.infolist()}
+
+
+def _as_older_format(path: Path) -> None:
+    """Rewrite a model zip as the version before ``CELL_KEYS`` saved it: its stored observation space
+    without them (the other members as they are)."""
+    members = _members(path)
+    data = json.loads(members["data"])
+    space = stored_observation_space(data)
+    older = type(space)({key: value for key, value in space.spaces.items() if key not in CELL_KEYS})
+    data["observation_space"] = json.loads(data_to_json({"observation_space": older}))["observation_space"]
+    with zipfile.ZipFile(path, "w") as archive:
+        for name, content in members.items():
+            archive.writestr(name, json.dumps(data, indent=4) if name == "data" else content)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A run folder's model of the older format (a few steps of training), and the batch of observations
+    and the actions the model took on it before it was rewritten."""
+    env = make_env()
+    model = RecurrentPPO(IOMLstmPolicy, env, n_steps=16, batch_size=16, n_epochs=1, seed=0).learn(16)
+    observations = {key: [] for key in env.observation_space.spaces}
+    obs, _ = env.reset(seed=3)
+    for step in range(24):
+        for key, value in obs.items():
+            observations[key].append(value)
+        obs = env.step([0, 1, 2, 0][step % 4])[0]
+    batch = {key: np.stack(values) for key, values in observations.items()}
+    folder = tmp_path_factory.mktemp("run")
+    save_model(model, folder / "model.zip")
+    _as_older_format(folder / "model.zip")
+    return folder, batch, _replay(model, batch)
+
+
+def _replay(model, batch: dict[str, np.ndarray]) -> list[int]:
+    actions, state = [], None
+    for step in range(len(batch["pose"])):
+        observation = {key: batch[key][step : step + 1] for key in model.observation_space.spaces}
+        action, state = model.predict(observation, state, episode_start=np.array([step == 0]), deterministic=True)
+        actions.append(int(action[0]))
+    return actions
+
+
+def test_a_model_of_the_older_format_is_refused_with_what_to_do(trained):
+    folder, _, _ = trained
+    with pytest.raises(OlderRunFormatError, match=r"lacks \['heading', 'iom_current'\].*convert_committed_runs.py"):
+        load_run_model(folder)
+    with pytest.raises(OlderRunFormatError, match=r"obstacle_memory='iom' reads .*'heading'.*convert_committed_runs"):
+        RecurrentPPO.load(folder / "model.zip")  # SB3's own load: the extractor names what is missing
+
+
+def test_the_conversion_keeps_the_weights_and_the_actions_and_runs_once(trained, tmp_path):
+    folder, batch, actions = trained
+    path = tmp_path / "model.zip"
+    path.write_bytes((folder / "model.zip").read_bytes())
+    before = _members(path)
+    assert convert.convert_model(path)
+    after = _members(path)
+    assert after.keys() == before.keys()
+    assert all(after[name] == before[name] for name in before if name != "data")  # weights byte for byte
+    check_observation_keys(path)
+    model, _, _ = load_run_model(path)
+    assert model.observation_space == make_env().observation_space
+    assert _replay(model, batch) == actions
+    assert not convert.convert_model(path) and _members(path) == after  # a converted file is left as it is
+
+
+@pytest.mark.skipif(not (ROOT / "results").exists(), reason="the committed results are not in this checkout")
+def test_every_committed_model_is_of_the_current_format():
+    models = sorted((ROOT / "results").rglob("*.zip")) + sorted((ROOT / "iomnav_sb3" / "pretrained").glob("*.zip"))
+    assert len(models) >= 50
+    for path in models:
+        check_observation_keys(path)
