@@ -10,7 +10,9 @@
   in fresh processes, round by round, so that both see the same load; medians over the rounds.
 
 The inference, evaluation and DAgger figures use the committed model results/dagger/runs/full_seed0
-(a trained agent: its episodes, memories and lengths are what an evaluation and a DAgger round meet).
+(a trained agent: its episodes, memories and lengths are what an evaluation and a DAgger round meet),
+each tree its own copy of it (the baseline's is exported with its code: a model file's format follows
+the code).
 
     python benchmarks/speed.py --baseline fa81fd1            # every figure (about 15 min on 2 idle cores)
     python benchmarks/speed.py --baseline fa81fd1 --only imitation dagger --rounds 3
@@ -31,7 +33,7 @@ from pathlib import Path
 from latency import inference_latency_ms
 
 ROOT = Path(__file__).resolve().parents[1]
-MODEL = ROOT / "results" / "dagger" / "runs" / "full_seed0" / "model.zip"
+MODEL_RUN = "results/dagger/runs/full_seed0"  # in the tree measured (a worker runs in it)
 FIGURES = ("inference", "startup", "evaluation", "imitation", "dagger", "headline")
 HIGHER_IS_BETTER = {"imitation"}
 NO_RATIO = {"startup"}  # nothing to record in the baseline where it has no traces
@@ -62,7 +64,7 @@ def measure(figure: str) -> float:
     )
     from iomnav_sb3.training.trainer import load_run_model
 
-    model, env_kwargs, _ = load_run_model(MODEL)
+    model, env_kwargs, _ = load_run_model(MODEL_RUN)
     if figure == "inference":
         return inference_latency_ms(model, ObjectNavEnv(**env_kwargs), episodes=10)[0]
     if figure == "startup":  # seconds the batch-1 predict call that records the trace (and the next two) add
@@ -117,9 +119,10 @@ def run_worker(figure: str, source: Path) -> float:
 
 
 def export_baseline(ref: str, into: Path) -> Path:
-    """``ref``'s ``iomnav_sb3`` and ``zoo_configs`` exported into ``into`` (the folder to put on PYTHONPATH)."""
+    """``ref``'s ``iomnav_sb3``, ``zoo_configs`` and ``MODEL_RUN`` exported into ``into`` (the folder to put on
+    PYTHONPATH)."""
     archive = subprocess.run(
-        ["git", "archive", ref, "iomnav_sb3", "zoo_configs"], cwd=ROOT, capture_output=True, check=True
+        ["git", "archive", ref, "iomnav_sb3", "zoo_configs", MODEL_RUN], cwd=ROOT, capture_output=True, check=True
     )
     subprocess.run(["tar", "-x", "-C", str(into)], input=archive.stdout, check=True)
     return into

@@ -95,7 +95,8 @@ def egocentric_rows(iom: th.Tensor, pose: th.Tensor, heading: th.Tensor) -> tupl
     (B, e, 2) of each row's cell; forward is (sin yaw, cos yaw) in (x, z) (yaw 0 faces +z, yaw 90 faces +x).
     """
     yaw = pose[:, 2:3]  # (B, 1)
-    order = (heading.argmax(-1, keepdim=True) + th.arange(NUM_HEADINGS, device=iom.device)) % NUM_HEADINGS  # (B, 8)
+    index = heading.argmax(-1, keepdim=True)  # (B, 1)
+    order = (index + th.arange(NUM_HEADINGS, device=iom.device)) % NUM_HEADINGS  # (B, 8)
     codes = iom[..., IOM_CODES].gather(-1, order[:, None, :].expand(-1, iom.shape[1], -1))
     sin, cos = th.sin(yaw), th.cos(yaw)
     rotation = th.cat((sin, cos, cos, -sin), -1).view(-1, 2, 2)  # (dx, dz) @ rotation = (forward, lateral)
