@@ -17,7 +17,7 @@ from stable_baselines3.common.save_util import data_to_json
 from iomnav_sb3.envs.objectnav_env import CELL_KEYS
 from iomnav_sb3.policies import IOMLstmPolicy
 from iomnav_sb3.training.callbacks import check_observation_keys, save_model, stored_observation_space
-from iomnav_sb3.training.trainer import OlderRunFormatError, load_run_model
+from iomnav_sb3.training.trainer import OlderRunFormatError, TrainSettings, load_run_model, train
 
 ROOT = Path(__file__).resolve().parents[1]
 SPEC = importlib.util.spec_from_file_location("convert_committed_runs", ROOT / "scripts" / "convert_committed_runs.py")
@@ -71,12 +71,18 @@ def _replay(model, batch: dict[str, np.ndarray]) -> list[int]:
     return actions
 
 
-def test_a_model_of_the_older_format_is_refused_with_what_to_do(trained):
+def test_a_model_of_the_older_format_is_refused_with_what_to_do(trained, tmp_path):
     folder, _, _ = trained
     with pytest.raises(OlderRunFormatError, match=r"lacks \['heading', 'iom_current'\].*convert_committed_runs.py"):
         load_run_model(folder)
     with pytest.raises(OlderRunFormatError, match=r"obstacle_memory='iom' reads .*'heading'.*convert_committed_runs"):
         RecurrentPPO.load(folder / "model.zip")  # SB3's own load: the extractor names what is missing
+    run = tmp_path / "run"  # resuming it (16 steps of 64), rather than SB3's "Observation spaces do not match"
+    run.mkdir()
+    (run / "model.zip").write_bytes((folder / "model.zip").read_bytes())
+    settings = TrainSettings(str(run), conf_file=str(ROOT / "tests" / "configs" / "tiny.yml"), timesteps=64)
+    with pytest.raises(OlderRunFormatError, match=r"model.zip was saved by an older .*convert_committed_runs.py"):
+        train(settings, progress_bar=False)
 
 
 def test_the_conversion_keeps_the_weights_and_the_actions_and_runs_once(trained, tmp_path):
