@@ -14,13 +14,20 @@ def inference_latency_ms(model: Any, env: gym.Env, episodes: int = 5, warmup: in
     """Median and best over ``episodes`` of the mean wall time of one ``predict`` call (batch 1,
     deterministic, recurrent state carried) on an episode's observations, recorded beforehand so that
     only ``predict`` is timed; episode ``i`` is reset with seed ``i``. First ``warmup`` calls on one
-    observation: a long-running agent's steady state (IOMLstmPolicy traces its step after 1,000 calls)."""
-    obs, _ = env.reset(seed=0)
+    observation: a long-running agent's steady state (IOMLstmPolicy traces its step after 1,000 calls). The
+    model is shown the keys of its own observation space, as the evaluator shows it (a model saved before
+    the env gained a key reads without it)."""
+    keys = list(getattr(model.observation_space, "spaces", ()))
+
+    def shown(obs: Any) -> Any:
+        return {key: obs[key] for key in keys} if keys else obs
+
+    obs = shown(env.reset(seed=0)[0])
     for _ in range(warmup):
         model.predict(obs, episode_start=np.ones(1, bool), deterministic=True)
     means = []
     for episode in range(episodes):
-        obs, _ = env.reset(seed=episode)
+        obs = shown(env.reset(seed=episode)[0])
         observations, state, done = [], None, False
         while not done:
             observations.append(obs)
@@ -28,7 +35,7 @@ def inference_latency_ms(model: Any, env: gym.Env, episodes: int = 5, warmup: in
                 obs, state=state, episode_start=np.array([len(observations) == 1]), deterministic=True
             )
             obs, _, terminated, truncated, _ = env.step(int(action))
-            done = terminated or truncated
+            obs, done = shown(obs), terminated or truncated
         state, begin = None, time.perf_counter()
         for step, obs in enumerate(observations):
             _, state = model.predict(obs, state=state, episode_start=np.array([step == 0]), deterministic=True)
