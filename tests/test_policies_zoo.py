@@ -8,6 +8,7 @@ from pathlib import Path
 
 import gymnasium as gym
 import pytest
+from rl_zoo3.utils import get_class_by_name
 from sb3_contrib import RecurrentPPO
 
 import iomnav_sb3  # noqa: F401  (registers the envs)
@@ -41,7 +42,8 @@ def test_each_row_file_builds_its_row_on_both_datasets(row):
     assert all(other.raw == config.raw for other in configs)  # one row for both datasets
     assert config.env_kwargs == spec.env
     env = gym.make("ObjectNav-IOM-v0", scenes=["FloorPlan1"], **config.env_kwargs)
-    model = RecurrentPPO(IOMLstmPolicy, env, n_steps=8, batch_size=8, policy_kwargs=config.algo_kwargs["policy_kwargs"])
+    model = RecurrentPPO(config.policy, env, n_steps=8, batch_size=8, policy_kwargs=config.algo_kwargs["policy_kwargs"])
+    assert type(model.policy) is get_class_by_name(spec.policy) and isinstance(model.policy, IOMLstmPolicy)
     extractor, kwargs = model.policy.features_extractor, spec.extractor
     assert type(extractor.obstacle_memory) is (OBSTACLE_MEMORIES[kwargs["obstacle_memory"]] or type(None))
     assert type(extractor.target_memory) is (TARGET_AGGREGATIONS[kwargs["target_aggregation"]] or type(None))

@@ -15,6 +15,8 @@ from stable_baselines3.common.policies import BasePolicy
 
 from iomnav_sb3.constants import IOM_CODES, REFERENCE_AGENTS
 from iomnav_sb3.envs import ObjectNavEnv
+from iomnav_sb3.evaluation.adaptation import TentativeAdaptation
+from iomnav_sb3.policies.tpn import TPNLstmPolicy
 from iomnav_sb3.policies.turn_memory import TURN_MEMORY_KEY
 
 
@@ -71,7 +73,9 @@ def observations_for(observation_space: spaces.Space, observations: dict[str, np
 
 
 class ModelAgent:
-    """A trained SB3 model or policy (recurrent or not), deterministic by default.
+    """A trained SB3 model or policy (recurrent or not), deterministic by default. A policy with a tentative
+    policy network (:class:`~iomnav_sb3.policies.tpn.TPNLstmPolicy`) acts through its test-time step
+    (:class:`~iomnav_sb3.evaluation.adaptation.TentativeAdaptation`).
 
     :param model: the model, or its policy (anything with SB3's ``predict``).
     :param name: the name its reports carry.
@@ -79,6 +83,7 @@ class ModelAgent:
     :param zero_iom_codes: show the model IOM rows with their heading codes zeroed (positions kept): with
         its other inputs unchanged, what the model's results owe to what its IOM says.
     :param zero_turn_memory: show the model a zero ``turn_memory`` observation: what its results owe to it.
+    :param tpn_inner_lr: for a policy with a TPN, the test-time step's inner learning rate (None: the policy's).
     """
 
     def __init__(
@@ -88,10 +93,15 @@ class ModelAgent:
         deterministic: bool = True,
         zero_iom_codes: bool = False,
         zero_turn_memory: bool = False,
+        tpn_inner_lr: float | None = None,
     ) -> None:
         self.model, self.name, self.deterministic, self.zero_iom_codes = model, name, deterministic, zero_iom_codes
         self.zero_turn_memory = zero_turn_memory
         self.state: tuple[np.ndarray, ...] | None = None
+        policy = getattr(model, "policy", model)
+        self.predict = (
+            TentativeAdaptation(policy, tpn_inner_lr).predict if isinstance(policy, TPNLstmPolicy) else model.predict
+        )
 
     def act(
         self, observations: dict[str, np.ndarray], episode_starts: np.ndarray, envs: list[ObjectNavEnv]
@@ -102,7 +112,7 @@ class ModelAgent:
             observations["iom"][..., IOM_CODES] = 0.0
         if self.zero_turn_memory and TURN_MEMORY_KEY in observations:
             observations = {**observations, TURN_MEMORY_KEY: np.zeros_like(observations[TURN_MEMORY_KEY])}
-        actions, self.state = self.model.predict(
+        actions, self.state = self.predict(
             observations, state=self.state, episode_start=episode_starts, deterministic=self.deterministic
         )
         return np.asarray(actions).reshape(len(envs))

@@ -1,5 +1,5 @@
 """``iomnav ablate``: train and evaluate the rows of the paper's Table 2 (baseline, +IOM, +NTMA,
-+RM and their combinations) and the comparisons of Tables 3-4 (grid map, TAMSA), over seeds, and
++RM and their combinations) and the comparisons of Tables 3-4 (grid map, TPN, TAMSA), over seeds, and
 write one table beside the paper's numbers.
 
 The rows are :data:`~iomnav_sb3.experiments.rows.ROWS`; each trains from its generated rl_zoo3 file
@@ -42,6 +42,7 @@ PAPER_RESULTS: dict[str, tuple[float, ...]] = {
     "full": (82.99, 47.40, 33.04, 77.95, 48.78, 37.69),
     "grid_map": (76.07, 43.99, 28.34, 66.62, 42.61, 31.62),
     "tamsa": (79.22, 46.48, 30.21, 72.65, 46.53, 34.62),
+    "tpn": (79.63, 45.02, 29.00, 72.51, 45.74, 34.15),
 }
 # The paper's RoboTHOR figures (Table 1: its full model only), in the same order.
 PAPER_RESULTS_ROBOTHOR: dict[str, tuple[float, ...]] = {"full": (42.07, 27.47, 24.42, 37.26, 22.23, 25.04)}

@@ -8,7 +8,7 @@ generated ones).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 ENV_IDS = ("ObjectNav-IOM-v0", "ObjectNav-IOM-RoboTHOR-v0")  # every row is run the same way on both
@@ -41,17 +41,20 @@ class Row:
     :param extractor: ``IOMNavExtractor`` kwargs (the extractor's defaults for the rest).
     :param env: env kwargs.
     :param paper: the key of the paper's figures for this row (None: the paper has no such row).
+    :param policy: the recurrent policy's class path.
     """
 
     description: str
     extractor: dict[str, Any] = field(default_factory=dict)
     env: dict[str, Any] = field(default_factory=dict)
     paper: str | None = None
+    policy: str = RECURRENT["policy"]
 
     def hyperparams(self) -> dict[str, Any]:
         """The row's rl_zoo3 entry for RecurrentPPO (``--algo ppo_lstm``)."""
         return dict(
             RECURRENT,
+            policy=self.policy,
             policy_kwargs=dict(features_extractor_kwargs=dict(self.extractor)),
             env_kwargs=dict(self.env),
             **PPO_SETTINGS,
@@ -71,7 +74,8 @@ def _row(
 
 
 # Table 2 (the baseline, each module added, all together), the rows with the paper's IOM encoding, and
-# Tables 3 and 4 (one module of the baseline swapped: the grid map for the IOM, TAMSA for NTMA). The turn
+# Tables 3 and 4 (one module of the baseline swapped: the grid map for the IOM, TAMSA for NTMA; the tentative
+# policy network of ORG added to the baseline, as the paper's Table 3 compares it with the IOM). The turn
 # memory (ours, not the paper's) is on in the full row only; full_no_turn_memory is the full row before it
 # (what results/table2 and results/dagger call full).
 ROWS: dict[str, Row] = {
@@ -91,6 +95,12 @@ ROWS: dict[str, Row] = {
     "grid_map": _row("grid_map", "mean", "sparse", "grid_map", "the baseline with a grid map for the IOM"),
     "tamsa": _row("none", "tamsa", "sparse", "tamsa", "the baseline with TAMSA for the mean"),
 }
+ROWS["tpn"] = replace(
+    ROWS["baseline"],
+    description="the baseline with the tentative policy network of ORG (TPN)",
+    paper="tpn",
+    policy="iomnav_sb3.policies.TPNLstmPolicy",
+)
 
 # rl_zoo3's Python config form: ``--conf-file zoo_configs/iomnav_configs.py`` reads ``hyperparams``.
 hyperparams: dict[str, dict[str, Any]] = {env_id: dict(RECURRENT, **PPO_SETTINGS) for env_id in ENV_IDS}

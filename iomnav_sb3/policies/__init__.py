@@ -6,6 +6,7 @@ from iomnav_sb3.policies.feedforward import IOMMultiInputPolicy
 from iomnav_sb3.policies.parts import ExtractorPart
 from iomnav_sb3.policies.recurrent import IOMLstmPolicy
 from iomnav_sb3.policies.sequences import SequenceBatch
+from iomnav_sb3.policies.tpn import TPNLstmPolicy
 
 __all__ = [
     "ExtractorPart",
@@ -18,4 +19,5 @@ __all__ = [
     "IOMNavExtractor",
     "PaddedDictRolloutBuffer",
     "SequenceBatch",
+    "TPNLstmPolicy",
 ]

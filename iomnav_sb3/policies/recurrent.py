@@ -172,9 +172,16 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
         self, observation: dict[str, th.Tensor], lstm_states: tuple[th.Tensor, th.Tensor], episode_starts: th.Tensor
     ) -> tuple[th.Tensor, tuple[th.Tensor, th.Tensor]]:
         """Action logits and the actor's LSTM states of a ``predict`` step."""
+        latent_pi, lstm_states = self._actor_latent_step(observation, lstm_states, episode_starts)
+        return self.action_net(latent_pi), lstm_states
+
+    def _actor_latent_step(
+        self, observation: dict[str, th.Tensor], lstm_states: tuple[th.Tensor, th.Tensor], episode_starts: th.Tensor
+    ) -> tuple[th.Tensor, tuple[th.Tensor, th.Tensor]]:
+        """The actor's latent (the input of its action head) and LSTM states of a ``predict`` step."""
         features = self._features(observation)[0]
         latent_pi, lstm_states = self._process_sequence(features, lstm_states, episode_starts, self.lstm_actor)
-        return self.action_net(self.mlp_extractor.forward_actor(latent_pi)), lstm_states
+        return self.mlp_extractor.forward_actor(latent_pi), lstm_states
 
     def _step(self, name: str, obs: dict[str, th.Tensor], lstm_states: Any, episode_starts: th.Tensor) -> Any:
         """``self.<name>(obs, lstm_states, episode_starts)``, by its trace (:mod:`~iomnav_sb3.policies.traced`)

@@ -31,7 +31,7 @@ from iomnav_sb3.constants import DONE, MOVE_AHEAD, NUM_MOTION_ACTIONS
 from iomnav_sb3.envs import ObjectNavEnv
 from iomnav_sb3.evaluation.agents import Agent, ModelAgent
 from iomnav_sb3.evaluation.playing import play_episodes
-from iomnav_sb3.policies import IOMLstmPolicy, SequenceBatch
+from iomnav_sb3.policies import IOMLstmPolicy, SequenceBatch, TPNLstmPolicy
 
 
 @dataclass(frozen=True)
@@ -215,20 +215,48 @@ def _log_likelihood(
     else:
         observations = {key: source.index_select(0, cells) for key, source in sources.items()}
     if isinstance(policy, RecurrentActorCriticPolicy):
-
-        def zeros(lstm: th.nn.LSTM) -> tuple[th.Tensor, th.Tensor]:
-            hidden = th.zeros(lstm.num_layers, n_seq, lstm.hidden_size, device=policy.device)
-            return hidden, hidden.clone()
-
-        states = RNNStates(
-            zeros(policy.lstm_actor), zeros(policy.lstm_critic if policy.lstm_critic is not None else policy.lstm_actor)
-        )
-        starts = th.zeros(labels.shape[0], device=policy.device).view(n_seq, -1)
-        starts[:, 0] = 1.0
-        _, log_prob, _ = policy.evaluate_actions(observations, labels, states, starts.view(-1))
+        _, log_prob, _ = policy.evaluate_actions(observations, labels, *_initial_states(policy, n_seq, len(labels)))
         return log_prob
     _, log_prob, _ = policy.evaluate_actions(observations, labels)
     return log_prob
+
+
+def _initial_states(policy: RecurrentActorCriticPolicy, n_seq: int, cells: int) -> tuple[RNNStates, th.Tensor]:
+    """Zero LSTM states for ``n_seq`` whole episodes and the episode starts of their padded batch of ``cells``."""
+
+    def zeros(lstm: th.nn.LSTM) -> tuple[th.Tensor, th.Tensor]:
+        hidden = th.zeros(lstm.num_layers, n_seq, lstm.hidden_size, device=policy.device)
+        return hidden, hidden.clone()
+
+    states = RNNStates(
+        zeros(policy.lstm_actor), zeros(policy.lstm_critic if policy.lstm_critic is not None else policy.lstm_actor)
+    )
+    starts = th.zeros(cells, device=policy.device).view(n_seq, -1)
+    starts[:, 0] = 1.0
+    return states, starts.view(-1)
+
+
+def _tpn_loss(
+    policy: TPNLstmPolicy,
+    sources: dict[str, th.Tensor],
+    cells: th.Tensor,
+    labels: th.Tensor,
+    mask: th.Tensor,
+    n_seq: int,
+) -> th.Tensor:
+    """The TPN's weighted loss at the revisit steps of the padded batch made by :func:`_batch`."""
+    observations = SequenceBatch.of_cells(sources, cells, mask, n_seq)
+    states, starts = _initial_states(policy, n_seq, len(labels))
+    return policy.tpn_loss_coef * policy.tpn_imitation_loss(observations, states, starts, labels, mask)
+
+
+def _clipped_groups(policy: ActorCriticPolicy) -> list[list[th.nn.Parameter]]:
+    """The parameters whose gradients are clipped together: all of them, but a TPN's apart (its loss then
+    does not scale the policy's own steps)."""
+    if not isinstance(policy, TPNLstmPolicy):
+        return [list(policy.parameters())]
+    tpn = {id(parameter) for parameter in policy.tpn.parameters()}
+    return [[p for p in policy.parameters() if id(p) not in tpn], list(policy.tpn.parameters())]
 
 
 def pretrain(
@@ -237,7 +265,9 @@ def pretrain(
     config: ImitationConfig,
     progress: Callable[[dict[str, Any]], None] | None = None,
 ) -> list[float]:
-    """Cross-entropy training of ``policy`` on expert labels; returns the mean loss of each epoch."""
+    """Cross-entropy training of ``policy`` on expert labels; returns the mean loss of each epoch. A policy with
+    a tentative policy network (:class:`~iomnav_sb3.policies.tpn.TPNLstmPolicy`) adds the TPN's loss at
+    revisit steps."""
     rng = np.random.default_rng(config.seed)
     optimizer = th.optim.Adam(policy.parameters(), lr=config.learning_rate, fused=True)  # one kernel per step
     policy.set_training_mode(True)
@@ -250,9 +280,12 @@ def pretrain(
             sources, cells, labels, mask = _batch(batch, policy.device)
             log_prob = _log_likelihood(policy, sources, cells, labels, mask, len(batch))
             loss = -(log_prob * mask).sum() / mask.sum()
+            if isinstance(policy, TPNLstmPolicy):
+                loss = loss + _tpn_loss(policy, sources, cells, labels, mask, len(batch))
             optimizer.zero_grad()
             loss.backward()
-            th.nn.utils.clip_grad_norm_(policy.parameters(), 0.5)
+            for group in _clipped_groups(policy):
+                th.nn.utils.clip_grad_norm_(group, 0.5)
             optimizer.step()
             epoch_losses.append(loss.item())
         losses.append(float(np.mean(epoch_losses)))
