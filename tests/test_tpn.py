@@ -64,8 +64,7 @@ def test_the_tpn_loss_counts_only_revisit_steps_and_trains_only_the_tpn(episode,
     observations, labels = episode
 
     def loss(*episodes) -> th.Tensor:
-        sources, cells, padded_labels, mask = _batch(list(episodes), policy.device)
-        return _tpn_loss(policy, sources, cells, padded_labels, mask, len(episodes))
+        return _tpn_loss(policy, _batch(list(episodes), policy.device), len(episodes))
 
     reference = loss((observations, labels))
     others = labels.copy()

@@ -11,9 +11,8 @@ as SB3's shared features extractor is.)
 
 from __future__ import annotations
 
-from typing import Any
-
 import copy
+from typing import Any
 
 import numpy as np
 import torch as th

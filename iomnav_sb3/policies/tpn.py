@@ -27,7 +27,7 @@ from iomnav_sb3.policies.recurrent import IOMLstmPolicy
 from iomnav_sb3.policies.sequences import SequenceBatch
 
 POSE_KEY = "pose"
-INNER_LR = 0.1  # the test-time step's default inner learning rate (chosen on the val split: docs/method.md)
+INNER_LR = 0.01  # the test-time step's default inner learning rate (docs/method.md: how it was chosen)
 
 
 def pose_states(pose: th.Tensor) -> th.Tensor:

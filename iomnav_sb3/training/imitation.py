@@ -79,6 +79,7 @@ RECIPE = ImitationConfig(episodes=8000, epochs=30, dagger_rounds=3, dagger_episo
 RECIPE_TIMESTEPS = 300_000  # RecurrentPPO steps after it
 
 Episode = tuple[dict[str, np.ndarray], np.ndarray]  # stacked observations (T, ...) and expert labels (T,)
+Batch = tuple[dict[str, th.Tensor], th.Tensor, th.Tensor, th.Tensor]  # what _batch makes
 
 
 def episode_seed(config: ImitationConfig, index: int) -> int:
@@ -177,7 +178,7 @@ def dagger(
     return losses
 
 
-def _batch(episodes: list[Episode], device: th.device) -> tuple[dict[str, th.Tensor], th.Tensor, th.Tensor, th.Tensor]:
+def _batch(episodes: list[Episode], device: th.device) -> Batch:
     """``episodes`` as each key's steps concatenated (a zero row after them) and, for their padded batch
     (sequence-major: episode 0 steps 0..T-1, episode 1 ...), each cell's row (padding: the zero row),
     its label and a 0/1 mask of the real cells."""
@@ -236,15 +237,9 @@ def _initial_states(policy: RecurrentActorCriticPolicy, n_seq: int, cells: int) 
     return states, starts.view(-1)
 
 
-def _tpn_loss(
-    policy: TPNLstmPolicy,
-    sources: dict[str, th.Tensor],
-    cells: th.Tensor,
-    labels: th.Tensor,
-    mask: th.Tensor,
-    n_seq: int,
-) -> th.Tensor:
-    """The TPN's weighted loss at the revisit steps of the padded batch made by :func:`_batch`."""
+def _tpn_loss(policy: TPNLstmPolicy, batch: Batch, n_seq: int) -> th.Tensor:
+    """The TPN's weighted loss at the revisit steps of the padded batch of ``n_seq`` episodes made by :func:`_batch`."""
+    sources, cells, labels, mask = batch
     observations = SequenceBatch.of_cells(sources, cells, mask, n_seq)
     states, starts = _initial_states(policy, n_seq, len(labels))
     return policy.tpn_loss_coef * policy.tpn_imitation_loss(observations, states, starts, labels, mask)
@@ -281,7 +276,7 @@ def pretrain(
             log_prob = _log_likelihood(policy, sources, cells, labels, mask, len(batch))
             loss = -(log_prob * mask).sum() / mask.sum()
             if isinstance(policy, TPNLstmPolicy):
-                loss = loss + _tpn_loss(policy, sources, cells, labels, mask, len(batch))
+                loss = loss + _tpn_loss(policy, (sources, cells, labels, mask), len(batch))
             optimizer.zero_grad()
             loss.backward()
             for group in _clipped_groups(policy):
