@@ -126,6 +126,8 @@ def test_the_test_time_step_moves_towards_the_tpn_and_leaves_the_weights(episode
                     parameter -= 0.5 * parameter.grad
             assert th.allclose(copied._decision_step(*row)[0][0], logits["stepped"][step], atol=1e-5)
     assert all(th.equal(value, policy.state_dict()[key]) for key, value in stored.items())
+    stepped.logits(batch, states["stepped"], np.array([False]), active=np.array([False]))  # a padding env
+    assert stepped.revisits == len(REVISITS)  # is neither checked nor remembered
 
 
 def _tensors(state, policy) -> tuple[th.Tensor, th.Tensor]:

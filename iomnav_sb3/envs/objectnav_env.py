@@ -260,6 +260,11 @@ class ObjectNavEnv(gym.Env):
         self._heading = int(round(float(pose[2]) / ROTATION_STEP)) % NUM_HEADINGS
 
     @property
+    def episode_ended(self) -> bool:
+        """Whether the current episode has ended (terminated or truncated) and ``reset`` is due."""
+        return self._ended
+
+    @property
     def max_episode_steps(self) -> int:
         if self.max_steps is not None:
             return int(self.max_steps)

@@ -52,18 +52,24 @@ class TentativeAdaptation:
         state: tuple[np.ndarray, ...] | None,
         episode_start: np.ndarray | None,
         deterministic: bool = True,
+        active: np.ndarray | None = None,
     ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
         """Actions (n_envs,) and the actor's LSTM states for a batch of observations, as ``policy.predict``
-        gives them for a vectorized observation, with the test-time step at revisits."""
-        logits, states = self.logits(observation, state, episode_start)
+        gives them for a vectorized observation, with the test-time step at revisits (see :meth:`logits`)."""
+        logits, states = self.logits(observation, state, episode_start, active)
         actions = draw_categorical(logits, deterministic).cpu().numpy()
         return actions, (states[0].cpu().numpy(), states[1].cpu().numpy())
 
     def logits(
-        self, observation: dict[str, np.ndarray], state: tuple[np.ndarray, ...] | None, episode_start: np.ndarray | None
+        self,
+        observation: dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None,
+        episode_start: np.ndarray | None,
+        active: np.ndarray | None = None,
     ) -> tuple[th.Tensor, tuple[th.Tensor, th.Tensor]]:
         """The action logits (n_envs, n_actions) that :meth:`predict` acts on (those of the stepped parameters
-        at revisits) and the actor's next LSTM states; records the step in the episode memories."""
+        at revisits) and the actor's next LSTM states; records the step in the episode memories of the envs
+        that ``active`` marks (None: all; an env whose episode has ended only pads the batch)."""
         policy = self.policy
         policy.set_training_mode(False)
         obs, _ = policy.obs_to_tensor(observation)
@@ -79,7 +85,8 @@ class TentativeAdaptation:
             latents, next_states = policy._actor_latent_step(obs, states, starts_tensor)
             logits = policy.action_net(latents)
         distributions = th.softmax(logits, -1)
-        for env in self._revisits(pose_states(obs[POSE_KEY]).tolist(), starts):
+        active = np.ones(n_envs, bool) if active is None else np.asarray(active, bool)
+        for env in self._revisits(pose_states(obs[POSE_KEY]).tolist(), starts, active):
             self.revisits += 1
             if self.inner_lr > 0:
                 target = self._tpn_action(env, latents[env])
@@ -89,17 +96,18 @@ class TentativeAdaptation:
                     starts_tensor[env : env + 1],
                 )
                 logits[env] = self._stepped_logits(row, target)[0]
-        for env in range(n_envs):
+        for env in np.flatnonzero(active):
             self._memory[env].append((latents[env], distributions[env]))
         return logits, next_states
 
-    def _revisits(self, states: list[list[int]], starts: np.ndarray) -> list[int]:
-        """The envs whose state was visited earlier in their episode; records the states (an episode start
-        empties that env's visits and memory)."""
+    def _revisits(self, states: list[list[int]], starts: np.ndarray, active: np.ndarray) -> list[int]:
+        """The active envs whose state was visited earlier in their episode; records the states (an episode
+        start empties that env's visits and memory)."""
         if len(self._visited) != len(states):
             self._visited, self._memory = [set() for _ in states], [[] for _ in states]
         revisits = []
-        for env, (pose_state, start) in enumerate(zip(states, starts)):
+        for env in np.flatnonzero(active):
+            pose_state, start = states[env], starts[env]
             if start:
                 self._visited[env].clear()
                 self._memory[env].clear()

@@ -99,9 +99,7 @@ class ModelAgent:
         self.zero_turn_memory = zero_turn_memory
         self.state: tuple[np.ndarray, ...] | None = None
         policy = getattr(model, "policy", model)
-        self.predict = (
-            TentativeAdaptation(policy, tpn_inner_lr).predict if isinstance(policy, TPNLstmPolicy) else model.predict
-        )
+        self.adaptation = TentativeAdaptation(policy, tpn_inner_lr) if isinstance(policy, TPNLstmPolicy) else None
 
     def act(
         self, observations: dict[str, np.ndarray], episode_starts: np.ndarray, envs: list[ObjectNavEnv]
@@ -112,9 +110,15 @@ class ModelAgent:
             observations["iom"][..., IOM_CODES] = 0.0
         if self.zero_turn_memory and TURN_MEMORY_KEY in observations:
             observations = {**observations, TURN_MEMORY_KEY: np.zeros_like(observations[TURN_MEMORY_KEY])}
-        actions, self.state = self.predict(
-            observations, state=self.state, episode_start=episode_starts, deterministic=self.deterministic
-        )
+        if self.adaptation is not None:  # envs whose episode has ended only pad the batch: no step for them
+            active = np.array([not env.episode_ended for env in envs])
+            actions, self.state = self.adaptation.predict(
+                observations, self.state, episode_starts, self.deterministic, active
+            )
+        else:
+            actions, self.state = self.model.predict(
+                observations, state=self.state, episode_start=episode_starts, deterministic=self.deterministic
+            )
         return np.asarray(actions).reshape(len(envs))
 
 
