@@ -136,10 +136,12 @@ def _tensors(state, policy) -> tuple[th.Tensor, th.Tensor]:
     return tuple(th.as_tensor(each) for each in state)
 
 
-def test_tpn_settings_are_checked():
+def test_tpn_settings_are_checked(policy):
     for bad in ({"tpn_inner_lr": -0.1}, {"tpn_loss_coef": float("nan")}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             RecurrentPPO(TPNLstmPolicy, corridor_env(), policy_kwargs=bad, device="cpu")
+    with pytest.raises(ValueError, match="inner_lr"):
+        ModelAgent(policy, tpn_inner_lr=float("inf"))
 
 
 def test_the_tpn_row_trains_saves_loads_and_evaluates(tmp_path):

@@ -5,13 +5,14 @@ predicts, and acts with the stepped parameters.
 The step is taken per env of a batch, in a scratch copy of the policy whose parameters are set to the
 stepped ones: the stored model never changes, and the stepped parameters serve that env's step only;
 every step starts from the stored parameters again (see docs/method.md). (``torch.func.functional_call``
-would avoid the copy, but it does not restore parameters of a module registered under several names,
-as SB3's shared features extractor is.)
+would avoid the copy, but here it left the parameters of SB3's shared features extractor, one module
+registered under several names, changed after the call.)
 """
 
 from __future__ import annotations
 
 import copy
+import math
 from typing import Any
 
 import numpy as np
@@ -39,8 +40,8 @@ class TentativeAdaptation:
     def __init__(self, policy: TPNLstmPolicy, inner_lr: float | None = None) -> None:
         self.policy = policy
         self.inner_lr = policy.tpn_inner_lr if inner_lr is None else float(inner_lr)
-        if not self.inner_lr >= 0:
-            raise ValueError(f"inner_lr must be >= 0, got {inner_lr}.")
+        if not (self.inner_lr >= 0 and math.isfinite(self.inner_lr)):
+            raise ValueError(f"inner_lr must be a finite number >= 0 (0: no test-time step), got {inner_lr}.")
         self._scratch = copy.deepcopy(policy)  # holds the stepped parameters
         self._visited: list[set[tuple[int, ...]]] = []
         self._memory: list[list[tuple[th.Tensor, th.Tensor]]] = []
