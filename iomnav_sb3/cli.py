@@ -403,7 +403,7 @@ def cmd_pretrained(args: argparse.Namespace) -> None:
 
 
 def cmd_ablate(args: argparse.Namespace) -> None:
-    from iomnav_sb3.experiments.ablation import AblationSettings, available_rows, run_ablation
+    from iomnav_sb3.experiments.ablation import AblationSettings, available_rows, run_ablation, write_comparison
 
     rows = args.rows or available_rows()
     settings = AblationSettings(
@@ -412,7 +412,9 @@ def cmd_ablate(args: argparse.Namespace) -> None:
         per_room_type=args.episodes,
         repeats=args.repeats,
     )
-    if args.storage:
+    if args.table_only:
+        print(write_comparison(settings, rows, args.seeds))
+    elif args.storage:
         from iomnav_sb3.experiments.ablation_worker import run_ablation_worker
 
         print(run_ablation_worker(settings, rows, args.seeds, _storage(args)))
@@ -526,6 +528,11 @@ def _ablate_options(parser: argparse.ArgumentParser) -> None:
         "--eval-freq", type=POSITIVE, default=50_000, help="steps between val evaluations and checkpoints"
     )
     _add_storage_arguments(parser, "iomnav-ablation", None)
+    parser.add_argument(
+        "--table-only",
+        action="store_true",
+        help="train nothing: write comparison.md from the run folders that have finished (a row with some seeds)",
+    )
 
 
 def _tune_options(parser: argparse.ArgumentParser) -> None:

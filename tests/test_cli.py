@@ -407,3 +407,20 @@ def test_pretrained_models_by_name(in_tmp, capsys):
         iomnav_sb3.load_pretrained("fuller")
     assert main(["plot", "trajectory", "pretrained:robothor_full", "--count", "1"]) == 0
     assert len(list((in_tmp / "runs" / "pretrained_robothor_full" / "plots").glob("*.png"))) == 1
+
+
+def test_ablate_table_only_writes_the_finished_rows_and_trains_nothing(in_tmp, capsys):
+    run = Path("abl/runs/full_seed0")
+    run.mkdir(parents=True)
+    committed = ROOT / "results/dagger/runs/full_seed0/evaluation.json"
+    (run / "evaluation.json").write_text(committed.read_text())
+    main(["ablate", "--out", "abl", "--rows", "full", "baseline", "--table-only"])
+    table = Path("abl/comparison.md").read_text()
+    assert "| full | 1 | 87.87 [82.99] |" in table and "| baseline |" not in table
+    assert sorted(p.name for p in Path("abl").rglob("*")) == [
+        "comparison.json",
+        "comparison.md",
+        "evaluation.json",
+        "full_seed0",
+        "runs",
+    ]
