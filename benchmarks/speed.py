@@ -29,6 +29,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 from latency import inference_latency_ms
 
@@ -39,7 +40,7 @@ HIGHER_IS_BETTER = {"imitation"}
 NO_RATIO = {"startup"}  # nothing to record in the baseline where it has no traces
 UNITS = {
     "inference": "ms per decision (batch 1, median over 10 episodes, after 1,100 calls)",
-    "startup": "s the batch-1 trace adds, once per process (recording and first optimised runs)",
+    "startup": "s the batch-1 trace adds, once per process (recording, then the optimiser's first runs)",
     "evaluation": "s per episode (200 test episodes)",
     "imitation": "episodes/s (one epoch over 1,000 expert episodes)",
     "dagger": "s per DAgger round (300 learner episodes, 2 epochs over 1,300)",
@@ -50,7 +51,6 @@ WORKER_TIMEOUT = 1200  # seconds for one measurement; a hung worker stops the ru
 
 def measure(figure: str) -> float:
     """One measurement of ``figure`` with the ``iomnav_sb3`` this process imports."""
-    import numpy as np
     import torch as th
 
     th.set_num_threads(1)
@@ -67,14 +67,8 @@ def measure(figure: str) -> float:
     model, env_kwargs, _ = load_run_model(MODEL_RUN)
     if figure == "inference":
         return inference_latency_ms(model, ObjectNavEnv(**env_kwargs), episodes=10)[0]
-    if figure == "startup":  # seconds the batch-1 predict call that records the trace (and the next two) add
-        obs, _ = ObjectNavEnv(**env_kwargs).reset(seed=0)
-        seconds = []
-        for _ in range(1100):
-            begin = time.perf_counter()
-            model.predict(obs, episode_start=np.ones(1, bool), deterministic=True)
-            seconds.append(time.perf_counter() - begin)
-        return float(np.sum(seconds[1000:1003]) - 3 * np.median(seconds[1010:]))
+    if figure == "startup":
+        return trace_startup_seconds(model, ObjectNavEnv(**env_kwargs))
     if figure == "evaluation":
         evaluate(lambda: ModelAgent(model), per_room_type=2, repeats=1, env_kwargs=env_kwargs)  # warm-up
         report = evaluate(lambda: ModelAgent(model), per_room_type=50, repeats=1, env_kwargs=env_kwargs)
@@ -90,6 +84,29 @@ def measure(figure: str) -> float:
     episodes.extend(collect_learner_episodes(model.policy, envs, 300, seed=10_000))
     pretrain(model.policy, episodes, ImitationConfig(episodes=1000, epochs=2, seed=1))
     return time.perf_counter() - begin
+
+
+def trace_startup_seconds(model: Any, env: Any) -> float:
+    """Seconds the batch-1 trace adds to ``predict`` calls: the call that records it and the first calls of
+    the optimising executor, each over the median call of its phase (this tree's ``policies/traced.py``)."""
+    import numpy as np
+
+    from iomnav_sb3.policies.traced import OPTIMIZE_AFTER, TRACE_AFTER
+
+    obs, _ = env.reset(seed=0)
+    seconds = []
+    for _ in range(TRACE_AFTER + OPTIMIZE_AFTER + 200):
+        begin = time.perf_counter()
+        model.predict(obs, episode_start=np.ones(1, bool), deterministic=True)
+        seconds.append(time.perf_counter() - begin)
+    recorded, optimised = TRACE_AFTER, TRACE_AFTER + OPTIMIZE_AFTER
+    as_recorded, by_optimiser = np.median(seconds[recorded + 10 : optimised]), np.median(seconds[optimised + 10 :])
+    return float(
+        np.sum(seconds[recorded : recorded + 3])
+        - 3 * as_recorded
+        + np.sum(seconds[optimised : optimised + 3])
+        - 3 * by_optimiser
+    )
 
 
 def headline_seconds(out: Path) -> float:

@@ -215,6 +215,15 @@ def test_fast_predict_matches_sb3(env, algo, policy, sb3_class):
                     np.testing.assert_allclose(ours, expected_state, rtol=1e-5, atol=1e-6)
 
 
+def test_predict_leaves_out_keys_the_model_lacks_and_names_a_missing_one(env):
+    model = RecurrentPPO(IOMLstmPolicy, make_env(), n_steps=32, batch_size=32, seed=0, device="cpu")
+    obs, _ = env.reset(seed=2)
+    action, _ = model.predict(obs, deterministic=True)
+    assert model.predict({**obs, "heading_index": np.zeros(1, np.float32)}, deterministic=True)[0] == action
+    with pytest.raises(ValueError, match="lacks key 'pose', which the model reads"):
+        model.predict({key: value for key, value in obs.items() if key != "pose"}, deterministic=True)
+
+
 def test_shared_lstm_critic_sends_no_gradient_into_the_actor_lstm():
     """With shared_lstm the critic reads the actor's LSTM output detached (as the parent does): the value
     alone gives the LSTM no gradient, on a SequenceBatch and on a padded batch."""

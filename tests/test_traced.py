@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import gc
+import weakref
+
 import numpy as np
 import pytest
 import torch as th
@@ -12,9 +15,11 @@ from iomnav_sb3.policies import IOMLstmPolicy, traced
 from iomnav_sb3.policies.traced import _TRACES
 
 
-@pytest.fixture(autouse=True)
-def trace_at_once(monkeypatch):
+@pytest.fixture(autouse=True, params=["as recorded", "optimised"])
+def trace_at_once(monkeypatch, request):
+    """Traced from the first call; run as recorded, or by the optimising executor from its first call."""
     monkeypatch.setattr(traced, "TRACE_AFTER", 0)
+    monkeypatch.setattr(traced, "OPTIMIZE_AFTER", 0 if request.param == "optimised" else 10**9)
 
 
 @pytest.fixture()
@@ -77,11 +82,21 @@ def test_training_mode_and_gradients_take_the_eager_step(model):
     assert logits.requires_grad and policy not in _TRACES
 
 
+def test_a_traced_policy_is_freed_with_its_model():
+    model = RecurrentPPO(IOMLstmPolicy, corridor_env(), n_steps=16, batch_size=16, seed=0, device="cpu")
+    model.predict(observations(model.env.envs[0].unwrapped, 1), deterministic=True)
+    policy = weakref.ref(model.policy)
+    assert isinstance(_TRACES[model.policy][("_decision_step", 1)], traced.TracedStep)
+    del model
+    gc.collect()
+    assert policy() is None
+
+
 def test_a_step_is_traced_after_its_eager_calls(model, monkeypatch):
     monkeypatch.setattr(traced, "TRACE_AFTER", 3)
     obs = observations(model.env.envs[0].unwrapped, 2)
     actions = [model.predict(obs, deterministic=True)[0] for _ in range(3)]
     assert _TRACES[model.policy][("_decision_step", 2)] == 3  # eager so far
     actions.append(model.predict(obs, deterministic=True)[0])
-    assert isinstance(_TRACES[model.policy][("_decision_step", 2)], th.jit.ScriptModule)
+    assert isinstance(_TRACES[model.policy][("_decision_step", 2)], traced.TracedStep)
     assert all((each == actions[0]).all() for each in actions)

@@ -13,8 +13,10 @@ from stable_baselines3.common.preprocessing import is_image_space
 class FastPredictMixin:
     """For an SB3 policy (listed before it in the bases): ``predict`` in ``torch.inference_mode``, a Dict
     of Box observations turned into tensors without SB3's deep copy of it (each array is copied once, by
-    ``torch.from_numpy`` of a copy: several times cheaper than ``torch.as_tensor`` for small arrays), and a
-    cheap ``device``. Other observations (images, which SB3 may transpose; other spaces) take SB3's conversion.
+    ``torch.from_numpy`` of a copy: several times cheaper than ``torch.as_tensor`` for small arrays; keys
+    the observation space lacks, such as those an env gained after the model was saved, are left out), and
+    a cheap ``device``. Other observations (images, which SB3 may transpose; other spaces) take SB3's
+    conversion.
     """
 
     observation_space: spaces.Space
@@ -33,9 +35,13 @@ class FastPredictMixin:
         if not isinstance(observation, dict) or spaces_by_key is None:
             return super().obs_to_tensor(observation)  # type: ignore[misc]
         tensors, vectorized, device = {}, False, self.device
-        for key, obs in observation.items():
-            space = spaces_by_key[key]
-            array = np.asarray(obs)
+        for key, space in spaces_by_key.items():
+            if key not in observation:
+                raise ValueError(
+                    f"The observation lacks key {key!r}, which the model reads; give it the observations of the "
+                    "env settings it was trained with."
+                )
+            array = np.asarray(observation[key])
             if array.shape == space.shape:
                 array = array[None]
             elif array.shape[1:] == space.shape:

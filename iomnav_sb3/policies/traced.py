@@ -3,12 +3,16 @@ method and batch size, then replayed by TorchScript's interpreter.
 
 At rollout and ``predict`` batch sizes (1-16 rows) a step is a few hundred small operations and most of its
 time is Python and dispatch around them; the trace dispatches the same operations with far less of it
-(measured on 2 shared CPU cores: ``predict`` at batch 1 about 2.5x faster). Recording a trace and its first
-optimised runs cost about as much as 500-1,000 eager steps (~0.5-1.4 s here), so a step is traced only
-after :data:`TRACE_AFTER` eager calls with that method and batch size: a short run (a 200-episode
-evaluation) never pays for a trace, a long one (training rollouts, DAgger rounds, a robot's episodes)
-pays once. The trace reads the policy's parameter tensors themselves, so optimizer steps and
-``load_state_dict`` (both in place) reach it.
+(measured on 2 shared CPU cores: ``predict`` at batch 1 about 2x faster). The step is recorded as a function
+whose first input is the list of the module's parameters and buffers (the tracer maps each tensor it meets
+in that list to the input, not to a constant), not as a traced copy of the module tree: recording takes
+~25 ms instead of ~150-300 ms. A step is recorded after :data:`TRACE_AFTER` eager calls with that method
+and batch size (a recording costs about as much as 40 of them, and every traced call saves 0.6-0.8 ms),
+then runs as recorded; after :data:`OPTIMIZE_AFTER` traced calls TorchScript's profiling executor takes
+over, whose first two runs cost ~65 ms and which runs the step 5-9% faster after them (measured at batch
+1-16), so short runs (an evaluation of a few hundred episodes) never pay for it. Every call passes the
+tensors the module held when it was recorded, so optimizer steps and ``load_state_dict`` (both in place)
+reach it.
 
 A trace holds one path through the code, so a traced method must take only branches fixed by its inputs'
 shapes and the policy's configuration: the callers trace forward-only steps of one row per sequence, where
@@ -17,8 +21,8 @@ branches too: a traced step's caller checks its logits and reruns the eager step
 so the eager code raises its own message.
 
 ``torch.jit.trace`` is deprecated in favour of ``torch.compile`` in torch 2.13 (its warning is silenced
-here); ``torch.compile`` needs a C++ compiler and tens of seconds per shape on this CPU, more than an
-evaluation takes.
+here); ``torch.compile`` needs a C++ compiler and over a minute for this step on this CPU, and its compiled
+step was no faster at batch 1.
 """
 
 from __future__ import annotations
@@ -30,36 +34,51 @@ from typing import Any
 import torch as th
 from torch import nn
 
-TRACE_AFTER = 1000  # eager calls of a (method, batch size) before its trace is recorded
+TRACE_AFTER = 50  # eager calls of a (method, batch size) before its trace is recorded
+OPTIMIZE_AFTER = 1000  # calls of a trace run as recorded before the optimising executor runs it
+
+
+class TracedStep:
+    """``module.<name>`` recorded by ``torch.jit.trace`` on ``inputs`` (without gradients), the module's
+    parameters and buffers as the trace's first input.
+
+    :param module: the module whose method it runs.
+    :param name: the method's name.
+    :param inputs: example inputs (tensors, tuples and dicts of tensors) of the shapes it will be called with.
+    """
+
+    def __init__(self, module: nn.Module, name: str, inputs: tuple[Any, ...]) -> None:
+        self.tensors, self.calls = [*module.parameters(), *module.buffers()], 0
+        method = weakref.WeakMethod(getattr(module, name))  # the trace keeps ``step``: it must not keep the module
+
+        def step(tensors: list[th.Tensor], *step_inputs: Any) -> Any:  # tensors: the inputs the method reads
+            return method()(*step_inputs)
+
+        with warnings.catch_warnings(), th.no_grad():
+            warnings.simplefilter("ignore", th.jit.TracerWarning)  # the shape-fixed branches it warns about
+            warnings.simplefilter("ignore", DeprecationWarning)  # torch 2.13 points to torch.compile (see above)
+            self.trace = th.jit.trace(step, (self.tensors, *inputs), check_trace=False, strict=False)
+
+    def __call__(self, *inputs: Any) -> Any:
+        if self.calls < OPTIMIZE_AFTER:
+            self.calls += 1
+            with th.jit.optimized_execution(False):
+                return self.trace(self.tensors, *inputs)
+        return self.trace(self.tensors, *inputs)
+
+
 # per module: (method, batch size) -> its trace, or the count of its eager calls so far
-_TRACES: weakref.WeakKeyDictionary[nn.Module, dict[tuple[str, int], th.jit.ScriptModule | int]] = (
-    weakref.WeakKeyDictionary()
-)
-
-
-class _Method(nn.Module):
-    """``module.<name>`` as a module's ``forward``, the form ``torch.jit.trace`` records parameters in."""
-
-    def __init__(self, module: nn.Module, name: str) -> None:
-        super().__init__()
-        self.module, self.name = module, name
-
-    def forward(self, *inputs: Any) -> Any:
-        return getattr(self.module, self.name)(*inputs)
+_TRACES: weakref.WeakKeyDictionary[nn.Module, dict[tuple[str, int], TracedStep | int]] = weakref.WeakKeyDictionary()
 
 
 def traced_call(module: nn.Module, name: str, batch: int, *inputs: Any) -> Any:
     """``module.<name>(*inputs)`` (tensors, tuples and dicts of tensors): eagerly for the first
-    :data:`TRACE_AFTER` calls with this ``batch`` size, then by its trace (recorded without gradients)."""
+    :data:`TRACE_AFTER` calls with this ``batch`` size, then by its :class:`TracedStep`."""
     traces = _TRACES.setdefault(module, {})
     trace = traces.get((name, batch), 0)
     if isinstance(trace, int):
         if trace < TRACE_AFTER:
             traces[name, batch] = trace + 1
             return getattr(module, name)(*inputs)
-        with warnings.catch_warnings(), th.no_grad():
-            warnings.simplefilter("ignore", th.jit.TracerWarning)  # the shape-fixed branches it warns about
-            warnings.simplefilter("ignore", DeprecationWarning)  # torch 2.13 points to torch.compile (see above)
-            trace = th.jit.trace(_Method(module, name), inputs, check_trace=False, strict=False)
-        traces[name, batch] = trace
+        trace = traces[name, batch] = TracedStep(module, name, inputs)
     return trace(*inputs)
