@@ -144,6 +144,44 @@ def test_shortest_paths_on_a_hand_made_graph():
     assert length[:, 0].tolist() == [3, 2, 1, 0] and action[:, 0].tolist() == [0, 0, DONE, -1]
 
 
+def _breadth_first_lengths(next_state: np.ndarray, visible: np.ndarray) -> np.ndarray:
+    """Path lengths one category at a time, by a plain queue over the reversed graph."""
+    predecessors = [[] for _ in next_state]
+    for state, successors in enumerate(next_state):
+        for successor in successors:
+            predecessors[successor].append(state)
+    lengths = np.zeros(visible.shape, np.int32)
+    for category in range(visible.shape[1]):
+        queue = list(np.flatnonzero(visible[:, category]))
+        lengths[queue, category] = 1
+        for state in queue:  # grows while it is walked
+            for predecessor in predecessors[state]:
+                if lengths[predecessor, category] == 0:
+                    lengths[predecessor, category] = lengths[state, category] + 1
+                    queue.append(predecessor)
+    return lengths
+
+
+@pytest.mark.parametrize("categories", [1, 22, 64])
+def test_shortest_paths_equal_a_breadth_first_search_per_category(categories):
+    rng = np.random.default_rng(categories)
+    next_state = rng.integers(0, 300, size=(300, 5))
+    blocked = rng.random((300, 5)) < 0.5
+    next_state[blocked] = np.nonzero(blocked)[0]  # a failed action stays
+    visible = rng.random((300, categories)) < 0.02
+    length, action = shortest_paths(next_state, visible)
+    np.testing.assert_array_equal(length, _breadth_first_lengths(next_state, visible))
+    for state, category in zip(*np.nonzero(length > 1)):  # the first action that gets one step closer
+        steps = [length[next_state[state, a], category] == length[state, category] - 1 for a in range(5)]
+        assert action[state, category] == steps.index(True)
+    assert (action[length == 0] == -1).all() and (action[visible] == DONE).all()
+
+
+def test_shortest_paths_refuse_more_categories_than_bits():
+    with pytest.raises(ValueError, match="at most 64 categories"):
+        shortest_paths(np.zeros((2, 5), np.int64), np.zeros((2, 65), bool))
+
+
 def _oracle_rollouts(env, episodes):
     results = []
     for episode in range(episodes):

@@ -8,6 +8,7 @@ from the graph and the visibility table by :func:`shortest_paths`.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -16,6 +17,7 @@ import numpy as np
 from iomnav_sb3.constants import DONE, NUM_CATEGORIES, NUM_MOTION_ACTIONS
 
 UNREACHABLE = 0  # optimal_length of a state from which the target cannot be reached
+_CATEGORY_BITS = 64  # shortest_paths keeps a state's categories as the bits of one integer
 
 
 class Scene(Protocol):
@@ -147,21 +149,37 @@ class SceneGraph:
 def shortest_paths(next_state: np.ndarray, visible: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Breadth-first search backwards from the visible states of every category at once.
 
-    Returns ``(optimal_length, optimal_action)`` as described on :class:`SceneGraph`.
+    Each state's categories are the bits of one integer, so a frontier step gathers N x 5 integers rather
+    than N x 5 x C booleans. Returns ``(optimal_length, optimal_action)`` as described on :class:`SceneGraph`.
     """
     num_states, num_categories = visible.shape
+    if num_categories > _CATEGORY_BITS:
+        raise ValueError(f"shortest_paths takes at most {_CATEGORY_BITS} categories, got {num_categories}.")
     length = np.where(visible, 1, UNREACHABLE).astype(np.int32)
-    frontier = visible.copy()
-    level = 1
+    reached = _category_bits(visible)
+    frontier, level = reached, 1
     while frontier.any():
         level += 1
-        reached = frontier[next_state].any(axis=1) & (length == UNREACHABLE)
-        length[reached] = level
-        frontier = reached
+        frontier = functools.reduce(np.bitwise_or, frontier[next_state].T) & ~reached  # any successor's bit
+        reached = reached | frontier
+        np.copyto(length, level, where=_categories(frontier, num_categories))
     action = np.full((num_states, num_categories), -1, dtype=np.int8)
-    successor_length = length[next_state]  # (N, 5, C)
-    is_step = (successor_length == (length - 1)[:, None, :]) & (length > 1)[:, None, :]
-    has_step = is_step.any(axis=1)
-    action[has_step] = is_step.argmax(axis=1)[has_step]
+    steps = length > 1
+    for motion in reversed(range(next_state.shape[1])):  # the first action of a shortest path wins
+        action[steps & (length[next_state[:, motion]] == length - 1)] = motion
     action[visible] = DONE
     return length, action
+
+
+def _category_bits(flags: np.ndarray) -> np.ndarray:
+    """(N, C) booleans as N little-endian integers whose bit c is column c."""
+    packed = np.packbits(flags, axis=1, bitorder="little")
+    padded = np.zeros((len(flags), _CATEGORY_BITS // 8), np.uint8)
+    padded[:, : packed.shape[1]] = packed
+    return padded.view("<u8")[:, 0]
+
+
+def _categories(bits: np.ndarray, num_categories: int) -> np.ndarray:
+    """The (N, C) booleans of :func:`_category_bits`."""
+    flags = np.unpackbits(bits.astype("<u8").view(np.uint8).reshape(len(bits), -1), axis=1, bitorder="little")
+    return flags[:, :num_categories].view(bool)
