@@ -74,16 +74,23 @@ def measure(figure: str) -> float:
         report = evaluate(lambda: ModelAgent(model), per_room_type=50, repeats=1, env_kwargs=env_kwargs)
         return report["mean"]["seconds_per_episode"]
     config = ImitationConfig(episodes=1000, epochs=1, seed=0)
-    episodes = collect_expert_episodes(ObjectNavEnv(**env_kwargs), config)
+    episodes = model_keys(model, collect_expert_episodes(ObjectNavEnv(**env_kwargs), config))
     pretrain(model.policy, episodes[:64], config)  # warm-up
     begin = time.perf_counter()
     if figure == "imitation":
         pretrain(model.policy, episodes, config)
         return len(episodes) / (time.perf_counter() - begin)
     envs = [ObjectNavEnv(**env_kwargs) for _ in range(16)]
-    episodes.extend(collect_learner_episodes(model.policy, envs, 300, seed=10_000))
+    episodes.extend(model_keys(model, collect_learner_episodes(model.policy, envs, 300, seed=10_000)))
     pretrain(model.policy, episodes, ImitationConfig(episodes=1000, epochs=2, seed=1))
     return time.perf_counter() - begin
+
+
+def model_keys(model: Any, episodes: list[tuple[dict[str, Any], Any]]) -> list[tuple[dict[str, Any], Any]]:
+    """``episodes`` with only the model's observation keys: the env gained ``turn_memory`` after the committed
+    model was trained, and an older tree's imitation passes every key it recorded to the policy."""
+    keys = list(model.observation_space.spaces)
+    return [({key: observations[key] for key in keys}, labels) for observations, labels in episodes]
 
 
 def trace_startup_seconds(model: Any, env: Any) -> float:

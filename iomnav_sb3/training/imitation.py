@@ -29,7 +29,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 
 from iomnav_sb3.constants import DONE, MOVE_AHEAD, NUM_MOTION_ACTIONS
 from iomnav_sb3.envs import ObjectNavEnv
-from iomnav_sb3.evaluation.agents import Agent, ModelAgent
+from iomnav_sb3.evaluation.agents import Agent, ModelAgent, observations_for
 from iomnav_sb3.evaluation.playing import play_episodes
 from iomnav_sb3.policies import IOMLstmPolicy, SequenceBatch
 
@@ -177,19 +177,24 @@ def dagger(
     return losses
 
 
-def _batch(episodes: list[Episode], device: th.device) -> tuple[dict[str, th.Tensor], th.Tensor, th.Tensor, th.Tensor]:
-    """``episodes`` as each key's steps concatenated (a zero row after them) and, for their padded batch
-    (sequence-major: episode 0 steps 0..T-1, episode 1 ...), each cell's row (padding: the zero row),
-    its label and a 0/1 mask of the real cells."""
+def _batch(
+    episodes: list[Episode], policy: ActorCriticPolicy
+) -> tuple[dict[str, th.Tensor], th.Tensor, th.Tensor, th.Tensor]:
+    """``episodes`` as each key of ``policy``'s observation space with its steps concatenated (a zero row
+    after them; keys the env gained since the policy was made are left out, as ``observations_for`` leaves
+    them out when it plays) and, for their padded batch (sequence-major: episode 0 steps 0..T-1, episode
+    1 ...), each cell's row (padding: the zero row), its label and a 0/1 mask of the real cells, on the
+    policy's device."""
+    device = policy.device
     lengths = np.array([len(labels) for _, labels in episodes])
     steps = np.arange(lengths.max())
     real = steps < lengths[:, None]
     first = np.cumsum(lengths) - lengths
     cells = np.where(real, first[:, None] + steps, lengths.sum()).ravel()
-    first_episode = episodes[0][0]
+    keys = observations_for(policy.observation_space, episodes[0][0])
     sources = {
         key: th.from_numpy(np.concatenate([obs[key] for obs, _ in episodes] + [np.zeros_like(rows[:1])])).to(device)
-        for key, rows in first_episode.items()
+        for key, rows in keys.items()
     }
     labels = np.concatenate([labels for _, labels in episodes] + [np.zeros(1, np.int64)])[cells]
     return (
@@ -247,7 +252,7 @@ def pretrain(
         epoch_losses = []
         for start in range(0, len(order), config.batch_episodes):
             batch = [episodes[i] for i in order[start : start + config.batch_episodes]]
-            sources, cells, labels, mask = _batch(batch, policy.device)
+            sources, cells, labels, mask = _batch(batch, policy)
             log_prob = _log_likelihood(policy, sources, cells, labels, mask, len(batch))
             loss = -(log_prob * mask).sum() / mask.sum()
             optimizer.zero_grad()
@@ -264,7 +269,7 @@ def pretrain(
 
 def expert_accuracy(policy: ActorCriticPolicy, episodes: list[Episode]) -> float:
     """Share of steps where the policy's most likely action is the expert's (Done included)."""
-    sources, cells, labels, mask = _batch(episodes, policy.device)
+    sources, cells, labels, mask = _batch(episodes, policy)
     policy.set_training_mode(False)
     with th.no_grad():
         correct = []
