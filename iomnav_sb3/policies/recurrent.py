@@ -192,9 +192,16 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
         return outputs
 
     def _features(self, obs: dict[str, th.Tensor]) -> tuple[th.Tensor, th.Tensor]:
-        """(actor features, critic features), as ``extract_features`` gives them."""
-        features = self.extract_features(obs)
-        return (features, features) if self.share_features_extractor else features
+        """(actor features, critic features), as ``extract_features`` gives them. A Dict of float32 non-image
+        Boxes goes to the extractor as it is: SB3's preprocessing would only cast each key to float (an
+        operation per key, each step)."""
+        if self._box_spaces() is None or any(value.dtype != th.float32 for value in obs.values()):
+            features = self.extract_features(obs)
+            return (features, features) if self.share_features_extractor else features
+        if self.share_features_extractor:
+            features = self.features_extractor(obs)
+            return features, features
+        return self.pi_features_extractor(obs), self.vf_features_extractor(obs)
 
     @staticmethod
     def _process_sequence(
