@@ -64,7 +64,7 @@ def test_the_tpn_loss_counts_only_revisit_steps_and_trains_only_the_tpn(episode,
     observations, labels = episode
 
     def loss(*episodes) -> th.Tensor:
-        return _tpn_loss(policy, _batch(list(episodes), policy.device), len(episodes))
+        return _tpn_loss(policy, _batch(list(episodes), policy), len(episodes))
 
     reference = loss((observations, labels))
     others = labels.copy()
