@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import warnings
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -16,6 +17,7 @@ from iomnav_sb3.envs.scene_graph import SceneGraph
 from iomnav_sb3.envs.simulator import SimulatorConfig, compile_layout
 from iomnav_sb3.envs.simulator.layout import Item, Layout
 from iomnav_sb3.policies import PaddedDictRolloutBuffer
+from iomnav_sb3.training.callbacks import read_evaluations
 
 NO_NOISE = SimulatorConfig(miss_rate=0.0, false_positive_rate=0.0, confidence_noise=0.0)
 
@@ -118,3 +120,37 @@ def assert_cell_keys_follow_the_pose(env: gym.Env, steps: int = 120, seed: int =
         obs, _, terminated, truncated, _ = env.step(int(rng.integers(5)))
         if terminated or truncated:
             obs, _ = env.reset()
+
+
+TINY = str(Path(__file__).parent / "configs" / "tiny.yml")  # a small zoo config for run-folder tests
+
+
+def train_argv(run: Path, timesteps: int = 320, imitation: int = 0) -> list[str]:
+    """``iomnav train`` arguments of a tiny run into ``run``: evaluations every 64 steps, checkpoints every 128."""
+    return [
+        "train",
+        "--conf-file",
+        TINY,
+        "--out",
+        str(run),
+        "--timesteps",
+        str(timesteps),
+        "--imitation-episodes",
+        str(imitation),
+        "--imitation-epochs",
+        "1",
+        "--dagger-rounds",
+        "0",
+        "--eval-freq",
+        "64",
+        "--eval-episodes",
+        "1",
+        "--checkpoint-freq",
+        "128",
+        "--no-progress",
+    ]
+
+
+def logged_steps(run: Path) -> list[int]:
+    """The steps of the val evaluations a run folder's ``evaluations.jsonl`` records."""
+    return [record["timesteps"] for record in read_evaluations(run / "evaluations.jsonl")]

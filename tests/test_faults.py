@@ -1,6 +1,6 @@
-"""Faults injected on purpose: damaged cache files, runs killed (SIGKILL), interrupted (SIGINT) or
-stopped (SIGTERM) at awkward moments, two writers in one run folder, bad settings, a full disk,
-hostile entries in a shared study, players that hang or die, misuse of the env."""
+"""Faults injected on purpose: damaged cache files, damaged run files, bad settings, a full disk,
+hostile entries in a shared study, players that hang or die, misuse of the env (runs interrupted at
+awkward moments: ``test_interrupts.py``)."""
 
 import json
 import resource
@@ -10,12 +10,12 @@ import subprocess
 import sys
 import time
 import warnings
-import zipfile
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import logged_steps, train_argv
 from optuna.trial import TrialState
 from stand_in_player import write_launcher
 
@@ -29,125 +29,10 @@ from iomnav_sb3.experiments.ablation_worker import ablation_objective
 from iomnav_sb3.experiments.storage import StorageSettings, load_study
 from iomnav_sb3.experiments.trials import InvalidEntry, run_owned_trial
 from iomnav_sb3.experiments.tuning import trial_folder
-from iomnav_sb3.training.callbacks import checkpoints_newest_first, read_evaluations
+from iomnav_sb3.training.callbacks import read_evaluations
 from iomnav_sb3.training.trainer import TrainSettings, load_run_model, read_settings, train
 
 REPOSITORY = Path(__file__).resolve().parents[1]
-TINY = str(Path(__file__).parent / "configs" / "tiny.yml")
-# `iomnav <argv[4:]>`, where the `count`-th call of `moment` (an evaluation while training, a model
-# save, imitation, a DAgger round's training, the evaluation of --evaluate) writes the marker file
-# and waits there until it is signalled or the marker is removed; a save first writes half its file.
-CHILD = r"""
-import os, sys, time
-from pathlib import Path
-from stable_baselines3.common.base_class import BaseAlgorithm
-import iomnav_sb3.evaluation.evaluator as evaluator
-import iomnav_sb3.training.callbacks as callbacks
-import iomnav_sb3.training.imitation as imitation
-import iomnav_sb3.training.trainer as trainer
-from iomnav_sb3.cli import main
-
-marker, moment, count = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3])
-calls = 0
-
-def pausing(function):
-    def wrapper(*args, **kwargs):
-        global calls
-        calls += 1
-        if calls == count:
-            if moment == "save":
-                function(*args, **kwargs)
-                path = Path(args[1])
-                path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
-            marker.touch()
-            deadline = time.monotonic() + 600
-            while marker.exists() and time.monotonic() < deadline:
-                time.sleep(0.05)
-        return function(*args, **kwargs)
-    return wrapper
-
-if moment == "evaluation":
-    callbacks.run_episodes = pausing(callbacks.run_episodes)
-elif moment == "save":
-    BaseAlgorithm.save = pausing(BaseAlgorithm.save)
-elif moment == "dagger":
-    imitation.pretrain = pausing(imitation.pretrain)
-elif moment == "report":
-    evaluator.run_episodes = pausing(evaluator.run_episodes)
-else:
-    trainer.pretrain = pausing(trainer.pretrain)
-sys.exit(main(sys.argv[4:]))
-"""
-
-
-def _train_argv(run: Path, timesteps: int = 320, imitation: int = 0) -> list[str]:
-    return [
-        "train",
-        "--conf-file",
-        TINY,
-        "--out",
-        str(run),
-        "--timesteps",
-        str(timesteps),
-        "--imitation-episodes",
-        str(imitation),
-        "--imitation-epochs",
-        "1",
-        "--dagger-rounds",
-        "0",
-        "--eval-freq",
-        "64",
-        "--eval-episodes",
-        "1",
-        "--checkpoint-freq",
-        "128",
-        "--no-progress",
-    ]
-
-
-def _paused_child(marker: Path, moment: str, count: int, argv: list[str]) -> subprocess.Popen:
-    """``iomnav argv`` in a child, once it waits at the ``count``-th ``moment``."""
-    marker.unlink(missing_ok=True)  # left by a child killed there before
-    child = subprocess.Popen(
-        [sys.executable, "-c", CHILD, str(marker), moment, str(count), *argv],
-        cwd=REPOSITORY,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    deadline = time.monotonic() + 240
-    while not marker.exists():
-        if child.poll() is not None or time.monotonic() > deadline:
-            child.kill()
-            raise AssertionError(f"the child never reached the fault: {child.communicate()[0]}")
-        time.sleep(0.05)
-    return child
-
-
-def _signal_at(tmp_path: Path, moment: str, count: int, sig: signal.Signals, argv: list[str]) -> tuple[int, str]:
-    """Run ``iomnav argv`` in a child, send ``sig`` once it waits at the ``count``-th ``moment``;
-    returns its exit code and its output."""
-    child = _paused_child(tmp_path / "paused", moment, count, argv)
-    try:
-        child.send_signal(sig)
-        output = child.communicate(timeout=120)[0]
-    finally:
-        child.kill()
-    return child.returncode, output
-
-
-def _logged_steps(run: Path) -> list[int]:
-    return [record["timesteps"] for record in read_evaluations(run / "evaluations.jsonl")]
-
-
-def _tensorboard_steps(run: Path, tag: str) -> list[int]:
-    """The steps of ``tag`` as TensorBoard shows them (what a resumed run logged again replaces the first)."""
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    (folder,) = (run / "tensorboard").iterdir()
-    events = EventAccumulator(str(folder))
-    events.Reload()
-    return [event.step for event in events.Scalars(tag)]
 
 
 # -- scene cache ------------------------------------------------------------------------------------
@@ -200,54 +85,6 @@ def test_cache_dir_with_a_tilde_is_in_the_home(monkeypatch, tmp_path):
 
 
 # -- interrupted runs -------------------------------------------------------------------------------
-
-
-def test_sigkill_while_a_checkpoint_is_written_resumes_without_duplicate_evaluations(tmp_path):
-    run = tmp_path / "run"
-    code, output = _signal_at(tmp_path, "save", 2, signal.SIGKILL, _train_argv(run))  # checkpoint 256, after eval 192
-    assert code == -signal.SIGKILL, output
-    assert _logged_steps(run) == [64, 128, 192]
-    assert [p.name for p in checkpoints_newest_first(run / "checkpoints")] == ["model_128.zip"]
-    assert main(_train_argv(run)) == 0  # resumes from step 128: evaluation 192 is done again, not twice
-    assert _logged_steps(run) == [64, 128, 192, 256, 320]
-    assert _tensorboard_steps(run, "eval/sr") == [64, 128, 192, 256, 320]  # the first 192 is hidden there too
-
-
-def test_sigint_during_an_evaluation_redoes_it_on_resume(tmp_path):
-    run = tmp_path / "run"
-    code, output = _signal_at(tmp_path, "evaluation", 2, signal.SIGINT, _train_argv(run, timesteps=256))
-    assert code == 130 and "Interrupted: saved" in output and "model_128.zip" in output, output
-    assert _logged_steps(run) == [64]
-    assert main(_train_argv(run, timesteps=256)) == 0
-    assert _logged_steps(run) == [64, 128, 192, 256]
-
-
-def test_sigkill_while_model_zip_is_written_leaves_the_checkpoints_in_charge(tmp_path, capsys):
-    run = tmp_path / "run"
-    code, output = _signal_at(tmp_path, "save", 3, signal.SIGKILL, _train_argv(run, timesteps=256))  # model.zip
-    assert code == -signal.SIGKILL, output
-    assert not (run / "model.zip").exists()
-    model, _, _ = load_run_model(run)
-    assert model.num_timesteps == 256
-    (run / "model.zip").write_bytes(
-        (run / "checkpoints" / "model_256.zip").read_bytes()[:500]
-    )  # as an old version left it
-    with pytest.warns(RuntimeWarning, match="Skipped .*model.zip.*loaded .*model_256.zip"):
-        assert load_run_model(run)[0].num_timesteps == 256
-    assert (
-        main(
-            ["evaluate", str(run), "--episodes", "1", "--repeats", "1", "--split", "val", "--out", str(tmp_path / "ev")]
-        )
-        == 0
-    )
-
-
-def test_sigint_during_imitation_says_what_happened(tmp_path):
-    run = tmp_path / "run"
-    code, output = _signal_at(tmp_path, "imitation", 1, signal.SIGINT, _train_argv(run, timesteps=64, imitation=2))
-    assert code == 130 and "Interrupted during imitation pre-training: kept nothing" in output, output
-    assert "same command again" in output and "Traceback" not in output
-    assert not (run / "imitation.zip").exists()
 
 
 def test_damaged_run_files_are_named(tmp_path, capsys):
@@ -366,38 +203,6 @@ def test_bad_env_arguments_are_refused_up_front(kwargs, message):
 # -- one writer per run folder, finished runs, settings checked first, stopped runs ----------------
 
 
-def test_a_second_writer_is_refused_at_once_and_the_first_finishes_whole(tmp_path, capsys):
-    run, marker = tmp_path / "run", tmp_path / "paused"
-    first = _paused_child(marker, "evaluation", 2, _train_argv(run, timesteps=256))  # holds the folder
-    try:
-        start = time.monotonic()
-        assert main(_train_argv(run, timesteps=192)) == 2
-        error = capsys.readouterr().err
-        assert time.monotonic() - start < 5
-        assert f"{run} is being written by another process (pid {first.pid} " in error and "--out" in error, error
-        assert error.count("\n") == 1
-        marker.unlink()  # the first goes on
-        output = first.communicate(timeout=240)[0]
-    finally:
-        first.kill()
-    assert first.returncode == 0, output
-    assert _logged_steps(run) == [64, 128, 192, 256]
-    assert load_run_model(run)[0].num_timesteps == 256 and read_settings(run).timesteps == 256
-    assert not (run / ".writer.lock").exists()
-
-
-def test_sigkill_at_the_last_checkpoint_keeps_the_final_evaluation(tmp_path):
-    run = tmp_path / "run"
-    code, output = _signal_at(tmp_path, "evaluation", 4, signal.SIGKILL, _train_argv(run, timesteps=256))
-    assert code == -signal.SIGKILL, output
-    assert (run / "checkpoints" / "model_256.zip").exists() and not (run / "model.zip").exists()
-    assert _logged_steps(run) == [64, 128, 192]
-    assert main(_train_argv(run, timesteps=256)) == 0  # the lock died with its holder
-    assert _logged_steps(run) == [64, 128, 192, 256]
-    assert _tensorboard_steps(run, "eval/sr") == [64, 128, 192, 256]
-    assert load_run_model(run)[0].num_timesteps == 256
-
-
 BAD_SETTINGS = [
     (["--env-kwarg", "reward=foo"], "Unknown reward 'foo'"),
     (["--env-kwarg", "iom_rows=0"], "iom_rows must be a positive integer"),
@@ -411,34 +216,34 @@ BAD_SETTINGS = [
 def test_a_refused_start_writes_nothing_and_the_fixed_command_runs(tmp_path, capsys):
     run = tmp_path / "run"
     for extra, message in BAD_SETTINGS:
-        assert main(_train_argv(run, timesteps=64) + extra) == 2, extra
+        assert main(train_argv(run, timesteps=64) + extra) == 2, extra
         error = capsys.readouterr().err
         assert message in error and error.count("\n") == 1 and "error:" in error, error
         assert "--env-kwarg" in error or "--policy-kwarg" in error
         assert not run.exists(), extra
-    assert main([*_train_argv(run, timesteps=64), "--conf-file", "nope.yml"]) == 2
+    assert main([*train_argv(run, timesteps=64), "--conf-file", "nope.yml"]) == 2
     assert "'nope.yml' not found" in capsys.readouterr().err and not run.exists()
     with pytest.raises(SystemExit):
-        main([*_train_argv(run, timesteps=64), "--seed", "99999999999"])
+        main([*train_argv(run, timesteps=64), "--seed", "99999999999"])
     assert "must be below 4294967296" in capsys.readouterr().err and not run.exists()
-    assert main(_train_argv(run, timesteps=64)) == 0
-    assert main([*_train_argv(run, timesteps=64), "--env-kwarg", "reward=sparse"]) == 2
+    assert main(train_argv(run, timesteps=64)) == 0
+    assert main([*train_argv(run, timesteps=64), "--env-kwarg", "reward=sparse"]) == 2
     assert "env_overrides is {} there, {'reward': 'sparse'} now" in capsys.readouterr().err
 
 
 def test_a_finished_run_is_never_trained_again(tmp_path, capsys):
     run = tmp_path / "run"
-    assert main(_train_argv(run, timesteps=128)) == 0
+    assert main(train_argv(run, timesteps=128)) == 0
     shutil.rmtree(run / "checkpoints")  # as the committed runs in results/ are kept
     before = {path.name: path.read_bytes() for path in run.iterdir() if path.is_file()}
     capsys.readouterr()
     for timesteps in (128, 64):  # the same command, and a shorter one
-        assert main(_train_argv(run, timesteps=timesteps)) == 0
+        assert main(train_argv(run, timesteps=timesteps)) == 0
         assert "holds a finished run (128 steps" in capsys.readouterr().out
     assert {path.name: path.read_bytes() for path in run.iterdir() if path.is_file()} == before
     assert not (run / "checkpoints").exists()
-    assert main(_train_argv(run, timesteps=192)) == 0  # longer: goes on from model.zip
-    assert _logged_steps(run) == [64, 128, 192] and load_run_model(run)[0].num_timesteps == 192
+    assert main(train_argv(run, timesteps=192)) == 0  # longer: goes on from model.zip
+    assert logged_steps(run) == [64, 128, 192] and load_run_model(run)[0].num_timesteps == 192
 
 
 @pytest.mark.skipif(not (REPOSITORY / "results" / "dagger" / "runs" / "full_seed1").is_dir(), reason="no results/")
@@ -453,46 +258,6 @@ def test_a_committed_run_rerun_with_its_settings_trains_nothing(tmp_path, capsys
     assert (run / "model.zip").read_bytes() == model and not (run / "checkpoints").exists()
 
 
-def test_dagger_killed_in_its_second_round_goes_on_from_the_first(tmp_path):
-    argv = lambda run: [  # noqa: E731
-        *_train_argv(run, timesteps=0, imitation=3),
-        *("--dagger-rounds", "3", "--dagger-episodes", "2", "--dagger-epochs", "1"),
-    ]
-    whole, cut = tmp_path / "whole", tmp_path / "cut"
-    assert main(argv(whole)) == 0
-    code, output = _signal_at(tmp_path, "dagger", 2, signal.SIGKILL, argv(cut))  # in round 2's training
-    assert code == -signal.SIGKILL, output
-    assert sorted(p.name for p in (cut / "imitation_points").iterdir()) == ["phase_0.pt", "phase_1.pt"]
-    code, output = _signal_at(tmp_path, "dagger", 1, signal.SIGTERM, argv(cut))  # round 2 again, stopped
-    assert code == 130 and "kept " in output and "phase_1.pt" in output and "Traceback" not in output, output
-    assert main(argv(cut)) == 0
-    assert not (cut / "imitation_points").exists()
-    assert _weights(cut / "imitation.zip") == _weights(whole / "imitation.zip")  # bit for bit
-    cut_log, whole_log = (json.loads((run / "imitation.json").read_text()) for run in (cut, whole))
-    assert cut_log == whole_log and len(cut_log["dagger_losses"]) == 3
-
-
-def _weights(path: Path) -> bytes:
-    with zipfile.ZipFile(path) as model:
-        return model.read("policy.pth")
-
-
-def test_sigterm_while_training_saves_a_checkpoint_as_ctrl_c_does(tmp_path):
-    run = tmp_path / "run"
-    code, output = _signal_at(tmp_path, "evaluation", 2, signal.SIGTERM, _train_argv(run, timesteps=256))
-    assert code == 130 and "Interrupted: saved" in output and "model_128.zip" in output, output
-    assert "Traceback" not in output
-
-
-def test_ctrl_c_during_train_evaluate_is_one_line(tmp_path):
-    run = tmp_path / "run"
-    code, output = _signal_at(
-        tmp_path, "report", 1, signal.SIGINT, [*_train_argv(run, timesteps=64), "--evaluate", "1"]
-    )
-    assert code == 130 and "interrupted" in output and "Traceback" not in output, output
-    assert (run / "model.zip").exists()
-
-
 # -- errors of the file system: one line naming the problem and the fix --------------------------
 
 
@@ -500,7 +265,7 @@ def test_out_that_cannot_be_a_folder_is_refused_before_anything_runs(tmp_path, c
     a_file = tmp_path / "file"
     a_file.write_text("x")
     for out in (a_file, a_file / "run"):
-        assert main(_train_argv(out, timesteps=64)) == 2
+        assert main(train_argv(out, timesteps=64)) == 2
         error = capsys.readouterr().err
         assert f"{a_file} is a file, not a folder; choose another --out" in error and error.count("\n") == 1
 
@@ -513,7 +278,7 @@ def test_a_folder_that_cannot_be_written_is_refused_before_the_work(tmp_path, mo
     start = time.monotonic()
     assert main(["evaluate", "oracle", "--episodes", "50", "--out", str(tmp_path / "ev")]) == 2
     assert time.monotonic() - start < 5  # before the evaluation, not after it
-    assert main(_train_argv(tmp_path / "run", timesteps=64)) == 2
+    assert main(train_argv(tmp_path / "run", timesteps=64)) == 2
     errors = capsys.readouterr().err.splitlines()
     assert len(errors) == 2 and all("Permission denied); choose another --out or make it writable" in e for e in errors)
 
@@ -525,7 +290,7 @@ def test_a_full_disk_is_one_line_naming_the_file(tmp_path):
 
     run = tmp_path / "run"
     result = subprocess.run(
-        [sys.executable, "-m", "iomnav_sb3.cli", *_train_argv(run, timesteps=128)],
+        [sys.executable, "-m", "iomnav_sb3.cli", *train_argv(run, timesteps=128)],
         cwd=REPOSITORY,
         capture_output=True,
         text=True,
