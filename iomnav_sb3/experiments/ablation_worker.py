@@ -117,20 +117,23 @@ def ablation_objective(settings: AblationSettings, study: optuna.Study):
     return objective
 
 
-def _awaiting_retry(trials: list[optuna.trial.FrozenTrial], jobs: list[AblationJob], max_retry: int) -> bool:
-    """Whether the latest trial of one of ``jobs`` was failed as stale and is about to be queued again
-    (failing it and queueing its retry are two storage calls: a worker must not stop in between)."""
+def _awaiting_retry(
+    trials: list[optuna.trial.FrozenTrial], jobs: list[AblationJob], max_retry: int
+) -> list[AblationJob]:
+    """Those of ``jobs`` whose latest trial was failed as stale and is about to be queued again (failing
+    it and queueing its retry are two storage calls, by whichever worker failed it)."""
     latest: dict[AblationJob, optuna.trial.FrozenTrial] = {}
     for trial in trials:
         job = _valid_job(trial)
         if job in jobs and (job not in latest or trial.number > latest[job].number):
             latest[job] = trial
-    return any(
-        t.state == TrialState.FAIL
+    return [
+        job
+        for job, t in latest.items()
+        if t.state == TrialState.FAIL
         and ERROR_ATTR not in t.user_attrs
         and len(t.system_attrs.get("retry_history", [])) < max_retry
-        for t in latest.values()
-    )
+    ]
 
 
 def take_over_dead_workers(study: optuna.Study, storage: StorageSettings, settings: AblationSettings) -> None:
@@ -170,8 +173,12 @@ def run_ablation_worker(settings: AblationSettings, rows: list[str], seeds: list
         awaiting = _awaiting_retry(trials, jobs, storage.max_retry)
         if awaiting and not ours:
             retry_wait_since = retry_wait_since or time.monotonic()
-            if time.monotonic() - retry_wait_since > storage.grace_period:  # its worker died in between
-                break
+            if time.monotonic() - retry_wait_since > storage.grace_period:
+                # the worker that failed them died in between, or is still waiting for the database to
+                # queue them: queue them here (a job queued twice runs once: the second trial is pruned)
+                enqueue_jobs(study, awaiting, settings)
+                retry_wait_since = None
+                continue
         if ours or awaiting:  # running in other workers (wait, in case one dies), or being queued again
             time.sleep(min(POLL_S, storage.heartbeat_interval))
             take_over_dead_workers(study, storage, settings)
