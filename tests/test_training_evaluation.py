@@ -1,10 +1,10 @@
 """The researcher's workflow: evaluation protocol, imitation, training with resume, CLI, plots."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import TINY, train_argv
 from stable_baselines3.common.callbacks import BaseCallback
 
 from iomnav_sb3.cli import main
@@ -22,8 +22,6 @@ from iomnav_sb3.training.imitation import (
     pretrain,
 )
 from iomnav_sb3.training.trainer import TrainSettings, train
-
-TINY = str(Path(__file__).parent / "configs" / "tiny.yml")
 
 
 class AlwaysDone:
@@ -109,34 +107,8 @@ def test_training_resumes_from_checkpoint_after_interrupt(tmp_path, monkeypatch)
 
 def test_cli_train_evaluate_plot(tmp_path, capsys):
     run = tmp_path / "run"
-    code = main(
-        [
-            "train",
-            "--conf-file",
-            TINY,
-            "--out",
-            str(run),
-            "--timesteps",
-            "128",
-            "--imitation-episodes",
-            "4",
-            "--imitation-epochs",
-            "1",
-            "--dagger-rounds",
-            "1",
-            "--dagger-episodes",
-            "2",
-            "--dagger-epochs",
-            "1",
-            "--eval-freq",
-            "64",
-            "--eval-episodes",
-            "1",
-            "--evaluate",
-            "1",
-            "--no-progress",
-        ]
-    )
+    dagger = ["--dagger-rounds", "1", "--dagger-episodes", "2", "--dagger-epochs", "1"]
+    code = main(train_argv(run, timesteps=128, imitation=4) + dagger + ["--evaluate", "1"])  # the last flag wins
     assert code == 0
     output = capsys.readouterr().out
     assert "| run | all |" in output and (run / "evaluation.json").exists() and (run / "imitation.zip").exists()
