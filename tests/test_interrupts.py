@@ -22,7 +22,7 @@ REPOSITORY = Path(__file__).resolve().parents[1]
 # save, imitation, a DAgger round's training, the evaluation of --evaluate) writes the marker file
 # and waits there until it is signalled or the marker is removed; a save first writes half its file.
 CHILD = r"""
-import os, sys, time
+import os, signal, sys, time
 from pathlib import Path
 from stable_baselines3.common.base_class import BaseAlgorithm
 import iomnav_sb3.evaluation.evaluator as evaluator
@@ -31,6 +31,7 @@ import iomnav_sb3.training.imitation as imitation
 import iomnav_sb3.training.trainer as trainer
 from iomnav_sb3.cli import main
 
+signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C as in a terminal, even when launched with it ignored
 marker, moment, count = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3])
 calls = 0
 
