@@ -82,7 +82,9 @@ def played(reference) -> dict[str, Any]:
 def test_committed_model_plays_the_reference_episodes(played, reference, part):
     assert len(played[part]) == len(reference[part])
     for index, (got, expected) in enumerate(zip(played[part], reference[part])):
-        assert got == expected, f"{part} episode {index} differs"
+        assert expected.keys() <= got.keys(), f"{part} episode {index} lacks {expected.keys() - got.keys()}"
+        # figures the episode metrics gained since the reference (derived from the same steps) are not compared
+        assert {key: got[key] for key in expected} == expected, f"{part} episode {index} differs"
 
 
 if __name__ == "__main__" and sys.argv[1:] == ["--write"]:

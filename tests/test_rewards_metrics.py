@@ -76,3 +76,19 @@ def test_metric_formulas_by_hand():
     assert summary["sr_long"] == 1.0 and summary["spl_long"] == 0.5 and summary["episodes_long"] == 1
     assert summary["collisions"] == pytest.approx(2.0)
     assert np.isnan(summarize([])["sr"])
+
+
+def test_a_done_one_action_early_is_counted_as_such():
+    env = corridor_env()
+    env.reset(seed=0, options={"start_state": state_at(env.scene, 0.25, 0.25, 180), "target": "Sink"})
+    while env.scene.optimal_length_from(env.state, env.target) > 2:  # the shortest path up to its last motion
+        env.step(env.optimal_action())
+    _, _, terminated, _, info = env.step(DONE)
+    early = info["episode_metrics"]
+    assert terminated and early["ending"] == "wrong_done" and early["actions_short"] == 1
+    env.reset(seed=0, options={"start_state": state_at(env.scene, 0.25, 0.25, 180), "target": "Sink"})
+    for _ in range(env.optimal_length):
+        info = env.step(env.optimal_action())[4]
+    assert info["episode_metrics"]["success"] and info["episode_metrics"]["actions_short"] == 0
+    summary = summarize([early, info["episode_metrics"]])
+    assert summary["ending_wrong_done"] == 0.5 and summary["wrong_done_one_action_short"] == 0.5

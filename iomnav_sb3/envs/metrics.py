@@ -7,6 +7,8 @@ from typing import Any
 
 import numpy as np
 
+from iomnav_sb3.envs.scene_graph import UNREACHABLE
+
 LONG_EPISODE = 5  # the "L >= 5" subset: optimal length at least this
 STUCK_WINDOW = 20  # steps before a timeout that tell how the agent was stuck
 ENDINGS = ("success", "wrong_done", "timeout_collision_loop", "timeout_spinning", "timeout_wandering")
@@ -24,6 +26,15 @@ def sae(success: bool, move_ahead_count: int, action_count: int) -> float:
     if not success or action_count == 0:
         return 0.0
     return move_ahead_count / action_count
+
+
+def actions_short(optimal_length_left: int) -> int:
+    """Motion actions a shortest path still needs, from where an episode ended, before its Done: 0 where the
+    target is visible, 1 for a Done one action too early; -1 where the target cannot be reached from there.
+
+    :param optimal_length_left: the optimal length (Done included) from the episode's last state.
+    """
+    return optimal_length_left - 1 if optimal_length_left != UNREACHABLE else -1
 
 
 def episode_ending(success: bool, truncated: bool, outcomes: list[str]) -> str:
@@ -45,7 +56,8 @@ def summarize(episodes: Iterable[Mapping[str, Any]]) -> dict[str, float]:
     """SR, SPL, SAE (in [0, 1]) over all episodes and over those with optimal length >= 5, plus
     collisions and episode count, from the ``episode_metrics`` dicts the environment reports; where the
     episodes carry them, the share of collisions that repeat one the IOM already holds
-    (``repeat_collision_share``) and the share of episodes per ending (``ending_<name>``)."""
+    (``repeat_collision_share``), the share of episodes per ending (``ending_<name>``) and of those that
+    ended in a Done one action too early (``wrong_done_one_action_short``)."""
     episodes = list(episodes)
     long = [e for e in episodes if e["optimal_length"] >= LONG_EPISODE]
     summary: dict[str, float] = {"episodes": float(len(episodes)), "episodes_long": float(len(long))}
@@ -60,4 +72,8 @@ def summarize(episodes: Iterable[Mapping[str, Any]]) -> dict[str, float]:
         )
         for ending in ENDINGS:
             summary[f"ending_{ending}"] = float(np.mean([e["ending"] == ending for e in episodes]))
+    if episodes and "actions_short" in episodes[0]:
+        summary["wrong_done_one_action_short"] = float(
+            np.mean([e["ending"] == "wrong_done" and e["actions_short"] == 1 for e in episodes])
+        )
     return summary

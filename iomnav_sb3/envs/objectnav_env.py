@@ -32,7 +32,7 @@ from iomnav_sb3.envs.memories import (
     TargetMemory,
     TurnMemory,
 )
-from iomnav_sb3.envs.metrics import episode_ending, sae, spl
+from iomnav_sb3.envs.metrics import actions_short, episode_ending, sae, spl
 from iomnav_sb3.envs.rewards import REWARDS, StepOutcome
 from iomnav_sb3.envs.scene_graph import Scene
 from iomnav_sb3.envs.scenes import APARTMENT, parse_scene, split_scenes
@@ -332,6 +332,7 @@ class ObjectNavEnv(gym.Env):
             "collisions": self.collisions,
             "repeat_collisions": self.repeat_collisions,
             "ending": episode_ending(success, truncated, self.outcomes),
+            "actions_short": actions_short(self.scene.optimal_length_from(self.state, self.target)),
             "move_aheads": self.move_aheads,
             "room_type": self.scene.room_type,
             "scene": self.scene.name,

@@ -26,6 +26,7 @@ METRIC_KEYS = (
     "seconds_per_episode",
     "repeat_collision_share",
     *(f"ending_{ending}" for ending in ENDINGS),
+    "wrong_done_one_action_short",
 )
 
 

@@ -205,6 +205,9 @@ def _check_lines(settings: AblationSettings, rows: list[str], seeds: list[int]) 
         timeouts = " / ".join(
             f"{100 * mean(f'ending_timeout_{kind}'):.1f}" for kind in ("collision_loop", "spinning", "wandering")
         )
+        wrong_done = f"{100 * mean('ending_wrong_done'):.1f}"
+        if all("wrong_done_one_action_short" in r["mean"] for r in reports):
+            wrong_done += f" ({100 * mean('wrong_done_one_action_short'):.1f} one action short)"
         sampled = f"{100 * mean('sr', 'sampled'):.2f} / {mean('collisions', 'sampled'):.2f}"
         zeroed = turns_zeroed = "—"
         if all("iom_zeroed" in r["checks"] for r in reports):
@@ -213,7 +216,7 @@ def _check_lines(settings: AblationSettings, rows: list[str], seeds: list[int]) 
             check = "turn_memory_zeroed"
             turns_zeroed = f"{100 * mean('sr', check):.2f} / {100 * mean('ending_timeout_spinning', check):.1f}"
         lines.append(
-            f"| {row} | {100 * mean('repeat_collision_share'):.1f} | {timeouts} | {100 * mean('ending_wrong_done'):.1f} "
+            f"| {row} | {100 * mean('repeat_collision_share'):.1f} | {timeouts} | {wrong_done} "
             f"| {sampled} | {zeroed} | {turns_zeroed} |"
         )
     return lines
