@@ -70,6 +70,17 @@ def share(text: str) -> float:
     return value
 
 
+def weight(text: str) -> float:
+    """An argparse type: a number in (0, 1]."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}") from None
+    if not 0.0 < value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1], got {value}")
+    return value
+
+
 POSITIVE = whole_number(1)
 SEED = whole_number(0, "seeds are non-negative", below=2**32)  # numpy's seeds
 DEVICES = ("cpu", "cuda", "auto")  # --device (trainer.check_device also takes cuda:N)
@@ -108,7 +119,11 @@ def _imitation(args: argparse.Namespace) -> Any:
             dagger_epochs=args.dagger_epochs or RECIPE.dagger_epochs,
         )
     return ImitationConfig(
-        episodes=args.imitation_episodes, epochs=args.imitation_epochs, exploration=args.exploration, **dagger
+        episodes=args.imitation_episodes,
+        epochs=args.imitation_epochs,
+        exploration=args.exploration,
+        done_weight=args.done_weight,
+        **dagger,
     )
 
 
@@ -161,6 +176,13 @@ def _add_training_arguments(parser: argparse.ArgumentParser) -> None:
         type=share,
         default=RECIPE.exploration,
         help="share of random motion actions in expert episodes, in [0, 1)",
+    )
+    parser.add_argument(
+        "--done-weight",
+        type=weight,
+        default=RECIPE.done_weight,
+        help="weight of the expert's Done labels in the imitation loss, in (0, 1]: below 1 the learner waits where "
+        "it cannot tell whether the target is visible yet",
     )
     parser.add_argument(
         "--dagger-rounds",

@@ -11,7 +11,7 @@ converted.
   folder's absolute path; both are dropped.
 * Imitation settings: ``run.json`` stored only the imitation fields its command set; it holds every
   field of ``ImitationConfig`` now, the others at the values those runs used (the defaults then, the
-  run's seed).
+  run's seed; ``done_weight``, added later, at 1: plain cross-entropy).
 * Extractor kwargs: ``obstacle_memory="iom", iom_encoding="paper"`` became ``obstacle_memory="iom_paper"``
   when the extractor's parts became registries.
 * Where the agent is on the IOM: the env's observation gained ``heading`` and ``iom_current`` (which the

@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from helpers import TINY, train_argv
 from stable_baselines3.common.callbacks import BaseCallback
 
@@ -72,6 +73,27 @@ def test_imitation_learns_expert_actions():
     losses = pretrain(model.policy, episodes, config)
     assert losses[-1] < 0.7 * losses[0]
     assert expert_accuracy(model.policy, episodes) > max(before, 0.5)
+
+
+def test_a_lower_done_weight_makes_the_learner_wait_where_done_is_due():
+    from sb3_contrib import RecurrentPPO
+
+    from iomnav_sb3.constants import DONE
+    from iomnav_sb3.policies import IOMLstmPolicy
+    from iomnav_sb3.training.imitation import _batch, _log_likelihood
+
+    env = ObjectNavEnv(scenes=["FloorPlan401"])
+    episodes = collect_expert_episodes(env, ImitationConfig(episodes=30, seed=3))
+    done_probability = {}
+    for done_weight in (1.0, 0.2):
+        model = RecurrentPPO(IOMLstmPolicy, env, seed=0, device="cpu")
+        pretrain(model.policy, episodes, ImitationConfig(epochs=6, learning_rate=3e-3, done_weight=done_weight))
+        sources, cells, labels, mask = _batch(episodes, model.policy)
+        with torch.no_grad():
+            log_prob = _log_likelihood(model.policy, sources, cells, torch.full_like(labels, DONE), mask, len(episodes))
+        done_steps = (labels == DONE) & (mask > 0)
+        done_probability[done_weight] = float(log_prob[done_steps].exp().mean())
+    assert done_probability[0.2] < 0.8 * done_probability[1.0]
 
 
 def test_training_resumes_from_checkpoint_after_interrupt(tmp_path, monkeypatch):
@@ -200,6 +222,6 @@ def test_dagger_adds_learner_episodes_and_fits_them():
 
 
 def test_imitation_settings_are_checked():
-    for bad in ({"dagger_rounds": -1}, {"dagger_episodes": 0}, {"dagger_epochs": 0}, {"bump": 1.0}):
+    for bad in ({"dagger_rounds": -1}, {"dagger_episodes": 0}, {"dagger_epochs": 0}, {"bump": 1.0}, {"done_weight": 0}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             ImitationConfig(**bad)

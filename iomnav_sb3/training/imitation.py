@@ -49,6 +49,9 @@ class ImitationConfig:
     :param dagger_rounds: rounds of learner episodes labelled by the expert after the first training (0: none).
     :param dagger_episodes: learner episodes collected per round.
     :param dagger_epochs: passes over all episodes so far after each round.
+    :param done_weight: weight of the Done labels in the loss, in (0, 1]. Below 1 the learner waits where
+        it cannot tell whether the target is visible yet (a Done too early fails the episode, one too late
+        costs a step); 1: plain cross-entropy.
     """
 
     episodes: int = 3000
@@ -61,12 +64,15 @@ class ImitationConfig:
     dagger_rounds: int = 0
     dagger_episodes: int = 1000
     dagger_epochs: int = 5
+    done_weight: float = 1.0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.exploration < 1.0:
             raise ValueError(f"exploration must be in [0, 1), got {self.exploration}.")
         if not 0.0 <= self.bump < 1.0:
             raise ValueError(f"bump must be in [0, 1), got {self.bump}.")
+        if not 0.0 < self.done_weight <= 1.0:
+            raise ValueError(f"done_weight must be in (0, 1], got {self.done_weight}.")
         if self.dagger_rounds < 0:
             raise ValueError(f"dagger_rounds must be at least 0, got {self.dagger_rounds}.")
         for name in ("episodes", "epochs", "batch_episodes", "dagger_episodes", "dagger_epochs"):
@@ -277,7 +283,8 @@ def pretrain(
             batch = [episodes[i] for i in order[start : start + config.batch_episodes]]
             sources, cells, labels, mask = _batch(batch, policy)
             log_prob = _log_likelihood(policy, sources, cells, labels, mask, len(batch))
-            loss = -(log_prob * mask).sum() / mask.sum()
+            weights = th.where(labels == DONE, config.done_weight, 1.0) * mask
+            loss = -(log_prob * weights).sum() / mask.sum()
             if isinstance(policy, TPNLstmPolicy):
                 loss = loss + _tpn_loss(policy, (sources, cells, labels, mask), len(batch))
             optimizer.zero_grad()
