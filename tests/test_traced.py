@@ -92,11 +92,16 @@ def test_a_traced_policy_is_freed_with_its_model():
     assert policy() is None
 
 
-def test_a_step_is_traced_after_its_eager_calls(model, monkeypatch):
+def test_a_step_is_traced_after_its_eager_calls_at_any_batch_size(model, monkeypatch):
     monkeypatch.setattr(traced, "TRACE_AFTER", 3)
-    obs = observations(model.env.envs[0].unwrapped, 2)
-    actions = [model.predict(obs, deterministic=True)[0] for _ in range(3)]
-    assert _TRACES[model.policy][("_decision_step", 2)] == 3  # eager so far
-    actions.append(model.predict(obs, deterministic=True)[0])
-    assert isinstance(_TRACES[model.policy][("_decision_step", 2)], traced.TracedStep)
-    assert all((each == actions[0]).all() for each in actions)
+    obs = observations(model.env.envs[0].unwrapped, 3)
+    pair = {key: value[:2] for key, value in obs.items()}
+    actions = [model.predict(pair, deterministic=True)[0] for _ in range(2)]
+    single = model.predict({key: value[:1] for key, value in obs.items()}, deterministic=True)[0]
+    traces = _TRACES[model.policy]
+    assert traces["_decision_step"] == 3 and ("_decision_step", 2) not in traces  # eager so far, both sizes
+    actions.append(model.predict(pair, deterministic=True)[0])
+    assert isinstance(traces["_decision_step", 2], traced.TracedStep) and ("_decision_step", 1) not in traces
+    assert all((each == actions[0]).all() for each in actions) and single == actions[0][0]
+    model.predict(obs, deterministic=True)  # a new batch size: recorded at its first call
+    assert isinstance(traces["_decision_step", 3], traced.TracedStep) and traces["_decision_step"] == 3

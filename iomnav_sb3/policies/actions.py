@@ -5,14 +5,14 @@ from __future__ import annotations
 
 import torch as th
 
-from iomnav_sb3.policies.layers import log_softmax, softmax
+from iomnav_sb3.policies.layers import finite, log_softmax, softmax
 
 
 def draw_categorical(logits: th.Tensor, deterministic: bool) -> th.Tensor:
     """Actions (B,) for ``logits`` (B, n): the most likely action, or ``multinomial``'s one-sample draw,
     argmax(p / q) with q ~ Exp(1), made here without its checks of the probabilities (most of the cost at
     rollout batch sizes), so the same random state gives the same actions. Non-finite logits raise."""
-    if not th.isfinite(logits.sum()):  # one reduction: cheaper than isfinite(logits).all()
+    if not finite(logits):
         raise ValueError("The action logits hold NaN or infinite values: the policy's parameters have diverged.")
     if deterministic:
         return logits.argmax(-1)

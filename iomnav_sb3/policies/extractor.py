@@ -18,6 +18,7 @@ from iomnav_sb3.checks import CONVERSION, OlderRunFormatError, check_choice
 from iomnav_sb3.policies.grid_map import GridMapEncoder
 from iomnav_sb3.policies.image import ImageEncoder
 from iomnav_sb3.policies.iom import EgocentricIOMEncoder, IOMEncoder
+from iomnav_sb3.policies.layers import finite
 from iomnav_sb3.policies.mean_memory import MeanMemory
 from iomnav_sb3.policies.ntma import NTMA
 from iomnav_sb3.policies.objects import ObjectAttention
@@ -123,7 +124,7 @@ class IOMNavExtractor(BaseFeaturesExtractor):
 
     def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:
         features = th.relu(self.fuse(th.cat([part.read(observations) for part in self.parts], -1)))
-        if not th.isfinite(features.sum()):  # one reduction on the way; the search only on the error path
+        if not finite(features):  # the search for the cause only on the error path
             raise ValueError(_non_finite_message(observations))
         return features
 

@@ -16,7 +16,7 @@ RELATIVE_MEMORY_SIZE = 11  # bbox (4), confidence, dx, dz, sin/cos dyaw, sin/cos
 
 def relative_iom(iom: th.Tensor, pose: th.Tensor) -> th.Tensor:
     """IOM rows with positions relative to the current position."""
-    return th.cat((iom[..., IOM_CODES], iom[..., IOM_POSITION] - pose[:, None, :2]), -1)
+    return th.cat((iom[..., IOM_CODES], iom[..., IOM_POSITION] - pose[..., None, :2]), -1)
 
 
 def relative_memory(rows: th.Tensor, poses: th.Tensor) -> th.Tensor:

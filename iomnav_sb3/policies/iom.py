@@ -25,7 +25,9 @@ from iomnav_sb3.policies import geometry
 from iomnav_sb3.policies.layers import softmax
 from iomnav_sb3.policies.parts import IOM_KEYS, ExtractorPart
 
-_MASKED_SCORE = 1e9  # subtracted from the scores of empty rows: finite, so an empty map stays NaN-free
+# subtracted from the scores of empty rows: finite, so an empty map stays NaN-free; a float32 exactly, so
+# th.add(scores, mask - 1, alpha=_MASKED_SCORE) is scores + (mask - 1) * _MASKED_SCORE in one operation
+_MASKED_SCORE = 1e9
 EGOCENTRIC_IOM_KEYS = (*IOM_KEYS, "heading", "iom_current")  # what the egocentric encoder reads
 
 
@@ -83,7 +85,7 @@ class EgocentricIOMEncoder(ExtractorPart):
     ) -> th.Tensor:
         codes, offsets = egocentric_rows(iom, pose, heading)
         embedded = th.relu(self.row_layer(th.cat((codes, offsets), -1)))  # (B, e, embed_dim)
-        scores = self.score(embedded)[..., 0] + (mask - 1.0) * _MASKED_SCORE  # mask: 0 or 1
+        scores = th.add(self.score(embedded)[..., 0], mask - 1.0, alpha=_MASKED_SCORE)  # mask: 0 or 1 (exact)
         weights = softmax(scores, -1) * mask  # an empty map: zeros
         pooled = (weights[..., None] * embedded).sum(1)
         return th.cat((pooled, (current[..., None] * codes).sum(1)), -1)
@@ -94,10 +96,10 @@ def egocentric_rows(iom: th.Tensor, pose: th.Tensor, heading: th.Tensor) -> tupl
     45 degrees clockwise from the agent's (``heading``, one-hot (B, 8)), and (forward, lateral) offsets
     (B, e, 2) of each row's cell; forward is (sin yaw, cos yaw) in (x, z) (yaw 0 faces +z, yaw 90 faces +x).
     """
-    yaw = pose[:, 2:3]  # (B, 1)
+    yaw = pose[..., 2:3]  # (B, 1); ``...`` where ``:`` would add a slice to a traced step
     index = heading.argmax(-1, keepdim=True)  # (B, 1)
     order = (index + th.arange(NUM_HEADINGS, device=iom.device)) % NUM_HEADINGS  # (B, 8)
-    codes = iom[..., IOM_CODES].gather(-1, order[:, None, :].expand(-1, iom.shape[1], -1))
+    codes = iom[..., IOM_CODES].gather(-1, order.unsqueeze(1).expand(-1, iom.shape[1], -1))
     sin, cos = th.sin(yaw), th.cos(yaw)
     rotation = th.cat((sin, cos, cos, -sin), -1).view(-1, 2, 2)  # (dx, dz) @ rotation = (forward, lateral)
-    return codes, th.bmm(iom[..., IOM_POSITION] - pose[:, None, :2], rotation)  # lateral: positive to the right
+    return codes, th.bmm(iom[..., IOM_POSITION] - pose[..., None, :2], rotation)  # lateral: positive to the right

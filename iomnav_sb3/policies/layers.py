@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch as th
 from torch import nn
 
@@ -25,6 +27,12 @@ def log_softmax(inputs: th.Tensor) -> th.Tensor:
     return th.log_softmax(inputs, dim=-1)
 
 
+def finite(inputs: th.Tensor) -> bool:
+    """Whether ``inputs`` holds no NaN or infinity, by one reduction (a sum that overflows counts as not
+    finite): ``math.isfinite`` of the sum's value costs a quarter of ``bool(th.isfinite(sum))`` here."""
+    return math.isfinite(inputs.sum().item())
+
+
 def _short_axis_on_cpu(inputs: th.Tensor, dim: int) -> bool:
     return inputs.shape[dim] < _SHORT_AXIS and inputs.ndim > 1 and inputs.device.type == "cpu"
 
@@ -41,6 +49,8 @@ def lstm_step(
         hidden.append(h)
         cell.append(c)
         inputs = h
+    if len(hidden) == 1:  # a view of the one layer's states (stack would copy them: one operation each)
+        return inputs, (hidden[0].unsqueeze(0), cell[0].unsqueeze(0))
     return inputs, (th.stack(hidden), th.stack(cell))
 
 

@@ -52,5 +52,5 @@ class HeadingFeatures(ExtractorPart):
         self.out_dim = 2
 
     def forward(self, pose: th.Tensor) -> th.Tensor:
-        yaw = pose[:, 2:3]
+        yaw = pose[..., 2:3]
         return th.cat((th.sin(yaw), th.cos(yaw)), -1)

@@ -24,5 +24,5 @@ class TargetEmbedding(nn.Module):
         self.out = nn.Linear(hidden_dim, out_dim)
 
     def forward(self, memory: th.Tensor, pose: th.Tensor, mask: th.Tensor | None = None) -> th.Tensor:
-        rows = th.relu(self.out(th.relu(self.hidden(relative_memory(memory, pose[:, None])))))
+        rows = th.relu(self.out(th.relu(self.hidden(relative_memory(memory, pose.unsqueeze(1))))))
         return rows if mask is None else rows * mask[..., None]

@@ -6,9 +6,10 @@ time is Python and dispatch around them; the trace dispatches the same operation
 (measured on 2 shared CPU cores: ``predict`` at batch 1 about 2x faster). The step is recorded as a function
 whose first input is the list of the module's parameters and buffers (the tracer maps each tensor it meets
 in that list to the input, not to a constant), not as a traced copy of the module tree: recording takes
-~25 ms instead of ~150-300 ms. A step is recorded after :data:`TRACE_AFTER` eager calls with that method
-and batch size (a recording costs about as much as 40 of them, and every traced call saves 0.6-0.8 ms),
-then runs as recorded; after :data:`OPTIMIZE_AFTER` traced calls TorchScript's profiling executor takes
+~25 ms instead of ~150-300 ms. A method's first :data:`TRACE_AFTER` calls, at any batch size, are eager (a
+recording costs about as much as 40 of them, and every traced call saves 0.5-0.8 ms); after them each batch
+size's trace is recorded at its first call (a step called that often at one batch size, by a rollout, an
+evaluation or ``predict``, is called often at the others too), then runs as recorded; after :data:`OPTIMIZE_AFTER` traced calls TorchScript's profiling executor takes
 over, whose first two runs cost ~65 ms and which runs the step 5-9% faster after them (measured at batch
 1-16), so short runs (an evaluation of a few hundred episodes) never pay for it. Every call passes the
 tensors the module held when it was recorded, so optimizer steps and ``load_state_dict`` (both in place)
@@ -34,7 +35,7 @@ from typing import Any
 import torch as th
 from torch import nn
 
-TRACE_AFTER = 50  # eager calls of a (method, batch size) before its trace is recorded
+TRACE_AFTER = 50  # eager calls of a method (all batch sizes together) before its traces are recorded
 OPTIMIZE_AFTER = 1000  # calls of a trace run as recorded before the optimising executor runs it
 
 
@@ -67,18 +68,21 @@ class TracedStep:
         return self.trace(self.tensors, *inputs)
 
 
-# per module: (method, batch size) -> its trace, or the count of its eager calls so far
-_TRACES: weakref.WeakKeyDictionary[nn.Module, dict[tuple[str, int], TracedStep | int]] = weakref.WeakKeyDictionary()
+# per module: (method, batch size) -> its trace; method -> the count of its eager calls so far
+_TRACES: weakref.WeakKeyDictionary[nn.Module, dict[tuple[str, int] | str, TracedStep | int]] = (
+    weakref.WeakKeyDictionary()
+)
 
 
 def traced_call(module: nn.Module, name: str, batch: int, *inputs: Any) -> Any:
-    """``module.<name>(*inputs)`` (tensors, tuples and dicts of tensors): eagerly for the first
-    :data:`TRACE_AFTER` calls with this ``batch`` size, then by its :class:`TracedStep`."""
+    """``module.<name>(*inputs)`` (tensors, tuples and dicts of tensors): eagerly for the method's first
+    :data:`TRACE_AFTER` calls (any ``batch`` size), then by the :class:`TracedStep` of this ``batch`` size."""
     traces = _TRACES.setdefault(module, {})
-    trace = traces.get((name, batch), 0)
-    if isinstance(trace, int):
-        if trace < TRACE_AFTER:
-            traces[name, batch] = trace + 1
+    trace = traces.get((name, batch))
+    if trace is None:
+        eager_calls = traces.get(name, 0)
+        if eager_calls < TRACE_AFTER:
+            traces[name] = eager_calls + 1
             return getattr(module, name)(*inputs)
         trace = traces[name, batch] = TracedStep(module, name, inputs)
     return trace(*inputs)
