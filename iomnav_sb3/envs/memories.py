@@ -193,6 +193,14 @@ TURN_MEMORY_SIZE = (
 )  # headings faced here (agent frame), turns here, steps and bumps since a move, visits
 TURN_MEMORY_SCALES = (8.0, 8.0, 8.0, 4.0)  # counts are divided by these ...
 TURN_MEMORY_CAP = 4.0  # ... and capped here (32 turns, steps or bumps, 16 visits)
+# [faced heading bits, current heading] -> the 8 flags of the headings 0..7 turns of RotateRight from it
+_FACED_AHEAD = np.array(
+    [
+        [[(bits >> ((heading + k) % NUM_HEADINGS)) & 1 for k in range(NUM_HEADINGS)] for heading in range(NUM_HEADINGS)]
+        for bits in range(1 << NUM_HEADINGS)
+    ],
+    dtype=np.float32,
+)
 
 
 class TurnMemory:
@@ -224,10 +232,9 @@ class TurnMemory:
 
     def _face(self, cell: list[int], heading: int) -> None:
         cell[0] |= 1 << heading
-        ahead = [(cell[0] >> ((heading + k) % NUM_HEADINGS)) & 1 for k in range(NUM_HEADINGS)]
-        counts = np.array((cell[1], *self._since_move, cell[2]), dtype=np.float32) / TURN_MEMORY_SCALES
-        self.features[:NUM_HEADINGS] = ahead
-        self.features[NUM_HEADINGS:] = np.minimum(counts, TURN_MEMORY_CAP)
+        self.features[:NUM_HEADINGS] = _FACED_AHEAD[cell[0], heading]
+        counts = (cell[1], *self._since_move, cell[2])  # exact ratios: Python floats round as numpy's did
+        self.features[NUM_HEADINGS:] = [min(n / s, TURN_MEMORY_CAP) for n, s in zip(counts, TURN_MEMORY_SCALES)]
 
     def record(self, x: float, z: float, heading: int, moved: bool, collided: bool, turned: bool) -> None:
         """Apply a step that left the agent at (x, z) facing world ``heading``.
