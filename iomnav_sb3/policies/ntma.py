@@ -9,7 +9,7 @@ import torch as th
 from gymnasium import spaces
 from torch import nn
 
-from iomnav_sb3.policies.layers import ReluMLP
+from iomnav_sb3.policies.layers import ONE, ReluMLP
 from iomnav_sb3.policies.parts import TARGET_MEMORY_KEYS, ExtractorPart
 from iomnav_sb3.policies.target_embedding import TargetEmbedding
 
@@ -58,7 +58,7 @@ class NTMA(ExtractorPart):
         if dim % heads:
             raise ValueError(f"dim ({dim}) must be a multiple of heads ({heads}).")
         self.out_dim, self.heads = dim, heads
-        self.scale = 1.0 / math.sqrt(dim // heads)
+        self.scale = th.tensor(1.0 / math.sqrt(dim // heads))  # a float32 tensor, as layers.ONE (the same products)
         self.memory = TargetEmbedding(dim)
         self.semantic = ReluMLP(num_categories, semantic_dim, semantic_dim)  # g -> p
         self.query_net = ReluMLP(semantic_dim + pose_size, semantic_dim, dim)  # P = [p, l_t] -> P-hat
@@ -96,7 +96,7 @@ class NTMA(ExtractorPart):
         t_hat = self.memory(memory, pose)  # (B, tau, dim); empty rows are weighted 0 below
         p_hat = self.query_net(th.cat((self.semantic(goal), pose), -1))
         scores = self._query_in_memory_space(p_hat) @ t_hat.transpose(1, 2)  # (B, heads, tau)
-        heads = th.softmax(th.add(scores, (mask - 1.0).unsqueeze(1), alpha=_MASKED_SCORE), -1)  # mask: 0 or 1 (exact)
+        heads = th.softmax(th.add(scores, (mask - ONE).unsqueeze(1), alpha=_MASKED_SCORE), -1)  # mask: 0 or 1 (exact)
         if self.training:  # (evaluation mode's dropout is the identity, but one more operation in a traced step)
             heads = self.dropout(heads)
         # cat(h_i) W^O: (B, tau), zero on empty rows (where a head is non-zero only if the memory is empty)

@@ -17,7 +17,7 @@ from torch import nn
 from iomnav_sb3.policies.actions import categorical_actions, categorical_log_prob_entropy, draw_categorical
 from iomnav_sb3.policies.extractor import IOMNavExtractor
 from iomnav_sb3.policies.inference import FastPredictMixin
-from iomnav_sb3.policies.layers import finite, lstm_step
+from iomnav_sb3.policies.layers import ONE, finite, lstm_step
 from iomnav_sb3.policies.sequences import SequenceBatch
 from iomnav_sb3.policies.traced import traced_call
 
@@ -225,7 +225,7 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
         starts = episode_starts.reshape((n_seq, -1))
         if starts.shape[1] > 1 and starts[:, 1:].any():
             return RecurrentMultiInputActorCriticPolicy._process_sequence(features, lstm_states, episode_starts, lstm)
-        keep = (1.0 - starts[..., :1]).view(1, n_seq, 1)
+        keep = (ONE - starts[..., :1]).view(1, n_seq, 1)
         lstm_states = (keep * lstm_states[0], keep * lstm_states[1])
         if starts.shape[1] == 1 and lstm.proj_size == 0 and lstm.dropout == 0:
             return lstm_step(features, lstm_states, lstm)
