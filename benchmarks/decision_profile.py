@@ -1,7 +1,7 @@
 """Where a batch-1 decision's time goes: the traced step against the ``predict`` call around it.
 
 For the committed model results/dagger/runs/full_seed0 (one torch thread), after 1,100 warm-up calls (the
-step traced, then optimised: policies/traced.py), on the observations of one episode recorded beforehand:
+step traced after 50: policies/traced.py), on the observations of one episode recorded beforehand:
 
 * ``predict``: ms per call, observations to tensors, the trace, the action and states back to arrays;
 * the trace alone: ms per call of the traced step on the same inputs, already tensors;

@@ -14,9 +14,10 @@ def inference_latency_ms(model: Any, env: gym.Env, episodes: int = 5, warmup: in
     """Median and best over ``episodes`` of the mean wall time of one ``predict`` call (batch 1,
     deterministic, recurrent state carried) on an episode's observations, recorded beforehand so that
     only ``predict`` is timed; episode ``i`` is reset with seed ``i``. First ``warmup`` calls on one
-    observation: a long-running agent's steady state (IOMLstmPolicy's step is traced, then optimised,
-    within 1,100 calls: policies/traced.py). The model is shown the keys of its own observation space, as
-    the evaluator shows it (a model saved before the env gained a key reads without it)."""
+    observation: a long-running agent's steady state (IOMLstmPolicy's step is traced after 50 calls,
+    policies/traced.py; 1,100 for the older trees, whose traces switched to TorchScript's optimiser after
+    1,000 calls). The model is shown the keys of its own observation space, as the evaluator shows it (a
+    model saved before the env gained a key reads without it)."""
     keys = list(getattr(model.observation_space, "spaces", ()))
 
     def shown(obs: Any) -> Any:

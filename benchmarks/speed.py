@@ -40,7 +40,7 @@ HIGHER_IS_BETTER = {"imitation"}
 NO_RATIO = {"startup"}  # nothing to record in the baseline where it has no traces
 UNITS = {
     "inference": "ms per decision (batch 1, median over 10 episodes, after 1,100 calls)",
-    "startup": "s the batch-1 trace adds, once per process (recording, then the optimiser's first runs)",
+    "startup": "s the batch-1 trace adds, once per process (the recording call and the two after it)",
     "evaluation": "s per episode (200 test episodes)",
     "imitation": "episodes/s (one epoch over 1,000 expert episodes)",
     "dagger": "s per DAgger round (300 learner episodes, 2 epochs over 1,300)",
@@ -94,26 +94,20 @@ def model_keys(model: Any, episodes: list[tuple[dict[str, Any], Any]]) -> list[t
 
 
 def trace_startup_seconds(model: Any, env: Any) -> float:
-    """Seconds the batch-1 trace adds to ``predict`` calls: the call that records it and the first calls of
-    the optimising executor, each over the median call of its phase (this tree's ``policies/traced.py``)."""
+    """Seconds the batch-1 trace adds to ``predict`` calls: the call that records it and the two after it, over
+    the median traced call (this tree's ``policies/traced.py``)."""
     import numpy as np
 
-    from iomnav_sb3.policies.traced import OPTIMIZE_AFTER, TRACE_AFTER
+    from iomnav_sb3.policies.traced import TRACE_AFTER
 
     obs, _ = env.reset(seed=0)
     seconds = []
-    for _ in range(TRACE_AFTER + OPTIMIZE_AFTER + 200):
+    for _ in range(TRACE_AFTER + 200):
         begin = time.perf_counter()
         model.predict(obs, episode_start=np.ones(1, bool), deterministic=True)
         seconds.append(time.perf_counter() - begin)
-    recorded, optimised = TRACE_AFTER, TRACE_AFTER + OPTIMIZE_AFTER
-    as_recorded, by_optimiser = np.median(seconds[recorded + 10 : optimised]), np.median(seconds[optimised + 10 :])
-    return float(
-        np.sum(seconds[recorded : recorded + 3])
-        - 3 * as_recorded
-        + np.sum(seconds[optimised : optimised + 3])
-        - 3 * by_optimiser
-    )
+    first = TRACE_AFTER
+    return float(np.sum(seconds[first : first + 3]) - 3 * np.median(seconds[first + 10 :]))
 
 
 def headline_seconds(out: Path) -> float:
@@ -195,14 +189,14 @@ def main() -> None:
                 if figure not in NO_RATIO:
                     values[args.baseline].append(run_worker(figure, baseline))
             ours, theirs = (statistics.median(v) if v else float("nan") for v in values.values())
-            rounds = ", ".join(f"{v:.4g}" for v in values["this tree"])
+            rounds, their_rounds = (", ".join(f"{v:.4g}" for v in each) for each in values.values())
             if figure in NO_RATIO:
                 print(f"{figure}: {ours:.4g} here ({UNITS[figure]}; rounds {rounds})", flush=True)
                 continue
             gain = ours / theirs if figure in HIGHER_IS_BETTER else theirs / ours
             print(
                 f"{figure}: {ours:.4g} here, {theirs:.4g} at {args.baseline} ({UNITS[figure]}): {gain:.2f}x "
-                f"(rounds here {rounds})",
+                f"(rounds here {rounds}; at {args.baseline} {their_rounds})",
                 flush=True,
             )
 

@@ -7,8 +7,7 @@ comes from the smaller architecture).
 
 Every model trains on the same env with the same n_envs / n_steps / batch_size / n_epochs; each is timed
 over whole rollouts (collection + update) after a warm-up rollout per thread count (for IOMLstmPolicy, as many as
-its rollout steps take to be traced and optimised, ``policies/traced.py``: what any training past its first
-9 rollouts runs),
+its rollout steps take to be traced, ``policies/traced.py``: what any training past its first rollout runs),
 with the env's scenes compiled beforehand. Ours uses the FastSequenceBuffer callback, as zoo_configs/ppo_lstm.yml does, and the VecEnv
 ``iomnav train`` steps its envs with (InProcessVecEnv: SB3's DummyVecEnv without its deep copies); the
 others SB3's DummyVecEnv. The models take
@@ -47,7 +46,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 import iomnav_sb3  # noqa: F401  (registers the envs)
 from iomnav_sb3.constants import DONE, ROTATE_RIGHT
 from iomnav_sb3.policies import FastSequenceBuffer, IOMLstmPolicy, IOMMultiInputPolicy, IOMNavExtractor
-from iomnav_sb3.policies.traced import OPTIMIZE_AFTER, TRACE_AFTER
+from iomnav_sb3.policies.traced import TRACE_AFTER
 from iomnav_sb3.training.vec_env import InProcessVecEnv
 
 # sb3-contrib's policy built as IOMLstmPolicy's defaults build it
@@ -116,7 +115,7 @@ def main() -> None:
     for threads in args.threads:  # warm-up rollouts per model and thread count
         th.set_num_threads(threads)
         for name, (_, policy, _, callback, _) in runs.items():
-            traced_after = -(-(TRACE_AFTER + OPTIMIZE_AFTER + 2) // args.n_steps) if policy is IOMLstmPolicy else 0
+            traced_after = -(-(TRACE_AFTER + 2) // args.n_steps) if policy is IOMLstmPolicy else 0
             for _ in range(1 + traced_after):
                 rollout_seconds(models[name], callback)
     seconds: dict[tuple[int, str], list[float]] = {(threads, name): [] for threads in args.threads for name in runs}

@@ -39,8 +39,7 @@ def _digest(episodes: list[tuple[dict[str, np.ndarray], np.ndarray]], keys: list
 
 def played_episodes(keys: list[str] | None = None) -> dict[str, Any]:
     """What the committed model does on a short evaluation and a DAgger collection (its steps traced from
-    the first, run as recorded for 40 calls, then by the optimising executor: traced steps must play what
-    eager ones played), and the expert's episodes.
+    the first call: traced steps must play what eager ones played), and the expert's episodes.
 
     :param keys: the observation keys the hashes cover: the reference's (keys the env and the model gained
         since, derived from these, are not hashed); None: the model's.
@@ -54,7 +53,7 @@ def played_episodes(keys: list[str] | None = None) -> dict[str, Any]:
     from iomnav_sb3.training.trainer import load_run_model
 
     model, env_kwargs, _ = load_run_model(MODEL)
-    with mock.patch.object(traced, "TRACE_AFTER", 0), mock.patch.object(traced, "OPTIMIZE_AFTER", 40):
+    with mock.patch.object(traced, "TRACE_AFTER", 0):
         report = evaluate(lambda: ModelAgent(model), per_room_type=PER_ROOM_TYPE, repeats=1, env_kwargs=env_kwargs)
         learner_envs = [ObjectNavEnv(**env_kwargs) for _ in range(4)]
         learner = collect_learner_episodes(model.policy, learner_envs, LEARNER_EPISODES, seed=123)

@@ -15,11 +15,10 @@ from iomnav_sb3.policies import IOMLstmPolicy, traced
 from iomnav_sb3.policies.traced import _TRACES
 
 
-@pytest.fixture(autouse=True, params=["as recorded", "optimised"])
-def trace_at_once(monkeypatch, request):
-    """Traced from the first call; run as recorded, or by the optimising executor from its first call."""
+@pytest.fixture(autouse=True)
+def trace_at_once(monkeypatch):
+    """Traced from the first call."""
     monkeypatch.setattr(traced, "TRACE_AFTER", 0)
-    monkeypatch.setattr(traced, "OPTIMIZE_AFTER", 0 if request.param == "optimised" else 10**9)
 
 
 @pytest.fixture()

@@ -12,9 +12,8 @@ from torch import nn
 # across the others. Measured here, forward + backward: (256, 4, 3) 137 -> 59 us, (1200, 5) 227 -> 81 us.
 _SHORT_AXIS = 16
 # 1 as a float32 tensor, for the constants of a traced step's arithmetic: a Python float there is recorded as
-# a float64 constant that every call of the trace as recorded casts to float32 (four more operations each;
-# the optimising executor turns either constant into a scalar and casts it again); a 0-dim tensor also
-# combines with tensors on any device. The same values as with the Python float.
+# a float64 constant that every call of the trace casts to float32 (four more operations each); a 0-dim tensor
+# also combines with tensors on any device. The same values as with the Python float.
 ONE = th.tensor(1.0)
 
 

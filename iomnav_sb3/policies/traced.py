@@ -9,11 +9,11 @@ in that list to the input, not to a constant), not as a traced copy of the modul
 ~25 ms instead of ~150-300 ms. A method's first :data:`TRACE_AFTER` calls, at any batch size, are eager (a
 recording costs about as much as 40 of them, and every traced call saves 0.5-0.8 ms); after them each batch
 size's trace is recorded at its first call (a step called that often at one batch size, by a rollout, an
-evaluation or ``predict``, is called often at the others too), then runs as recorded; after :data:`OPTIMIZE_AFTER` traced calls TorchScript's profiling executor takes
-over, whose first two runs cost ~65 ms and which runs the step 5-9% faster after them (measured at batch
-1-16), so short runs (an evaluation of a few hundred episodes) never pay for it. Every call passes the
-tensors the module held when it was recorded, so optimizer steps and ``load_state_dict`` (both in place)
-reach it.
+evaluation or ``predict``, is called often at the others too), then always runs as recorded: TorchScript's
+optimising (profiling) executor ran these steps no faster (decision steps at batch 1 and 16, rollout steps
+at batch 8: 1.00 of the recorded run's time, median of 30 paired rounds) and its first two runs cost
+~65 ms. Every call passes the tensors the module held when it was recorded, so optimizer steps and
+``load_state_dict`` (both in place) reach it.
 
 A trace holds one path through the code, so a traced method must take only branches fixed by its inputs'
 shapes and the policy's configuration: the callers trace forward-only steps of one row per sequence, where
@@ -36,7 +36,6 @@ import torch as th
 from torch import nn
 
 TRACE_AFTER = 50  # eager calls of a method (all batch sizes together) before its traces are recorded
-OPTIMIZE_AFTER = 1000  # calls of a trace run as recorded before the optimising executor runs it
 
 
 class TracedStep:
@@ -49,7 +48,7 @@ class TracedStep:
     """
 
     def __init__(self, module: nn.Module, name: str, inputs: tuple[Any, ...]) -> None:
-        self.tensors, self.calls = [*module.parameters(), *module.buffers()], 0
+        self.tensors = [*module.parameters(), *module.buffers()]
         method = weakref.WeakMethod(getattr(module, name))  # the trace keeps ``step``: it must not keep the module
 
         def step(tensors: list[th.Tensor], *step_inputs: Any) -> Any:  # tensors: the inputs the method reads
@@ -61,11 +60,8 @@ class TracedStep:
             self.trace = th.jit.trace(step, (self.tensors, *inputs), check_trace=False, strict=False)
 
     def __call__(self, *inputs: Any) -> Any:
-        if self.calls < OPTIMIZE_AFTER:
-            self.calls += 1
-            with th.jit.optimized_execution(False):
-                return self.trace(self.tensors, *inputs)
-        return self.trace(self.tensors, *inputs)
+        with th.jit.optimized_execution(False):  # as recorded (see the module's docstring)
+            return self.trace(self.tensors, *inputs)
 
 
 # per module: (method, batch size) -> its trace; method -> the count of its eager calls so far
