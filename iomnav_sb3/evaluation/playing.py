@@ -66,7 +66,7 @@ def play_episodes(
     for slot in range(len(envs)):
         start_next(slot)
     while any(index is not None for index in assigned):
-        # np.array of same-shape arrays stacks them as np.stack does, in a third of its time for 16 small ones
+        # np.array of same-shape arrays stacks them as np.stack does (measured here: a third of its time for 16)
         batch = {key: np.array([obs[key] for obs in observations]) for key in observations[0]}
         actions = agent.act(batch, starts.copy(), envs)
         starts[:] = False

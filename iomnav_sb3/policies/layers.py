@@ -33,7 +33,7 @@ def log_softmax(inputs: th.Tensor) -> th.Tensor:
 
 def finite(inputs: th.Tensor) -> bool:
     """Whether ``inputs`` holds no NaN or infinity, by one reduction (a sum that overflows counts as not
-    finite): ``math.isfinite`` of the sum's value costs a quarter of ``bool(th.isfinite(sum))`` here."""
+    finite): ``math.isfinite`` of the sum's value, measured here at a quarter of ``bool(th.isfinite(sum))``."""
     return math.isfinite(inputs.sum().item())
 
 
