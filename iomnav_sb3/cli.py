@@ -59,26 +59,21 @@ def whole_number(minimum: int, meaning: str = "", below: int | None = None) -> C
     return parse
 
 
-def share(text: str) -> float:
-    """An argparse type: a number in [0, 1)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text!r}") from None
-    if not 0.0 <= value < 1.0:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1), got {value}")
-    return value
+def fraction(zero_allowed: bool) -> Callable[[str], float]:
+    """An argparse type: a number in [0, 1) (``zero_allowed``) or in (0, 1]."""
+    interval = "[0, 1)" if zero_allowed else "(0, 1]"
 
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number in {interval}, got {text!r}") from None
+        if not (0.0 <= value < 1.0 if zero_allowed else 0.0 < value <= 1.0):
+            raise argparse.ArgumentTypeError(f"must be in {interval}, got {value}")
+        return value
 
-def weight(text: str) -> float:
-    """An argparse type: a number in (0, 1]."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}") from None
-    if not 0.0 < value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be in (0, 1], got {value}")
-    return value
+    parse.__name__ = f"number in {interval}"
+    return parse
 
 
 POSITIVE = whole_number(1)
@@ -173,13 +168,13 @@ def _add_training_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--exploration",
-        type=share,
+        type=fraction(zero_allowed=True),
         default=RECIPE.exploration,
         help="share of random motion actions in expert episodes, in [0, 1)",
     )
     parser.add_argument(
         "--done-weight",
-        type=weight,
+        type=fraction(zero_allowed=False),
         default=RECIPE.done_weight,
         help="weight of the expert's Done labels in the imitation loss, in (0, 1]: below 1 the learner waits where "
         "it cannot tell whether the target is visible yet",

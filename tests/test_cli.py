@@ -31,6 +31,8 @@ def in_tmp(tmp_path, monkeypatch):
         (["train", "--imitation-episodes", "-1"], "--imitation-episodes"),
         (["train", "--imitation-epochs", "0"], "--imitation-epochs"),
         (["train", "--exploration", "1.5"], "--exploration"),
+        (["train", "--done-weight", "0"], "--done-weight"),
+        (["ablate", "--done-weight", "x"], "--done-weight"),
         (["train", "--dagger-rounds", "-1"], "--dagger-rounds"),
         (["ablate", "--dagger-episodes", "0"], "--dagger-episodes"),
         (["train", "--n-envs", "0"], "--n-envs"),
