@@ -54,7 +54,7 @@ def test_bad_numbers_are_refused_at_parse_time_naming_the_flag(argv, flag, in_tm
         main(argv)
     assert exit_info.value.code == 2
     error = capsys.readouterr().err
-    assert f"argument {flag}" in error and ("at least" in error or "expected" in error or "[0, 1)" in error)
+    assert f"argument {flag}" in error and any(word in error for word in ("at least", "expected", "[0, 1)", "(0, 1]"))
     assert not any(in_tmp.iterdir())  # refused before anything ran
 
 
