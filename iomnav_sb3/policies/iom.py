@@ -22,12 +22,9 @@ from torch import nn
 
 from iomnav_sb3.constants import IOM_CODES, IOM_POSITION, NUM_HEADINGS
 from iomnav_sb3.policies import geometry
-from iomnav_sb3.policies.layers import ONE, softmax
+from iomnav_sb3.policies.layers import masked_scores, softmax
 from iomnav_sb3.policies.parts import IOM_KEYS, ExtractorPart
 
-# subtracted from the scores of empty rows: finite, so an empty map stays NaN-free; a float32 exactly, so
-# th.add(scores, mask - 1, alpha=_MASKED_SCORE) is scores + (mask - 1) * _MASKED_SCORE in one operation
-_MASKED_SCORE = 1e9
 EGOCENTRIC_IOM_KEYS = (*IOM_KEYS, "heading", "iom_current")  # what the egocentric encoder reads
 
 
@@ -85,7 +82,7 @@ class EgocentricIOMEncoder(ExtractorPart):
     ) -> th.Tensor:
         codes, offsets = egocentric_rows(iom, pose, heading)
         embedded = th.relu(self.row_layer(th.cat((codes, offsets), -1)))  # (B, e, embed_dim)
-        scores = th.add(self.score(embedded)[..., 0], mask - ONE, alpha=_MASKED_SCORE)  # mask: 0 or 1 (exact)
+        scores = masked_scores(self.score(embedded)[..., 0], mask)
         weights = softmax(scores, -1) * mask  # an empty map: zeros
         pooled = (weights[..., None] * embedded).sum(1)
         return th.cat((pooled, (current[..., None] * codes).sum(1)), -1)

@@ -15,6 +15,9 @@ _SHORT_AXIS = 16
 # a float64 constant that every call of the trace casts to float32 (four more operations each); a 0-dim tensor
 # also combines with tensors on any device. The same values as with the Python float.
 ONE = th.tensor(1.0)
+# added, times -1, to the attention scores of empty slots: finite, so an empty memory stays NaN-free; a float32
+# exactly, so one th.add(..., alpha=) gives scores + (mask - 1) * MASKED_SCORE
+MASKED_SCORE = 1e9
 
 
 def softmax(inputs: th.Tensor, dim: int = -1) -> th.Tensor:
@@ -29,6 +32,16 @@ def log_softmax(inputs: th.Tensor) -> th.Tensor:
     if _short_axis_on_cpu(inputs, -1):
         return th.log_softmax(inputs.movedim(-1, 0), dim=0).movedim(0, -1)
     return th.log_softmax(inputs, dim=-1)
+
+
+def masked_scores(scores: th.Tensor, mask: th.Tensor) -> th.Tensor:
+    """``scores`` with ``MASKED_SCORE`` subtracted where ``mask`` (0 or 1, broadcast to them) is 0, in one
+    operation.
+
+    :param scores: attention scores.
+    :param mask: 1 for a filled slot, 0 for an empty one.
+    """
+    return th.add(scores, mask - ONE, alpha=MASKED_SCORE)
 
 
 def finite(inputs: th.Tensor) -> bool:

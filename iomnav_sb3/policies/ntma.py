@@ -9,13 +9,10 @@ import torch as th
 from gymnasium import spaces
 from torch import nn
 
-from iomnav_sb3.policies.layers import ONE, ReluMLP
+from iomnav_sb3.policies.layers import ReluMLP, masked_scores
 from iomnav_sb3.policies.parts import TARGET_MEMORY_KEYS, ExtractorPart
 from iomnav_sb3.policies.target_embedding import TargetEmbedding
 
-# subtracted from the scores of empty rows: finite, so an empty memory stays NaN-free; a float32 exactly, so
-# th.add(scores, mask - 1, alpha=_MASKED_SCORE) is scores + (mask - 1) * _MASKED_SCORE in one operation
-_MASKED_SCORE = 1e9
 # Memory cells in a batch (samples x rows) above which only the samples with a filled row, up to the last
 # row filled in any, are computed (the others give zeros and zero gradients): finding them costs ~10 small
 # operations, worth it on training batches (train() 6-8% faster), not on rollout steps. Forward-only passes
@@ -96,7 +93,7 @@ class NTMA(ExtractorPart):
         t_hat = self.memory(memory, pose)  # (B, tau, dim); empty rows are weighted 0 below
         p_hat = self.query_net(th.cat((self.semantic(goal), pose), -1))
         scores = self._query_in_memory_space(p_hat) @ t_hat.transpose(1, 2)  # (B, heads, tau)
-        heads = th.softmax(th.add(scores, (mask - ONE).unsqueeze(1), alpha=_MASKED_SCORE), -1)  # mask: 0 or 1 (exact)
+        heads = th.softmax(masked_scores(scores, mask.unsqueeze(1)), -1)
         if self.training:  # (evaluation mode's dropout is the identity, but one more operation in a traced step)
             heads = self.dropout(heads)
         # cat(h_i) W^O: (B, tau), zero on empty rows (where a head is non-zero only if the memory is empty)
