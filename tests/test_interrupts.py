@@ -3,6 +3,7 @@ moments, and two writers in one run folder; each resumes or refuses without losi
 
 import json
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -184,6 +185,25 @@ def test_sigkill_at_the_last_checkpoint_keeps_the_final_evaluation(tmp_path):
     assert logged_steps(run) == [64, 128, 192, 256]
     assert _tensorboard_steps(run, "eval/sr") == [64, 128, 192, 256]
     assert load_run_model(run)[0].num_timesteps == 256
+
+
+def test_a_run_resumed_within_its_first_second_logs_after_it(tmp_path):
+    from torch.utils.tensorboard import SummaryWriter
+
+    from iomnav_sb3.training.trainer import _tensorboard_logger
+
+    first = tmp_path / "tensorboard" / "run_0"
+    writer = SummaryWriter(log_dir=str(first))
+    for step in (64, 128, 192, 256):
+        writer.add_scalar("eval/sr", 0.5, step)
+    writer.close()
+    (made,) = first.iterdir()  # as if made this second, here, by a process with a larger pid
+    made.rename(first / f"events.out.tfevents.{int(time.time()):010d}.{socket.gethostname()}.99999999.0")
+    logger = _tensorboard_logger(tmp_path / "tensorboard", steps=192)
+    logger.record("eval/sr", 0.75)
+    logger.dump(256)
+    logger.close()
+    assert _tensorboard_steps(tmp_path, "eval/sr") == [64, 128, 192, 256]
 
 
 def test_dagger_killed_in_its_second_round_goes_on_from_the_first(tmp_path):

@@ -9,6 +9,7 @@ import shutil
 import signal
 import sys
 import threading
+import time
 import warnings
 import zipfile
 from collections.abc import Callable, Iterator
@@ -271,10 +272,21 @@ def _tensorboard_logger(tensorboard: Path, steps: int) -> Logger:
     """SB3's TensorBoard logger for ``tensorboard/run_<latest>``; a resumed run (``steps`` > 0) hides
     what the interrupted one logged after its checkpoint, which is done again (TensorBoard's purge)."""
     folder = tensorboard / f"run_{get_latest_run_id(str(tensorboard), 'run')}"
+    _wait_past_event_files(folder)
     output = TensorBoardOutputFormat.__new__(TensorBoardOutputFormat)
     output.writer = SummaryWriter(log_dir=str(folder), purge_step=steps + 1 if steps else None)
     output._is_closed = False
     return Logger(str(folder), [output])
+
+
+def _wait_past_event_files(folder: Path) -> None:
+    """Wait (at most a second) until a new event file in ``folder`` sorts after those there: TensorBoard
+    reads a folder's files in name order, and a name starts with the second it was made in, then the
+    host and the pid, so a run resumed within the second its interrupted run started would come first.
+    """
+    made = [int(path.name.split(".")[3]) for path in folder.glob("events.out.tfevents.*") if path.name.count(".") >= 3]
+    if made:
+        time.sleep(min(max(max(made) + 1 - time.time(), 0.0), 1.0))
 
 
 def saved_steps(path: Path) -> int | None:
