@@ -1,6 +1,10 @@
 """A committed model plays the same episodes as when the reference was written: the evaluation's
 per-episode results, the learner episodes a DAgger round collects, and the expert episodes of imitation.
 
+Labels and evaluation results are compared exactly; observations by each key's sum and sum of squares
+per episode, to a relative 1e-6: the scene tables come from numpy's trigonometry, whose last bits differ
+between CPUs with and without AVX-512, so exact bytes would test the machine, not the code.
+
 The reference (``tests/data/committed_model_episodes.json``) was written by the code of the commit it
 names; rewrite it only for a change meant to alter behaviour:
 
@@ -9,7 +13,6 @@ names; rewrite it only for a change meant to alter behaviour:
 
 from __future__ import annotations
 
-import hashlib
 import json
 import sys
 from pathlib import Path
@@ -27,14 +30,20 @@ EXPERT_EPISODES = 6
 
 
 def _digest(episodes: list[tuple[dict[str, np.ndarray], np.ndarray]], keys: list[str]) -> list[dict[str, Any]]:
-    """Each episode's labels and a hash of its observations (exact bytes) under ``keys``."""
-    rows = []
-    for observations, labels in episodes:
-        digest = hashlib.sha256()
-        for key in sorted(keys):
-            digest.update(np.ascontiguousarray(observations[key]).tobytes())
-        rows.append({"labels": labels.tolist(), "observations_sha256": digest.hexdigest()})
-    return rows
+    """Each episode's labels and, under ``keys``, the sum and the sum of squares of its observations."""
+    return [
+        {
+            "labels": labels.tolist(),
+            "observation_sums": {
+                key: [
+                    float(np.sum(observations[key], dtype=np.float64)),
+                    float(np.sum(np.square(observations[key], dtype=np.float64))),
+                ]
+                for key in keys
+            },
+        }
+        for observations, labels in episodes
+    ]
 
 
 def played_episodes(keys: list[str] | None = None) -> dict[str, Any]:
@@ -82,8 +91,13 @@ def test_committed_model_plays_the_reference_episodes(played, reference, part):
     assert len(played[part]) == len(reference[part])
     for index, (got, expected) in enumerate(zip(played[part], reference[part])):
         assert expected.keys() <= got.keys(), f"{part} episode {index} lacks {expected.keys() - got.keys()}"
+        for key, values in expected.get("observation_sums", {}).items():
+            assert got["observation_sums"][key] == pytest.approx(values, rel=1e-6), f"{part} episode {index}: {key}"
         # figures the episode metrics gained since the reference (derived from the same steps) are not compared
-        assert {key: got[key] for key in expected} == expected, f"{part} episode {index} differs"
+        exact = [key for key in expected if key != "observation_sums"]
+        assert {key: got[key] for key in exact} == {key: expected[key] for key in exact}, (
+            f"{part} episode {index} differs"
+        )
 
 
 if __name__ == "__main__" and sys.argv[1:] == ["--write"]:
