@@ -51,7 +51,8 @@ IOM_ROW_SIZE = NUM_HEADINGS + 2
 IMAGE_SIZE = 300  # detector frame, pixels
 CONFIDENCE_THRESHOLD = 0.4  # C: a detection enters the target memory above this
 VISIBILITY_DISTANCE = 1.5  # metres, AI2-THOR's default
-IOM_ROWS = 14  # e
+IOM_ROWS = 14  # e in a single room (the reference code's figure)
+APARTMENT_IOM_ROWS = 32  # e in the RoboTHOR apartments, whose rooms the agent leaves and comes back to
 MEMORY_SIZE = 27  # tau
 
 ROOM_TYPES: tuple[str, ...] = ("kitchen", "living_room", "bedroom", "bathroom")

@@ -18,6 +18,9 @@ converted.
   egocentric IOM encoder used to derive from ``pose``); they are added to a model's stored observation
   space, and the observation SB3 keeps for a later ``learn()`` (``_last_obs``, which lacks them) is dropped,
   as SB3's ``load(env=...)`` does anyway: that ``learn()`` resets the env.
+* The apartments' IOM rows: ``ObjectNav-IOM-RoboTHOR-v0`` defaulted to 14 rows and defaults to 32 now; a
+  run (``run.json``'s ``env_overrides``) or shipped model (``models.json``'s ``env_kwargs``) whose model has
+  other rows than its settings give today records the rows of its model.
 """
 
 from __future__ import annotations
@@ -32,10 +35,11 @@ from typing import Any
 from gymnasium import spaces
 from stable_baselines3.common.save_util import data_to_json
 
-from iomnav_sb3.envs.objectnav_env import CELL_KEYS, cell_spaces
+from iomnav_sb3.envs.objectnav_env import CELL_KEYS, cell_spaces, default_iom_rows
 from iomnav_sb3.files import atomic_path, write_text_atomic
-from iomnav_sb3.training.callbacks import stored_observation_space
+from iomnav_sb3.training.callbacks import checkpoints_newest_first, stored_observation_space
 from iomnav_sb3.training.imitation import ImitationConfig
+from iomnav_sb3.training.trainer import env_kwargs_of, read_settings
 
 
 def drop_run_dir(settings: dict[str, Any]) -> bool:
@@ -84,6 +88,54 @@ RUN_FILE_CONVERSIONS = (drop_run_dir, complete_imitation)
 MODEL_CONVERSIONS = (drop_tensorboard_log, extractor_kwargs_as_registry_names, add_cell_keys)
 
 
+def stored_iom_rows(model: Path) -> int | None:
+    """The IOM rows of a model zip's stored observation space; None for a model without an ``iom`` key."""
+    with zipfile.ZipFile(model) as archive:
+        space = stored_observation_space(json.loads(archive.read("data")))
+    return space["iom"].shape[0] if isinstance(space, spaces.Dict) and "iom" in space.spaces else None
+
+
+def record_iom_rows(kwargs: dict[str, Any], env_kwargs: dict[str, Any], model: Path) -> bool:
+    """Write the rows of ``model`` into ``kwargs`` when the env settings ``env_kwargs`` give other rows
+    (the default they leave it to changed); whether anything changed."""
+    rows = stored_iom_rows(model)
+    given = env_kwargs.get("iom_rows")
+    if given is None:
+        given = default_iom_rows(env_kwargs.get("dataset", "ithor"))
+    if rows is None or rows == given:
+        return False
+    kwargs["iom_rows"] = rows
+    return True
+
+
+def record_run_iom_rows(path: Path) -> bool:
+    """:func:`record_iom_rows` for the ``run.json`` at ``path``, by its folder's newest model; whether it changed."""
+    folder = path.parent
+    models = (
+        [folder / "model.zip"] if (folder / "model.zip").exists() else checkpoints_newest_first(folder / "checkpoints")
+    )
+    if not models:
+        return False
+    stored = json.loads(path.read_text())
+    if not record_iom_rows(stored["env_overrides"], env_kwargs_of(read_settings(folder), as_data=True), models[0]):
+        return False
+    write_text_atomic(path, json.dumps(stored, indent=1))
+    return True
+
+
+def record_shipped_iom_rows(path: Path) -> bool:
+    """:func:`record_iom_rows` for each model of the ``models.json`` at ``path``; whether it changed."""
+    entries = json.loads(path.read_text())
+    changed = [
+        record_iom_rows(entry["env_kwargs"], entry["env_kwargs"], path.parent / entry["file"])
+        for entry in entries.values()
+    ]
+    if not any(changed):
+        return False
+    write_text_atomic(path, json.dumps(entries, indent=1) + "\n")
+    return True
+
+
 def convert_run_file(path: Path) -> bool:
     """Apply every ``run.json`` conversion to ``path``; whether it changed."""
     settings = json.loads(path.read_text())
@@ -109,7 +161,9 @@ def convert_model(path: Path) -> bool:
 def main(root: Path) -> None:
     settings = [path for path in sorted(root.rglob("run.json")) if convert_run_file(path)]
     models = [path for path in sorted(root.rglob("*.zip")) if convert_model(path)]
-    print(f"{len(settings)} run.json and {len(models)} model files converted under {root}")
+    settings += [path for path in sorted(root.rglob("run.json")) if record_run_iom_rows(path) and path not in settings]
+    shipped = [path for path in sorted(root.rglob("models.json")) if record_shipped_iom_rows(path)]
+    print(f"{len(settings)} run.json, {len(models)} model and {len(shipped)} models.json files converted under {root}")
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ import json
 import zipfile
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 from helpers import make_env
@@ -17,12 +18,20 @@ from stable_baselines3.common.save_util import data_to_json
 from iomnav_sb3.envs.objectnav_env import CELL_KEYS
 from iomnav_sb3.policies import IOMLstmPolicy
 from iomnav_sb3.training.callbacks import check_observation_keys, save_model, stored_observation_space
-from iomnav_sb3.training.trainer import OlderRunFormatError, TrainSettings, load_run_model, train
+from iomnav_sb3.training.trainer import (
+    OlderRunFormatError,
+    TrainSettings,
+    env_kwargs_of,
+    load_run_model,
+    read_settings,
+    train,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 SPEC = importlib.util.spec_from_file_location("convert_committed_runs", ROOT / "scripts" / "convert_committed_runs.py")
 convert = importlib.util.module_from_spec(SPEC)
 SPEC.loader.exec_module(convert)
+TINY_POLICY = dict(lstm_hidden_size=16)
 
 
 def _members(path: Path) -> dict[str, bytes]:
@@ -107,3 +116,42 @@ def test_every_committed_model_is_of_the_current_format():
     assert len(models) >= 50
     for path in models:
         check_observation_keys(path)
+
+
+def _apartment_run(folder: Path, rows: int) -> Path:
+    """A RoboTHOR run folder (run.json leaving the rows to the default) whose model has ``rows`` IOM rows."""
+    env = gym.make("ObjectNav-IOM-RoboTHOR-v0", scenes=["FloorPlan_Train1_1"], iom_rows=rows)
+    model = RecurrentPPO(IOMLstmPolicy, env, n_steps=8, batch_size=8, n_epochs=1, seed=0, policy_kwargs=TINY_POLICY)
+    folder.mkdir()
+    save_model(model, folder / "model.zip")
+    (folder / "run.json").write_text(TrainSettings(str(folder), env_id="ObjectNav-IOM-RoboTHOR-v0").to_json())
+    return folder
+
+
+def test_an_apartment_run_of_the_former_default_rows_is_refused_then_records_them(tmp_path):
+    old = _apartment_run(tmp_path / "old", rows=14)
+    with pytest.raises(
+        OlderRunFormatError, match=r"14 IOM rows, but its env settings give 32.*convert_committed_runs.py"
+    ):
+        load_run_model(old)
+    assert convert.record_run_iom_rows(old / "run.json")
+    assert json.loads((old / "run.json").read_text())["env_overrides"] == {"iom_rows": 14}
+    model, env_kwargs, _ = load_run_model(old)
+    assert env_kwargs["iom_rows"] == 14 and model.observation_space["iom"].shape == (14, 10)
+    assert not convert.record_run_iom_rows(old / "run.json")  # once
+    new = _apartment_run(tmp_path / "new", rows=32)  # trained at today's default: left as it is
+    assert not convert.record_run_iom_rows(new / "run.json")
+    assert "iom_rows" not in load_run_model(new)[1]
+
+
+@pytest.mark.skipif(not (ROOT / "results").exists(), reason="the committed results are not in this checkout")
+def test_every_committed_run_gives_its_model_iom_rows():
+    runs = [path.parent for path in sorted((ROOT / "results").rglob("run.json"))]
+    assert len(runs) >= 50
+    for run in runs:
+        model = run / "model.zip" if (run / "model.zip").exists() else None
+        if model is not None:
+            env_kwargs = env_kwargs_of(read_settings(run), as_data=True)
+            assert not convert.record_iom_rows({}, env_kwargs, model), run
+    for entry in json.loads((ROOT / "iomnav_sb3" / "pretrained" / "models.json").read_text()).values():
+        assert not convert.record_iom_rows({}, entry["env_kwargs"], ROOT / "iomnav_sb3" / "pretrained" / entry["file"])

@@ -10,6 +10,7 @@ from gymnasium import spaces
 
 from iomnav_sb3.constants import (
     ACTIONS,
+    APARTMENT_IOM_ROWS,
     CATEGORY_INDEX,
     CONFIDENCE_THRESHOLD,
     DONE,
@@ -64,14 +65,15 @@ class ObjectNavEnv(gym.Env):
     ``turn_memory`` (what the agent did at its current cell: headings faced, turns, steps since it moved,
     visits; see :class:`~iomnav_sb3.envs.memories.TurnMemory`).
 
-    :param dataset: ``"ithor"`` or ``"robothor"``: which scene names ``split`` means.
+    :param dataset: ``"ithor"`` or ``"robothor"``: which scene names ``split`` means (and the IOM's
+        default rows).
     :param split: ``"train"``, ``"val"`` or ``"test"`` (ignored when ``scenes`` is given).
     :param scenes: explicit scene names to draw episodes from.
     :param room_types: restrict an iTHOR split to these room types.
     :param targets: restrict target categories to these names.
     :param reward: ``"iom"`` (the paper's RM) or ``"sparse"`` (the baseline).
     :param max_steps: step limit; None: 100, or 200 in living rooms and apartments.
-    :param iom_rows: e, rows of the implicit obstacle map.
+    :param iom_rows: e, rows of the implicit obstacle map; None: 14, or 32 in the RoboTHOR apartments.
     :param iom_retention: ``"nearest"`` (the paper) or ``"recent"`` (the reference code).
     :param memory_size: tau, rows of the target memory.
     :param memory_eviction: ``"farthest"`` (the paper) or ``"fifo"`` (the reference code).
@@ -93,7 +95,7 @@ class ObjectNavEnv(gym.Env):
         targets: tuple[str, ...] | list[str] | None = None,
         reward: str = "iom",
         max_steps: int | None = None,
-        iom_rows: int = IOM_ROWS,
+        iom_rows: int | None = None,
         iom_retention: str = "nearest",
         memory_size: int = MEMORY_SIZE,
         memory_eviction: str = "farthest",
@@ -119,6 +121,8 @@ class ObjectNavEnv(gym.Env):
         self._load_scene = make_scene_loader(backend, **backend_options)
         self._scenes: dict[str, Scene] = {}
         self._targets_by_scene: dict[str, np.ndarray] = {}
+        if iom_rows is None:
+            iom_rows = default_iom_rows(dataset)
         self.iom = ImplicitObstacleMap(iom_rows, iom_retention)
         self.target_memory = TargetMemory(memory_size, memory_eviction, confidence_threshold)
         self.turn_memory = TurnMemory()
@@ -403,6 +407,11 @@ def _check_arguments(
     unknown = [t for t in (targets or ()) if t not in CATEGORY_INDEX]
     if unknown:
         raise ValueError(f"Unknown target categories {unknown}; choose from {TARGET_CATEGORIES}.")
+
+
+def default_iom_rows(dataset: str) -> int:
+    """The IOM's rows where ``iom_rows`` is not given: more in the apartments (docs/method.md, "How many rows")."""
+    return APARTMENT_IOM_ROWS if dataset == "robothor" else IOM_ROWS
 
 
 def cell_spaces(iom_rows: int) -> dict[str, spaces.Box]:

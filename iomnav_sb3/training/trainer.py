@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import torch as th
+from gymnasium import spaces
 from sb3_contrib import RecurrentPPO
 from stable_baselines3 import PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
@@ -32,7 +33,9 @@ from tqdm import tqdm
 
 from iomnav_sb3 import ENV_IDS, pretrained
 from iomnav_sb3.checks import CONVERSION, OlderRunFormatError
+from iomnav_sb3.constants import APARTMENT_IOM_ROWS
 from iomnav_sb3.envs import ObjectNavEnv
+from iomnav_sb3.envs.objectnav_env import default_iom_rows
 from iomnav_sb3.envs.options import from_options
 from iomnav_sb3.files import atomic_path, read_json, refuse_if_written, writable_folder, write_text_atomic, writer_lock
 from iomnav_sb3.training.callbacks import (
@@ -580,7 +583,22 @@ def load_run_model(path: str | Path, device: str = "cpu") -> tuple[BaseAlgorithm
         lambda candidate: load_current(ALGOS[algo], candidate, device=device),
         f"a {ALGOS[algo].__name__} model (a damaged file, or a model of another algo)",
     )
+    _check_iom_rows(model, env_kwargs, path)
     return model, env_kwargs, env_id
+
+
+def _check_iom_rows(model: BaseAlgorithm, env_kwargs: dict[str, Any], path: str | Path) -> None:
+    """``OlderRunFormatError`` for a model whose IOM rows are not those its env settings give: a RoboTHOR
+    run written when the apartments' default was 14 rows, and not converted since."""
+    space = model.observation_space
+    rows = env_kwargs.get("iom_rows")
+    if rows is None:
+        rows = default_iom_rows(env_kwargs.get("dataset", "ithor"))
+    if isinstance(space, spaces.Dict) and "iom" in space.spaces and space["iom"].shape[0] != rows:
+        raise OlderRunFormatError(
+            f"{path} holds a model of {space['iom'].shape[0]} IOM rows, but its env settings give {rows} "
+            f"(the apartments' default was 14 rows before it became {APARTMENT_IOM_ROWS}); {CONVERSION}."
+        )
 
 
 def _model_files(path: Path) -> list[Path]:
