@@ -6,7 +6,7 @@ from helpers import corridor_env, state_at
 
 from iomnav_sb3.constants import DONE, MOVE_AHEAD, ROTATE_RIGHT
 from iomnav_sb3.envs.metrics import sae, spl, summarize
-from iomnav_sb3.envs.rewards import StepOutcome, iom_reward, sparse_reward
+from iomnav_sb3.envs.rewards import StepOutcome, iom_repeat_reward, iom_reward, sparse_reward
 
 QUIET = dict(moved=False, collided=False, success=False, target_found=False, approached=False, escaped_obstacle=False)
 
@@ -34,6 +34,20 @@ def test_sparse_reward_ignores_shaping_terms():
     )
     assert sparse_reward(shaped) == pytest.approx(-0.01)
     assert sparse_reward(StepOutcome(**{**QUIET, "success": True})) == pytest.approx(4.99)
+
+
+def test_a_repeated_collision_costs_more_only_in_the_repeat_reward():
+    first, again = (StepOutcome(**{**QUIET, "collided": True, "repeated_collision": r}) for r in (False, True))
+    assert iom_repeat_reward(first) == pytest.approx(iom_reward(first)) == pytest.approx(-0.02)
+    assert iom_repeat_reward(again) == pytest.approx(-0.12) and iom_reward(again) == pytest.approx(-0.02)
+
+
+def test_env_rewards_a_bump_into_a_known_obstacle_as_a_repeat():
+    env = corridor_env(confidence_threshold=0.99, reward="iom_repeat")
+    env.reset(seed=0, options={"start_state": state_at(env.scene, 0.25, 0.25, 180), "target": "Sink"})
+    rewards = [env.step(action)[1] for action in [MOVE_AHEAD, MOVE_AHEAD, ROTATE_RIGHT, MOVE_AHEAD]]
+    assert rewards[:3] == pytest.approx([-0.02, -0.12, -0.01])  # the second bump: the IOM holds it
+    assert env.repeat_collisions == 1
 
 
 def test_env_rewards_collision_escape_and_exploration():

@@ -71,7 +71,8 @@ class ObjectNavEnv(gym.Env):
     :param scenes: explicit scene names to draw episodes from.
     :param room_types: restrict an iTHOR split to these room types.
     :param targets: restrict target categories to these names.
-    :param reward: ``"iom"`` (the paper's RM) or ``"sparse"`` (the baseline).
+    :param reward: ``"iom"`` (the paper's RM), ``"iom_repeat"`` (ours: the RM, and a repeated collision
+        costs more) or ``"sparse"`` (the baseline).
     :param max_steps: step limit; None: 100, or 200 in living rooms and apartments.
     :param iom_rows: e, rows of the implicit obstacle map; None: 14, or 32 in the RoboTHOR apartments.
     :param iom_retention: ``"nearest"`` (the paper) or ``"recent"`` (the reference code).
@@ -283,7 +284,7 @@ class ObjectNavEnv(gym.Env):
         self.steps += 1
         target_found = self.target_memory.count > 0
         distance = self.scene.distance_to(self.state, self.target)
-        moved = collided = escaped = success = False
+        moved = collided = escaped = repeated = success = False
         if action == DONE:
             success = self.scene.is_visible(self.state, self.target)
         else:
@@ -297,7 +298,8 @@ class ObjectNavEnv(gym.Env):
                 moved = self.state != previous
                 collided = not moved
                 escaped = moved and self.iom.has_impassable(x, z)
-                self.repeat_collisions += collided and self.iom.is_impassable(x, z, heading)
+                repeated = collided and self.iom.is_impassable(x, z, heading)
+                self.repeat_collisions += repeated
                 self.iom.record_move(x, z, heading, new_x, new_z, moved)
                 self.collisions += collided
             self.trajectory.append(self.state)
@@ -306,7 +308,7 @@ class ObjectNavEnv(gym.Env):
         self.outcomes.append("moved" if moved else "collided" if collided else "turned")
         approached = self.scene.distance_to(self.state, self.target) < distance
         observation = self._observe()
-        reward = self._reward_fn(StepOutcome(moved, collided, success, target_found, approached, escaped))
+        reward = self._reward_fn(StepOutcome(moved, collided, success, target_found, approached, escaped, repeated))
         terminated = action == DONE
         truncated = not terminated and self.steps >= self.max_episode_steps
         info: dict[str, Any] = {"is_success": success, "collided": collided}

@@ -1,4 +1,4 @@
-"""The reward mechanism (RM) of the paper and the sparse baseline reward."""
+"""The reward mechanism (RM) of the paper, ours with a cost on known collisions, and the sparse baseline reward."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ APPROACH_BONUS = 0.01
 COLLISION_PENALTY = -0.01
 AVOIDANCE_BONUS = 0.02
 SUCCESS_REWARD = 5.0
+REPEAT_COLLISION_PENALTY = -0.1  # ours: a bump into an obstacle the IOM already holds
 
 
 @dataclass(frozen=True)
@@ -23,6 +24,8 @@ class StepOutcome:
     :param target_found: the target had entered the target memory before this step.
     :param approached: the distance to the nearest target instance decreased.
     :param escaped_obstacle: a MoveAhead succeeded from a position whose IOM row holds an impassable heading.
+    :param repeated_collision: a MoveAhead was blocked at a position and heading that the IOM already held as
+        impassable.
     """
 
     moved: bool
@@ -31,6 +34,7 @@ class StepOutcome:
     target_found: bool
     approached: bool
     escaped_obstacle: bool
+    repeated_collision: bool = False
 
 
 def iom_reward(outcome: StepOutcome) -> float:
@@ -49,9 +53,19 @@ def iom_reward(outcome: StepOutcome) -> float:
     return reward
 
 
+def iom_repeat_reward(outcome: StepOutcome) -> float:
+    """Ours (docs/method.md, "Known collisions"): the paper's RM, and a bump that repeats one the IOM holds
+    costs ``REPEAT_COLLISION_PENALTY`` more."""
+    return iom_reward(outcome) + (REPEAT_COLLISION_PENALTY if outcome.repeated_collision else 0.0)
+
+
 def sparse_reward(outcome: StepOutcome) -> float:
     """The baseline: a step penalty and the success reward only."""
     return STEP_PENALTY + (SUCCESS_REWARD if outcome.success else 0.0)
 
 
-REWARDS: dict[str, Callable[[StepOutcome], float]] = {"iom": iom_reward, "sparse": sparse_reward}
+REWARDS: dict[str, Callable[[StepOutcome], float]] = {
+    "iom": iom_reward,
+    "iom_repeat": iom_repeat_reward,
+    "sparse": sparse_reward,
+}
