@@ -35,7 +35,7 @@ from typing import Any
 from gymnasium import spaces
 from stable_baselines3.common.save_util import data_to_json
 
-from iomnav_sb3.envs.objectnav_env import CELL_KEYS, cell_spaces, default_iom_rows
+from iomnav_sb3.envs.objectnav_env import CELL_KEYS, cell_spaces, iom_rows_of
 from iomnav_sb3.files import atomic_path, write_text_atomic
 from iomnav_sb3.training.callbacks import checkpoints_newest_first, stored_observation_space
 from iomnav_sb3.training.imitation import ImitationConfig
@@ -99,10 +99,7 @@ def record_iom_rows(kwargs: dict[str, Any], env_kwargs: dict[str, Any], model: P
     """Write the rows of ``model`` into ``kwargs`` when the env settings ``env_kwargs`` give other rows
     (the default they leave it to changed); whether anything changed."""
     rows = stored_iom_rows(model)
-    given = env_kwargs.get("iom_rows")
-    if given is None:
-        given = default_iom_rows(env_kwargs.get("dataset", "ithor"))
-    if rows is None or rows == given:
+    if rows is None or rows == iom_rows_of(env_kwargs):
         return False
     kwargs["iom_rows"] = rows
     return True

@@ -416,6 +416,12 @@ def default_iom_rows(dataset: str) -> int:
     return APARTMENT_IOM_ROWS if dataset == "robothor" else IOM_ROWS
 
 
+def iom_rows_of(env_kwargs: dict[str, Any]) -> int:
+    """The IOM rows an env made with ``env_kwargs`` has."""
+    rows = env_kwargs.get("iom_rows")
+    return default_iom_rows(env_kwargs.get("dataset", "ithor")) if rows is None else rows
+
+
 def cell_spaces(iom_rows: int) -> dict[str, spaces.Box]:
     """The spaces of the keys ``CELL_KEYS``, which say where the agent is on the IOM."""
     return dict(zip(CELL_KEYS, (_box(0.0, 1.0, (NUM_HEADINGS,)), _box(0.0, 1.0, (iom_rows,)))))

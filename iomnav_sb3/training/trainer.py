@@ -35,7 +35,7 @@ from iomnav_sb3 import ENV_IDS, pretrained
 from iomnav_sb3.checks import CONVERSION, OlderRunFormatError
 from iomnav_sb3.constants import APARTMENT_IOM_ROWS
 from iomnav_sb3.envs import ObjectNavEnv
-from iomnav_sb3.envs.objectnav_env import default_iom_rows
+from iomnav_sb3.envs.objectnav_env import iom_rows_of
 from iomnav_sb3.envs.options import from_options
 from iomnav_sb3.files import atomic_path, read_json, refuse_if_written, writable_folder, write_text_atomic, writer_lock
 from iomnav_sb3.training.callbacks import (
@@ -591,9 +591,7 @@ def _check_iom_rows(model: BaseAlgorithm, env_kwargs: dict[str, Any], path: str 
     """``OlderRunFormatError`` for a model whose IOM rows are not those its env settings give: a RoboTHOR
     run written when the apartments' default was 14 rows, and not converted since."""
     space = model.observation_space
-    rows = env_kwargs.get("iom_rows")
-    if rows is None:
-        rows = default_iom_rows(env_kwargs.get("dataset", "ithor"))
+    rows = iom_rows_of(env_kwargs)
     if isinstance(space, spaces.Dict) and "iom" in space.spaces and space["iom"].shape[0] != rows:
         raise OlderRunFormatError(
             f"{path} holds a model of {space['iom'].shape[0]} IOM rows, but its env settings give {rows} "
