@@ -21,6 +21,10 @@ converted.
 * The apartments' IOM rows: ``ObjectNav-IOM-RoboTHOR-v0`` defaulted to 14 rows and defaults to 32 now; a
   run (``run.json``'s ``env_overrides``) or shipped model (``models.json``'s ``env_kwargs``) whose model has
   other rows than its settings give today records the rows of its model.
+* The env settings a run trained with: ``run.json`` named its config file, whose ``env_kwargs`` were read
+  again at every load (a change of the file changed the run); it records every env kwarg now, as its
+  config and overrides resolve today (after the rows above), with the defaults they leave out. A shipped
+  model's ``env_kwargs`` gets those defaults as well.
 """
 
 from __future__ import annotations
@@ -35,11 +39,11 @@ from typing import Any
 from gymnasium import spaces
 from stable_baselines3.common.save_util import data_to_json
 
-from iomnav_sb3.envs.objectnav_env import CELL_KEYS, cell_spaces, iom_rows_of
+from iomnav_sb3.envs.objectnav_env import CELL_KEYS, cell_spaces, iom_rows_of, recorded_env_kwargs
 from iomnav_sb3.files import atomic_path, write_text_atomic
 from iomnav_sb3.training.callbacks import checkpoints_newest_first, stored_observation_space
 from iomnav_sb3.training.imitation import ImitationConfig
-from iomnav_sb3.training.trainer import env_kwargs_of, read_settings
+from iomnav_sb3.training.trainer import configured_env_kwargs
 
 
 def drop_run_dir(settings: dict[str, Any]) -> bool:
@@ -105,28 +109,49 @@ def record_iom_rows(kwargs: dict[str, Any], env_kwargs: dict[str, Any], model: P
     return True
 
 
+def stored_configured_env_kwargs(settings: dict[str, Any]) -> dict[str, Any]:
+    """The env kwargs a ``run.json``'s config and overrides give today, its config read as data."""
+    return configured_env_kwargs(settings["env_id"], settings["conf_file"], settings["env_overrides"], as_data=True)
+
+
 def record_run_iom_rows(path: Path) -> bool:
-    """:func:`record_iom_rows` for the ``run.json`` at ``path``, by its folder's newest model; whether it changed."""
+    """:func:`record_iom_rows` for the ``run.json`` at ``path`` (one that does not record its env kwargs yet),
+    by its folder's newest model; whether it changed."""
     folder = path.parent
     models = (
         [folder / "model.zip"] if (folder / "model.zip").exists() else checkpoints_newest_first(folder / "checkpoints")
     )
-    if not models:
-        return False
     stored = json.loads(path.read_text())
-    if not record_iom_rows(stored["env_overrides"], env_kwargs_of(read_settings(folder), as_data=True), models[0]):
+    if not models or stored.get("env_kwargs") is not None:
+        return False
+    if not record_iom_rows(stored["env_overrides"], stored_configured_env_kwargs(stored), models[0]):
         return False
     write_text_atomic(path, json.dumps(stored, indent=1))
     return True
 
 
-def record_shipped_iom_rows(path: Path) -> bool:
-    """:func:`record_iom_rows` for each model of the ``models.json`` at ``path``; whether it changed."""
+def record_run_env_kwargs(path: Path) -> bool:
+    """Record in the ``run.json`` at ``path`` every env kwarg its run trains with; whether it changed."""
+    stored = json.loads(path.read_text())
+    if stored.get("env_kwargs") is not None:
+        return False
+    stored["env_kwargs"] = recorded_env_kwargs(stored_configured_env_kwargs(stored))
+    write_text_atomic(path, json.dumps(stored, indent=1))
+    return True
+
+
+def record_shipped_env_kwargs(path: Path) -> bool:
+    """:func:`record_iom_rows` for each model of the ``models.json`` at ``path``, then the env defaults its
+    ``env_kwargs`` leave out; whether it changed."""
     entries = json.loads(path.read_text())
     changed = [
         record_iom_rows(entry["env_kwargs"], entry["env_kwargs"], path.parent / entry["file"])
         for entry in entries.values()
     ]
+    for entry in entries.values():
+        recorded = recorded_env_kwargs(entry["env_kwargs"])
+        changed.append(recorded != entry["env_kwargs"])
+        entry["env_kwargs"] = recorded
     if not any(changed):
         return False
     write_text_atomic(path, json.dumps(entries, indent=1) + "\n")
@@ -158,8 +183,9 @@ def convert_model(path: Path) -> bool:
 def main(root: Path) -> None:
     settings = [path for path in sorted(root.rglob("run.json")) if convert_run_file(path)]
     models = [path for path in sorted(root.rglob("*.zip")) if convert_model(path)]
-    settings += [path for path in sorted(root.rglob("run.json")) if record_run_iom_rows(path) and path not in settings]
-    shipped = [path for path in sorted(root.rglob("models.json")) if record_shipped_iom_rows(path)]
+    for convert in (record_run_iom_rows, record_run_env_kwargs):
+        settings += [path for path in sorted(root.rglob("run.json")) if convert(path) and path not in settings]
+    shipped = [path for path in sorted(root.rglob("models.json")) if record_shipped_env_kwargs(path)]
     print(f"{len(settings)} run.json, {len(models)} model and {len(shipped)} models.json files converted under {root}")
 
 

@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import shutil
 import zipfile
+from dataclasses import replace
 from pathlib import Path
 
 import gymnasium as gym
@@ -15,7 +17,7 @@ from helpers import make_env
 from sb3_contrib import RecurrentPPO
 from stable_baselines3.common.save_util import data_to_json
 
-from iomnav_sb3.envs.objectnav_env import CELL_KEYS
+from iomnav_sb3.envs.objectnav_env import CELL_KEYS, recorded_env_kwargs
 from iomnav_sb3.policies import IOMLstmPolicy
 from iomnav_sb3.training.callbacks import check_observation_keys, save_model, stored_observation_space
 from iomnav_sb3.training.trainer import (
@@ -119,7 +121,8 @@ def test_every_committed_model_is_of_the_current_format():
 
 
 def _apartment_run(folder: Path, rows: int) -> Path:
-    """A RoboTHOR run folder (run.json leaving the rows to the default) whose model has ``rows`` IOM rows."""
+    """A RoboTHOR run folder of the former ``run.json`` format (no env kwargs recorded, the rows left to the
+    default) whose model has ``rows`` IOM rows."""
     env = gym.make("ObjectNav-IOM-RoboTHOR-v0", scenes=["FloorPlan_Train1_1"], iom_rows=rows)
     model = RecurrentPPO(IOMLstmPolicy, env, n_steps=8, batch_size=8, n_epochs=1, seed=0, policy_kwargs=TINY_POLICY)
     folder.mkdir()
@@ -128,30 +131,76 @@ def _apartment_run(folder: Path, rows: int) -> Path:
     return folder
 
 
-def test_an_apartment_run_of_the_former_default_rows_is_refused_then_records_them(tmp_path):
+def test_a_run_json_without_its_env_kwargs_is_refused_then_converted_once_with_its_model_rows(tmp_path):
     old = _apartment_run(tmp_path / "old", rows=14)
-    with pytest.raises(
-        OlderRunFormatError, match=r"14 IOM rows, but its env settings give 32.*convert_committed_runs.py"
-    ):
-        load_run_model(old)
-    assert convert.record_run_iom_rows(old / "run.json")
-    assert json.loads((old / "run.json").read_text())["env_overrides"] == {"iom_rows": 14}
+    new = _apartment_run(tmp_path / "new", rows=32)  # trained at today's default rows
+    for run in (old, new):
+        with pytest.raises(OlderRunFormatError, match=r"does not record the env settings.*convert_committed_runs.py"):
+            load_run_model(run)
+    convert.main(tmp_path)
+    stored = json.loads((old / "run.json").read_text())
+    assert stored["env_overrides"] == {"iom_rows": 14}
+    assert stored["env_kwargs"] == recorded_env_kwargs({"dataset": "robothor", "iom_rows": 14})
     model, env_kwargs, _ = load_run_model(old)
     assert env_kwargs["iom_rows"] == 14 and model.observation_space["iom"].shape == (14, 10)
-    assert not convert.record_run_iom_rows(old / "run.json")  # once
-    new = _apartment_run(tmp_path / "new", rows=32)  # trained at today's default: left as it is
-    assert not convert.record_run_iom_rows(new / "run.json")
-    assert "iom_rows" not in load_run_model(new)[1]
+    assert env_kwargs["reward"] == "iom" and env_kwargs["memory_eviction"] == "farthest"  # the defaults, recorded
+    assert json.loads((new / "run.json").read_text())["env_overrides"] == {}
+    assert load_run_model(new)[1]["iom_rows"] == 32
+    converted = {run: (run / "run.json").read_bytes() for run in (old, new)}
+    convert.main(tmp_path)  # once
+    assert all((run / "run.json").read_bytes() == text for run, text in converted.items())
+
+
+def test_a_loaded_model_had_the_iom_rows_its_run_json_records(tmp_path):
+    run = _apartment_run(tmp_path / "run", rows=14)
+    convert.main(tmp_path)
+    stored = json.loads((run / "run.json").read_text())
+    stored["env_kwargs"]["iom_rows"] = 32  # edited by hand
+    (run / "run.json").write_text(json.dumps(stored))
+    with pytest.raises(OlderRunFormatError, match=r"14 IOM rows, but its env settings give 32"):
+        load_run_model(run)
+
+
+def test_a_run_keeps_the_env_kwargs_it_trained_with_when_its_config_changes(tmp_path):
+    config = tmp_path / "config.yml"
+    shutil.copy(ROOT / "tests" / "configs" / "tiny.yml", config)
+    settings = TrainSettings(str(tmp_path / "run"), conf_file=str(config), timesteps=64, n_envs=1)
+    train(settings, progress_bar=False)
+    config.write_text(config.read_text() + "    reward: sparse\n    memory_size: 8\n")
+    _, env_kwargs, _ = load_run_model(tmp_path / "run")
+    assert env_kwargs["reward"] == "iom" and env_kwargs["memory_size"] != 8
+    assert env_kwargs == recorded_env_kwargs({"scenes": ["FloorPlan401", "FloorPlan402"]})
+    with pytest.raises(ValueError, match=r"other settings \(env_kwargs is .*'reward': 'iom'.* there"):
+        train(replace(settings, timesteps=128), progress_bar=False)
+
+
+def test_the_conversion_reads_the_config_a_run_names_as_data(tmp_path):
+    marker = tmp_path / "ran"
+    config = tmp_path / "config.yml"
+    config.write_text(
+        "ObjectNav-IOM-v0:\n"
+        "  policy: iomnav_sb3.policies.IOMLstmPolicy\n"
+        f"  policy_kwargs: \"__import__('pathlib').Path('{marker}').touch() or dict()\"\n"
+        "  n_timesteps: 64\n"
+        "  env_kwargs: dict(reward='sparse')\n"
+    )
+    (tmp_path / "run.json").write_text(TrainSettings(str(tmp_path), conf_file=str(config)).to_json())
+    with pytest.raises(
+        ValueError, match=r"env_kwargs is str .* not a YAML mapping; loading a run folder evaluates no code"
+    ):
+        convert.record_run_env_kwargs(tmp_path / "run.json")
+    assert not marker.exists()
 
 
 @pytest.mark.skipif(not (ROOT / "results").exists(), reason="the committed results are not in this checkout")
-def test_every_committed_run_gives_its_model_iom_rows():
+def test_every_committed_run_records_its_env_kwargs_and_gives_its_model_iom_rows():
     runs = [path.parent for path in sorted((ROOT / "results").rglob("run.json"))]
     assert len(runs) >= 50
     for run in runs:
-        model = run / "model.zip" if (run / "model.zip").exists() else None
-        if model is not None:
-            env_kwargs = env_kwargs_of(read_settings(run), as_data=True)
-            assert not convert.record_iom_rows({}, env_kwargs, model), run
+        env_kwargs = env_kwargs_of(read_settings(run))
+        assert env_kwargs == recorded_env_kwargs(env_kwargs), run
+        if (run / "model.zip").exists():
+            assert not convert.record_iom_rows({}, env_kwargs, run / "model.zip"), run
     for entry in json.loads((ROOT / "iomnav_sb3" / "pretrained" / "models.json").read_text()).values():
+        assert entry["env_kwargs"] == recorded_env_kwargs(entry["env_kwargs"])
         assert not convert.record_iom_rows({}, entry["env_kwargs"], ROOT / "iomnav_sb3" / "pretrained" / entry["file"])

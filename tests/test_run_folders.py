@@ -4,19 +4,28 @@ else (run.json, evaluations.jsonl, the config it names, checkpoint names) is rea
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
 from iomnav_sb3.training.callbacks import checkpoints_newest_first, read_evaluations
 from iomnav_sb3.training.imitation import ImitationConfig
-from iomnav_sb3.training.trainer import OlderRunFormatError, TrainSettings, load_run_model, read_settings
+from iomnav_sb3.training.trainer import (
+    OlderRunFormatError,
+    TrainSettings,
+    env_kwargs_of,
+    load_run_model,
+    read_settings,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _run_folder(tmp_path, **fields) -> None:
-    (tmp_path / "run.json").write_text(json.dumps({**json.loads(TrainSettings(str(tmp_path)).to_json()), **fields}))
+    settings = TrainSettings(str(tmp_path))
+    recorded = replace(settings, env_kwargs=env_kwargs_of(settings))
+    (tmp_path / "run.json").write_text(json.dumps({**json.loads(recorded.to_json()), **fields}))
 
 
 def test_malformed_checkpoint_names_are_skipped(tmp_path):
@@ -46,7 +55,7 @@ def test_unknown_algo_names_the_file(tmp_path):
 
 
 def test_loading_a_run_folder_runs_no_code_of_its_config(tmp_path):
-    """Only model.zip is code: the config named by run.json is read for its env kwargs, as data."""
+    """Only model.zip is code: run.json records the env kwargs, and the config it names is not read."""
     marker = tmp_path / "ran"
     config = tmp_path / "config.yml"
     config.write_text(
@@ -62,18 +71,11 @@ def test_loading_a_run_folder_runs_no_code_of_its_config(tmp_path):
     with pytest.raises(ValueError, match="Could not load a RecurrentPPO model"):
         load_run_model(tmp_path)
     assert not marker.exists()
-    config.write_text(
-        config.read_text().replace("  env_kwargs:\n    reward: sparse\n", "  env_kwargs: dict(reward='sparse')\n")
-    )
-    with pytest.raises(
-        ValueError, match=r"env_kwargs is str .* not a YAML mapping; loading a run folder evaluates no code"
-    ):
-        load_run_model(tmp_path)
-    assert not marker.exists()
 
 
 def test_imitation_settings_round_trip_as_their_config_with_the_runs_seed(tmp_path):
     settings = TrainSettings(str(tmp_path), seed=7, imitation=ImitationConfig(episodes=12, dagger_rounds=1))
+    settings = replace(settings, env_kwargs=env_kwargs_of(settings))
     assert settings.imitation.seed == 7  # the run's seed seeds its expert data
     (tmp_path / "run.json").write_text(settings.to_json())
     assert read_settings(tmp_path) == settings

@@ -24,7 +24,7 @@ from iomnav_sb3.experiments.ablation import AblationJob
 from iomnav_sb3.experiments.ablation_worker import run_ablation_worker
 from iomnav_sb3.experiments.storage import StorageSettings, join_study, load_study
 from iomnav_sb3.experiments.tuning import TuneSettings, best_trial_command, tune
-from iomnav_sb3.training.trainer import TrainSettings, load_run_model
+from iomnav_sb3.training.trainer import TrainSettings, env_kwargs_of, load_run_model
 
 OUTAGE_S = 20  # how long the database is stopped under two training workers
 
@@ -159,6 +159,7 @@ def test_a_run_folder_of_other_settings_is_refused_and_kept(tmp_path, rows_dir, 
     monkeypatch.setattr(ablation, "ABLATION_DIR", rows_dir)
     settings = tiny_ablation(tmp_path / "out")
     other = replace(settings.job_settings(AblationJob("tiny_none", 0)), timesteps=4096)
+    other = replace(other, env_kwargs=env_kwargs_of(other))
     run_json = Path(other.run_dir) / "run.json"
     run_json.parent.mkdir(parents=True)
     run_json.write_text(other.to_json())

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
@@ -420,6 +421,23 @@ def iom_rows_of(env_kwargs: dict[str, Any]) -> int:
     """The IOM rows an env made with ``env_kwargs`` has."""
     rows = env_kwargs.get("iom_rows")
     return default_iom_rows(env_kwargs.get("dataset", "ithor")) if rows is None else rows
+
+
+NOT_RECORDED = ("render_mode",)  # how an env is shown, not what an agent is trained on
+
+
+def recorded_env_kwargs(env_kwargs: dict[str, Any]) -> dict[str, Any]:
+    """``env_kwargs`` with each named ``ObjectNavEnv`` parameter they leave out at its default, and ``iom_rows``
+    as the rows they give: what a run records, so that a later change of a default leaves it as it was trained.
+
+    :param env_kwargs: ``ObjectNavEnv`` kwargs.
+    """
+    defaults = {
+        name: parameter.default
+        for name, parameter in inspect.signature(ObjectNavEnv.__init__).parameters.items()
+        if parameter.default is not inspect.Parameter.empty and name not in NOT_RECORDED
+    }
+    return {**defaults, **env_kwargs, "iom_rows": iom_rows_of(env_kwargs)}
 
 
 def cell_spaces(iom_rows: int) -> dict[str, spaces.Box]:

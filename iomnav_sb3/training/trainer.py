@@ -35,7 +35,7 @@ from iomnav_sb3 import ENV_IDS, pretrained
 from iomnav_sb3.checks import CONVERSION, OlderRunFormatError
 from iomnav_sb3.constants import APARTMENT_IOM_ROWS
 from iomnav_sb3.envs import ObjectNavEnv
-from iomnav_sb3.envs.objectnav_env import iom_rows_of
+from iomnav_sb3.envs.objectnav_env import iom_rows_of, recorded_env_kwargs
 from iomnav_sb3.envs.options import from_options
 from iomnav_sb3.files import atomic_path, read_json, refuse_if_written, writable_folder, write_text_atomic, writer_lock
 from iomnav_sb3.training.callbacks import (
@@ -84,6 +84,8 @@ class TrainSettings:
     n_envs: int | None = None  # None: the config's n_envs
     seed: int = 0
     env_overrides: dict[str, Any] = field(default_factory=dict)
+    # every ObjectNavEnv kwarg the run trains with (see env_kwargs_of); None until training resolves them
+    env_kwargs: dict[str, Any] | None = None
     policy_overrides: dict[str, Any] = field(default_factory=dict)
     imitation: ImitationConfig | None = None  # None: no imitation pre-training; its seed is always the run's
     eval_freq: int = 20_000
@@ -107,21 +109,36 @@ class TrainSettings:
         return json.dumps({k: v for k, v in asdict(self).items() if k != "run_dir"}, indent=1)
 
 
-def env_kwargs_of(settings: TrainSettings, as_data: bool = False) -> dict[str, Any]:
-    """The ``ObjectNavEnv`` kwargs a run trains with (the registered id's, the config entry's, then
-    overrides): evaluation must use the same.
+def env_kwargs_of(settings: TrainSettings) -> dict[str, Any]:
+    """The ``ObjectNavEnv`` kwargs a run trains with, which evaluation must use too: those its ``run.json``
+    records, or for a run not started yet those its settings give today (:func:`configured_env_kwargs`,
+    with every default they leave out, as :func:`~iomnav_sb3.envs.objectnav_env.recorded_env_kwargs`).
 
     :param settings: the run.
-    :param as_data: read the config's ``env_kwargs`` as YAML data only, running none of its code
-        (loading a run folder's model; a string of code there is refused).
     """
-    if settings.env_id not in ENV_IDS:
-        raise ValueError(f"Unknown env id {settings.env_id!r}; choose from {sorted(ENV_IDS)}.")
+    if settings.env_kwargs is not None:
+        return dict(settings.env_kwargs)
+    configured = configured_env_kwargs(settings.env_id, settings.conf_file, settings.env_overrides)
+    return recorded_env_kwargs(configured)
+
+
+def configured_env_kwargs(
+    env_id: str, conf_file: str, overrides: dict[str, Any], as_data: bool = False
+) -> dict[str, Any]:
+    """The env kwargs of the registered id, then of its config entry, then ``overrides``.
+
+    :param env_id: a registered env id.
+    :param conf_file: a zoo config file.
+    :param overrides: the run's ``--env-kwarg`` settings.
+    :param as_data: read the config's ``env_kwargs`` as YAML data only, running none of its code.
+    """
+    if env_id not in ENV_IDS:
+        raise ValueError(f"Unknown env id {env_id!r}; choose from {sorted(ENV_IDS)}.")
     if as_data:
-        config_kwargs = load_env_kwargs(settings.conf_file, settings.env_id)
+        config_kwargs = load_env_kwargs(conf_file, env_id)
     else:
-        config_kwargs = load_zoo_config(settings.conf_file, settings.env_id).env_kwargs
-    return {**ENV_IDS[settings.env_id], **config_kwargs, **settings.env_overrides}
+        config_kwargs = load_zoo_config(conf_file, env_id).env_kwargs
+    return {**ENV_IDS[env_id], **config_kwargs, **overrides}
 
 
 def read_settings(run_dir: Path) -> TrainSettings | None:
@@ -144,6 +161,11 @@ def read_settings(run_dir: Path) -> TrainSettings | None:
         settings = from_options(TrainSettings, {**stored, "run_dir": str(run_dir)}, f"{path} field")
         if settings.algo not in ALGOS:
             raise TypeError(f"unknown algo {settings.algo!r}, expected one of {sorted(ALGOS)}")
+        if settings.env_kwargs is None:
+            raise OlderRunFormatError(
+                f"{path} was written by an older version of iomnav (it does not record the env settings it "
+                f"trained with); {CONVERSION}, or train in a new --out"
+            )
         return settings
     except OlderRunFormatError:
         raise
@@ -180,8 +202,9 @@ def _check_resumable(run_dir: Path, settings: TrainSettings) -> None:
         )
 
 
-def _validated(settings: TrainSettings) -> tuple[Any, dict[str, Any], int]:
-    """Every check that needs no model, before anything is written: (zoo config, env kwargs, steps)."""
+def _validated(settings: TrainSettings) -> tuple[Any, TrainSettings, int]:
+    """Every check that needs no model, before anything is written: (zoo config, the settings with their
+    env kwargs resolved, steps)."""
     if settings.algo not in ALGOS:
         raise ValueError(f"Unknown algo {settings.algo!r}; choose from {sorted(ALGOS)}.")
     if settings.vec_env not in VEC_ENVS:
@@ -190,15 +213,15 @@ def _validated(settings: TrainSettings) -> tuple[Any, dict[str, Any], int]:
         raise ValueError(f"seed must be in [0, 2**32), got {settings.seed}; give a smaller --seed.")
     check_device(settings.device)
     config = load_zoo_config(settings.conf_file, settings.env_id)
-    env_kwargs = env_kwargs_of(settings)
+    settings = replace(settings, env_kwargs=env_kwargs_of(settings))
     try:
-        ObjectNavEnv(**env_kwargs).close()
+        ObjectNavEnv(**settings.env_kwargs).close()
     except (TypeError, ValueError, OverflowError) as error:
         raise ValueError(
             f"The env settings {settings.env_overrides} are refused: {error} Fix or remove that --env-kwarg."
         ) from None
     total = settings.timesteps if settings.timesteps is not None else config.n_timesteps
-    return config, env_kwargs, total
+    return config, settings, total
 
 
 def check_device(device: str) -> str:
@@ -351,7 +374,8 @@ def train(
     """
     run_dir = writable_folder(settings.run_dir, "--out")
     refuse_if_written(run_dir)  # at once, before the slower checks
-    config, env_kwargs, total = _validated(settings)
+    config, settings, total = _validated(settings)
+    env_kwargs = env_kwargs_of(settings)
     th.set_num_threads(settings.torch_threads)
     _check_resumable(run_dir, settings)
     tensorboard = run_dir / "tensorboard"
@@ -556,8 +580,8 @@ def _finish_imitation(
 def load_run_model(path: str | Path, device: str = "cpu") -> tuple[BaseAlgorithm, dict[str, Any], str]:
     """Load a model: a shipped one (``pretrained:NAME``), a ``.zip``, or a run folder's newest one
     that loads (``model.zip``, then the checkpoints, most steps first). Loading unpickles code stored
-    in the file: load only models you trust. Nothing else of a run folder runs: ``run.json`` and the
-    ``env_kwargs`` of the config it names are read as data.
+    in the file: load only models you trust. Nothing else of a run folder runs: ``run.json``, which
+    records the env kwargs, is read as data.
 
     :param path: ``pretrained:NAME``, a run folder or a model ``.zip`` (its folder's ``run.json``
         gives algo and env).
@@ -574,7 +598,7 @@ def load_run_model(path: str | Path, device: str = "cpu") -> tuple[BaseAlgorithm
         run_dir = Path(path) if Path(path).is_dir() else Path(path).parent
         settings = read_settings(run_dir)
         if settings is not None:
-            algo, env_kwargs, env_id = settings.algo, env_kwargs_of(settings, as_data=True), settings.env_id
+            algo, env_kwargs, env_id = settings.algo, env_kwargs_of(settings), settings.env_id
         else:
             algo, env_id = "ppo_lstm", "ObjectNav-IOM-v0"
             env_kwargs = dict(ENV_IDS[env_id])
