@@ -140,10 +140,10 @@ def test_a_run_json_without_its_env_kwargs_is_refused_then_converted_once_with_i
     convert.main(tmp_path)
     stored = json.loads((old / "run.json").read_text())
     assert stored["env_overrides"] == {"iom_rows": 14}
-    assert stored["env_kwargs"] == recorded_env_kwargs({"dataset": "robothor", "iom_rows": 14})
     model, env_kwargs, _ = load_run_model(old)
+    assert env_kwargs == stored["env_kwargs"] == recorded_env_kwargs(env_kwargs)  # every kwarg, defaults included
+    assert env_kwargs["dataset"] == "robothor" and env_kwargs["memory_eviction"] == "farthest"
     assert env_kwargs["iom_rows"] == 14 and model.observation_space["iom"].shape == (14, 10)
-    assert env_kwargs["reward"] == "iom" and env_kwargs["memory_eviction"] == "farthest"  # the defaults, recorded
     assert json.loads((new / "run.json").read_text())["env_overrides"] == {}
     assert load_run_model(new)[1]["iom_rows"] == 32
     converted = {run: (run / "run.json").read_bytes() for run in (old, new)}

@@ -4,6 +4,8 @@
 #     --conf-file zoo_configs/ppo.yml --num-threads 1
 ObjectNav-IOM-v0: &entry
   policy: iomnav_sb3.policies.IOMMultiInputPolicy
+  env_kwargs:
+    reward: iom_repeat
   monitor_kwargs: dict(info_keywords=('is_success',))
   n_timesteps: 5000000
   n_envs: 8

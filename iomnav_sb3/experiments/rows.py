@@ -31,6 +31,9 @@ PPO_SETTINGS: dict[str, Any] = dict(
 )
 RECURRENT = dict(policy="iomnav_sb3.policies.IOMLstmPolicy", callback="iomnav_sb3.policies.FastSequenceBuffer")
 FEEDFORWARD = dict(policy="iomnav_sb3.policies.IOMMultiInputPolicy")
+# The main configs' reward: the paper's RM with a cost on the collisions the IOM already knows (ours; the env's
+# default stays the paper's RM). It won on val (results/design, docs/method.md "Known collisions").
+MAIN_ENV_KWARGS: dict[str, Any] = dict(reward="iom_repeat")
 
 
 @dataclass(frozen=True)
@@ -76,8 +79,9 @@ def _row(
 # Table 2 (the baseline, each module added, all together), the rows with the paper's IOM encoding, and
 # Tables 3 and 4 (one module of the baseline swapped: the grid map for the IOM, TAMSA for NTMA; the tentative
 # policy network of ORG added to the baseline, as the paper's Table 3 compares it with the IOM). The turn
-# memory (ours, not the paper's) is on in the full row only; full_no_turn_memory is the full row before it
-# (what results/table2 and results/dagger call full).
+# memory and the repeat cost of the reward (ours, not the paper's) are on in the full row only:
+# full_no_repeat_cost is the full row before the cost, full_no_turn_memory the one before both (what
+# results/table2 and results/dagger call full).
 ROWS: dict[str, Row] = {
     "baseline": _row("none", "mean", "sparse", "baseline", "no obstacle memory, mean target memory, sparse reward"),
     "iom": _row("iom", "mean", "sparse", "iom", "+ IOM (our encoding)"),
@@ -86,9 +90,19 @@ ROWS: dict[str, Row] = {
     "iom_ntma": _row("iom", "ntma", "sparse", "iom_ntma", "+ IOM + NTMA"),
     "iom_rm": _row("iom", "mean", "iom", "iom_rm", "+ IOM + RM"),
     "ntma_rm": _row("none", "ntma", "iom", "ntma_rm", "+ NTMA + RM"),
-    "full": _row("iom", "ntma", "iom", "full", "IOM + NTMA + RM + the turn memory (ours): the full model", "cell"),
+    "full": _row(
+        "iom",
+        "ntma",
+        "iom_repeat",
+        "full",
+        "IOM + NTMA + RM with the repeat cost + the turn memory (both ours): the full model",
+        "cell",
+    ),
+    "full_no_repeat_cost": _row(
+        "iom", "ntma", "iom", "full", "IOM + NTMA + RM + the turn memory: the full model with the paper's RM", "cell"
+    ),
     "full_no_turn_memory": _row(
-        "iom", "ntma", "iom", "full", "IOM + NTMA + RM: the full model without the turn memory"
+        "iom", "ntma", "iom", "full", "IOM + NTMA + RM: the full model without the turn memory and the repeat cost"
     ),
     "iom_paper": _row("iom_paper", "mean", "sparse", "iom", "+ IOM with the paper's encoding"),
     "full_paper": _row("iom_paper", "ntma", "iom", "full", "the full model with the paper's IOM encoding"),
@@ -103,4 +117,6 @@ ROWS["tpn"] = replace(
 )
 
 # rl_zoo3's Python config form: ``--conf-file zoo_configs/iomnav_configs.py`` reads ``hyperparams``.
-hyperparams: dict[str, dict[str, Any]] = {env_id: dict(RECURRENT, **PPO_SETTINGS) for env_id in ENV_IDS}
+hyperparams: dict[str, dict[str, Any]] = {
+    env_id: dict(RECURRENT, env_kwargs=MAIN_ENV_KWARGS, **PPO_SETTINGS) for env_id in ENV_IDS
+}

@@ -14,7 +14,7 @@ from typing import Any
 
 import yaml
 
-from iomnav_sb3.experiments.rows import ENV_IDS, FEEDFORWARD, PPO_SETTINGS, RECURRENT, ROWS
+from iomnav_sb3.experiments.rows import ENV_IDS, FEEDFORWARD, MAIN_ENV_KWARGS, PPO_SETTINGS, RECURRENT, ROWS
 from iomnav_sb3.files import write_text_atomic
 from iomnav_sb3.training.zoo_config import PACKAGE_CONFIGS
 
@@ -57,17 +57,17 @@ def zoo_files() -> dict[str, str]:
     """Every generated file's text, by its path relative to the configs folder."""
     files = {
         "ppo_lstm.yml": zoo_file(
-            "RecurrentPPO + IOMLstmPolicy (the extractor's defaults, the IOM reward), tuned for CPU. The policy's "
-            "defaults hold the architecture, so `-optimize` (which replaces policy_kwargs) keeps it.",
+            "RecurrentPPO + IOMLstmPolicy (the extractor's defaults, the IOM reward with the repeat cost), tuned for "
+            "CPU. The policy's defaults hold the architecture, so `-optimize` (which replaces policy_kwargs) keeps it.",
             "ppo_lstm",
             "ppo_lstm.yml",
-            dict(RECURRENT, **PPO_SETTINGS),
+            dict(RECURRENT, env_kwargs=MAIN_ENV_KWARGS, **PPO_SETTINGS),
         ),
         "ppo.yml": zoo_file(
             "Feed-forward PPO + IOMMultiInputPolicy (no LSTM), the same settings as ppo_lstm.yml.",
             "ppo",
             "ppo.yml",
-            dict(FEEDFORWARD, **PPO_SETTINGS),
+            dict(FEEDFORWARD, env_kwargs=MAIN_ENV_KWARGS, **PPO_SETTINGS),
         ),
     }
     for name, row in ROWS.items():
