@@ -4,7 +4,6 @@ else (run.json, evaluations.jsonl, the config it names, checkpoint names) is rea
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -14,9 +13,9 @@ from iomnav_sb3.training.imitation import ImitationConfig
 from iomnav_sb3.training.trainer import (
     OlderRunFormatError,
     TrainSettings,
-    env_kwargs_of,
     load_run_model,
     read_settings,
+    resolved_settings,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -24,7 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _run_folder(tmp_path, **fields) -> None:
     settings = TrainSettings(str(tmp_path))
-    recorded = replace(settings, env_kwargs=env_kwargs_of(settings))
+    recorded = resolved_settings(settings)
     (tmp_path / "run.json").write_text(json.dumps({**json.loads(recorded.to_json()), **fields}))
 
 
@@ -75,7 +74,7 @@ def test_loading_a_run_folder_runs_no_code_of_its_config(tmp_path):
 
 def test_imitation_settings_round_trip_as_their_config_with_the_runs_seed(tmp_path):
     settings = TrainSettings(str(tmp_path), seed=7, imitation=ImitationConfig(episodes=12, dagger_rounds=1))
-    settings = replace(settings, env_kwargs=env_kwargs_of(settings))
+    settings = resolved_settings(settings)
     assert settings.imitation.seed == 7  # the run's seed seeds its expert data
     (tmp_path / "run.json").write_text(settings.to_json())
     assert read_settings(tmp_path) == settings

@@ -24,7 +24,8 @@ from iomnav_sb3.experiments.ablation import AblationJob
 from iomnav_sb3.experiments.ablation_worker import run_ablation_worker
 from iomnav_sb3.experiments.storage import StorageSettings, join_study, load_study
 from iomnav_sb3.experiments.tuning import TuneSettings, best_trial_command, tune
-from iomnav_sb3.training.trainer import TrainSettings, env_kwargs_of, load_run_model
+from iomnav_sb3.training.callbacks import checkpoints_newest_first
+from iomnav_sb3.training.trainer import TrainSettings, load_run_model, resolved_settings, train
 
 OUTAGE_S = 20  # how long the database is stopped under two training workers
 
@@ -158,8 +159,7 @@ def test_a_run_folder_of_other_settings_is_refused_and_kept(tmp_path, rows_dir, 
     the folder is left as it was, and the worker exits non-zero after the table."""
     monkeypatch.setattr(ablation, "ABLATION_DIR", rows_dir)
     settings = tiny_ablation(tmp_path / "out")
-    other = replace(settings.job_settings(AblationJob("tiny_none", 0)), timesteps=4096)
-    other = replace(other, env_kwargs=env_kwargs_of(other))
+    other = resolved_settings(replace(settings.job_settings(AblationJob("tiny_none", 0)), timesteps=4096))
     run_json = Path(other.run_dir) / "run.json"
     run_json.parent.mkdir(parents=True)
     run_json.write_text(other.to_json())
@@ -170,6 +170,22 @@ def test_a_run_folder_of_other_settings_is_refused_and_kept(tmp_path, rows_dir, 
     assert run_json.read_text() == other.to_json() and sorted(p.name for p in run_json.parent.iterdir()) == ["run.json"]
     [trial] = load_study(storage).get_trials()
     assert trial.state == TrialState.FAIL and "timesteps=4096" in trial.user_attrs["error"]
+
+
+def test_a_job_whose_run_folder_holds_its_interrupted_run_resumes_it(tmp_path, rows_dir, monkeypatch, capsys):
+    """A job taken over after its worker stopped (its run.json and checkpoint in the folder, written with
+    the env kwargs resolved) is resumed there, not refused as another run."""
+    monkeypatch.setattr(ablation, "ABLATION_DIR", rows_dir)
+    settings = tiny_ablation(tmp_path / "out", timesteps=128, checkpoint_freq=64)
+    job = settings.job_settings(AblationJob("tiny_none", 0))
+    train(job, progress_bar=False)
+    run = Path(job.run_dir)
+    for path in (run / "model.zip", run / "checkpoints" / "model_128.zip"):  # stopped after 64 steps
+        path.unlink()
+    assert [path.name for path in checkpoints_newest_first(run / "checkpoints")] == ["model_64.zip"]
+    run_ablation_worker(settings, ["tiny_none"], [0], StorageSettings(str(tmp_path / "journal.log"), "ablation"))
+    assert "Resuming from" in capsys.readouterr().out
+    assert load_run_model(job.run_dir)[0].num_timesteps == 128
 
 
 def test_hostile_tune_entries_are_refused_and_the_worker_goes_on(tmp_path, capsys):

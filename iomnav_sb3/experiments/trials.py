@@ -19,7 +19,7 @@ import optuna
 from optuna.trial import TrialState
 
 from iomnav_sb3.experiments.storage import CONNECT_TIMEOUT_S, MACHINE_FIELDS, RetryingStorage, StorageSettings
-from iomnav_sb3.training.trainer import TrainSettings, read_settings
+from iomnav_sb3.training.trainer import TrainSettings, read_settings, resolved_settings
 
 ERROR_ATTR = "error"  # why a worker failed a trial; a trial failed without it was stale (its retry is queued)
 MAX_PID = 2**22  # Linux's largest process id
@@ -40,7 +40,7 @@ def refuse_other_run(settings: TrainSettings, free: tuple[str, ...] = ()) -> Non
     stored = read_settings(Path(settings.run_dir))
     if stored is None:
         return
-    ours, theirs = asdict(settings), asdict(stored)
+    ours, theirs = asdict(resolved_settings(settings)), asdict(stored)
     for name in ours:
         if name not in (*MACHINE_FIELDS, *free) and ours[name] != theirs[name]:
             raise ValueError(

@@ -122,6 +122,14 @@ def env_kwargs_of(settings: TrainSettings) -> dict[str, Any]:
     return recorded_env_kwargs(configured)
 
 
+def resolved_settings(settings: TrainSettings) -> TrainSettings:
+    """``settings`` with the env kwargs they train with (:func:`env_kwargs_of`), as ``run.json`` records them.
+
+    :param settings: the run.
+    """
+    return replace(settings, env_kwargs=env_kwargs_of(settings))
+
+
 def configured_env_kwargs(
     env_id: str, conf_file: str, overrides: dict[str, Any], as_data: bool = False
 ) -> dict[str, Any]:
@@ -213,7 +221,7 @@ def _validated(settings: TrainSettings) -> tuple[Any, TrainSettings, int]:
         raise ValueError(f"seed must be in [0, 2**32), got {settings.seed}; give a smaller --seed.")
     check_device(settings.device)
     config = load_zoo_config(settings.conf_file, settings.env_id)
-    settings = replace(settings, env_kwargs=env_kwargs_of(settings))
+    settings = resolved_settings(settings)
     try:
         ObjectNavEnv(**settings.env_kwargs).close()
     except (TypeError, ValueError, OverflowError) as error:
