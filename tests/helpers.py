@@ -154,3 +154,17 @@ def train_argv(run: Path, timesteps: int = 320, imitation: int = 0) -> list[str]
 def logged_steps(run: Path) -> list[int]:
     """The steps of the val evaluations a run folder's ``evaluations.jsonl`` records."""
     return [record["timesteps"] for record in read_evaluations(run / "evaluations.jsonl")]
+
+
+def code_config(path: Path, marker: Path, env_kwargs: str) -> Path:
+    """A zoo config at ``path`` whose policy kwargs and callback, if evaluated, create ``marker``; its
+    ``env_kwargs`` entry is the YAML text ``env_kwargs``."""
+    path.write_text(
+        "ObjectNav-IOM-v0:\n"
+        "  policy: iomnav_sb3.policies.IOMLstmPolicy\n"
+        f"  policy_kwargs: \"__import__('pathlib').Path('{marker}').touch() or dict()\"\n"
+        f"  callback: \"os.system('touch {marker}')\"\n"
+        "  n_timesteps: 64\n"
+        f"  env_kwargs: {env_kwargs}\n"
+    )
+    return path

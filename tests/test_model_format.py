@@ -13,7 +13,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
-from helpers import make_env
+from helpers import code_config, make_env
 from sb3_contrib import RecurrentPPO
 from stable_baselines3.common.save_util import data_to_json
 
@@ -176,14 +176,7 @@ def test_a_run_keeps_the_env_kwargs_it_trained_with_when_its_config_changes(tmp_
 
 def test_the_conversion_reads_the_config_a_run_names_as_data(tmp_path):
     marker = tmp_path / "ran"
-    config = tmp_path / "config.yml"
-    config.write_text(
-        "ObjectNav-IOM-v0:\n"
-        "  policy: iomnav_sb3.policies.IOMLstmPolicy\n"
-        f"  policy_kwargs: \"__import__('pathlib').Path('{marker}').touch() or dict()\"\n"
-        "  n_timesteps: 64\n"
-        "  env_kwargs: dict(reward='sparse')\n"
-    )
+    config = code_config(tmp_path / "config.yml", marker, "dict(reward='sparse')")
     (tmp_path / "run.json").write_text(TrainSettings(str(tmp_path), conf_file=str(config)).to_json())
     with pytest.raises(
         ValueError, match=r"env_kwargs is str .* not a YAML mapping; loading a run folder evaluates no code"

@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
+from helpers import code_config
 
 from iomnav_sb3.training.callbacks import checkpoints_newest_first, read_evaluations
 from iomnav_sb3.training.imitation import ImitationConfig
@@ -56,15 +57,7 @@ def test_unknown_algo_names_the_file(tmp_path):
 def test_loading_a_run_folder_runs_no_code_of_its_config(tmp_path):
     """Only model.zip is code: run.json records the env kwargs, and the config it names is not read."""
     marker = tmp_path / "ran"
-    config = tmp_path / "config.yml"
-    config.write_text(
-        "ObjectNav-IOM-v0:\n"
-        "  policy: iomnav_sb3.policies.IOMLstmPolicy\n"
-        f"  policy_kwargs: \"__import__('pathlib').Path('{marker}').touch() or dict()\"\n"
-        f"  callback: \"os.system('touch {marker}')\"\n"
-        "  n_timesteps: 64\n"
-        "  env_kwargs:\n    reward: sparse\n"
-    )
+    config = code_config(tmp_path / "config.yml", marker, "\n    reward: sparse")
     _run_folder(tmp_path, conf_file=str(config))
     (tmp_path / "model.zip").write_bytes(b"not a zip")
     with pytest.raises(ValueError, match="Could not load a RecurrentPPO model"):
