@@ -275,6 +275,7 @@ def pretrain(
     rng = np.random.default_rng(config.seed)
     optimizer = th.optim.Adam(policy.parameters(), lr=config.learning_rate, fused=True)  # one kernel per step
     policy.set_training_mode(True)
+    clipped_groups = _clipped_groups(policy)
     losses = []
     for epoch in range(config.epochs):
         order = rng.permutation(len(episodes))
@@ -289,7 +290,7 @@ def pretrain(
                 loss = loss + _tpn_loss(policy, (sources, cells, labels, mask), len(batch))
             optimizer.zero_grad()
             loss.backward()
-            for group in _clipped_groups(policy):
+            for group in clipped_groups:
                 th.nn.utils.clip_grad_norm_(group, 0.5)
             optimizer.step()
             epoch_losses.append(loss.item())
