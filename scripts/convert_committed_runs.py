@@ -144,15 +144,13 @@ def record_shipped_env_kwargs(path: Path) -> bool:
     """:func:`record_iom_rows` for each model of the ``models.json`` at ``path``, then the env defaults its
     ``env_kwargs`` leave out; whether it changed."""
     entries = json.loads(path.read_text())
-    changed = [
-        record_iom_rows(entry["env_kwargs"], entry["env_kwargs"], path.parent / entry["file"])
-        for entry in entries.values()
-    ]
+    changed = False
     for entry in entries.values():
+        changed |= record_iom_rows(entry["env_kwargs"], entry["env_kwargs"], path.parent / entry["file"])
         recorded = recorded_env_kwargs(entry["env_kwargs"])
-        changed.append(recorded != entry["env_kwargs"])
+        changed |= recorded != entry["env_kwargs"]
         entry["env_kwargs"] = recorded
-    if not any(changed):
+    if not changed:
         return False
     write_text_atomic(path, json.dumps(entries, indent=1) + "\n")
     return True

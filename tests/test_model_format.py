@@ -151,7 +151,7 @@ def test_a_run_json_without_its_env_kwargs_is_refused_then_converted_once_with_i
     assert all((run / "run.json").read_bytes() == text for run, text in converted.items())
 
 
-def test_a_loaded_model_had_the_iom_rows_its_run_json_records(tmp_path):
+def test_a_model_of_other_iom_rows_than_its_run_json_records_is_refused(tmp_path):
     run = _apartment_run(tmp_path / "run", rows=14)
     convert.main(tmp_path)
     stored = json.loads((run / "run.json").read_text())
