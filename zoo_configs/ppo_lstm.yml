@@ -6,7 +6,7 @@ ObjectNav-IOM-v0: &entry
   policy: iomnav_sb3.policies.IOMLstmPolicy
   callback: iomnav_sb3.policies.FastSequenceBuffer
   env_kwargs:
-    reward: iom_repeat
+    reward: iom_repeat_done
   monitor_kwargs: dict(info_keywords=('is_success',))
   n_timesteps: 5000000
   n_envs: 8

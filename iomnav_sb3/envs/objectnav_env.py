@@ -73,7 +73,8 @@ class ObjectNavEnv(gym.Env):
     :param room_types: restrict an iTHOR split to these room types.
     :param targets: restrict target categories to these names.
     :param reward: ``"iom"`` (the paper's RM), ``"iom_repeat"`` (ours: the RM, and a repeated collision
-        costs more) or ``"sparse"`` (the baseline).
+        costs more), ``"iom_repeat_done"`` (ours: ``"iom_repeat"``, and a Done without success costs more) or
+        ``"sparse"`` (the baseline).
     :param max_steps: step limit; None: 100, or 200 in living rooms and apartments.
     :param iom_rows: e, rows of the implicit obstacle map; None: 14, or 32 in the RoboTHOR apartments.
     :param iom_retention: ``"nearest"`` (the paper) or ``"recent"`` (the reference code).
@@ -309,7 +310,8 @@ class ObjectNavEnv(gym.Env):
         self.outcomes.append("moved" if moved else "collided" if collided else "turned")
         approached = self.scene.distance_to(self.state, self.target) < distance
         observation = self._observe()
-        reward = self._reward_fn(StepOutcome(moved, collided, success, target_found, approached, escaped, repeated))
+        outcome = StepOutcome(moved, collided, success, target_found, approached, escaped, repeated, action == DONE)
+        reward = self._reward_fn(outcome)
         terminated = action == DONE
         truncated = not terminated and self.steps >= self.max_episode_steps
         info: dict[str, Any] = {"is_success": success, "collided": collided}

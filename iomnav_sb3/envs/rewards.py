@@ -1,4 +1,5 @@
-"""The reward mechanism (RM) of the paper, ours with a cost on known collisions, and the sparse baseline reward."""
+"""The reward mechanism (RM) of the paper, ours with costs on known collisions and on wrong Dones, and the sparse
+baseline reward."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ COLLISION_PENALTY = -0.01
 AVOIDANCE_BONUS = 0.02
 SUCCESS_REWARD = 5.0
 REPEAT_COLLISION_PENALTY = -0.1  # ours: a bump into an obstacle the IOM already holds
+WRONG_DONE_PENALTY = -1.0  # ours: a Done without the target visible
 
 
 @dataclass(frozen=True)
@@ -26,6 +28,7 @@ class StepOutcome:
     :param escaped_obstacle: a MoveAhead succeeded from a position whose IOM row holds an impassable heading.
     :param repeated_collision: a MoveAhead was blocked at a position and heading that the IOM already held as
         impassable.
+    :param stopped: Done was issued (a success or not).
     """
 
     moved: bool
@@ -35,6 +38,7 @@ class StepOutcome:
     approached: bool
     escaped_obstacle: bool
     repeated_collision: bool = False
+    stopped: bool = False
 
 
 def iom_reward(outcome: StepOutcome) -> float:
@@ -59,6 +63,13 @@ def iom_repeat_reward(outcome: StepOutcome) -> float:
     return iom_reward(outcome) + (REPEAT_COLLISION_PENALTY if outcome.repeated_collision else 0.0)
 
 
+def iom_repeat_done_reward(outcome: StepOutcome) -> float:
+    """Ours (docs/method.md, "Wrong Dones"): :func:`iom_repeat_reward`, and a Done without success costs
+    ``WRONG_DONE_PENALTY`` more."""
+    wrong_done = outcome.stopped and not outcome.success
+    return iom_repeat_reward(outcome) + (WRONG_DONE_PENALTY if wrong_done else 0.0)
+
+
 def sparse_reward(outcome: StepOutcome) -> float:
     """The baseline: a step penalty and the success reward only."""
     return STEP_PENALTY + (SUCCESS_REWARD if outcome.success else 0.0)
@@ -67,5 +78,6 @@ def sparse_reward(outcome: StepOutcome) -> float:
 REWARDS: dict[str, Callable[[StepOutcome], float]] = {
     "iom": iom_reward,
     "iom_repeat": iom_repeat_reward,
+    "iom_repeat_done": iom_repeat_done_reward,
     "sparse": sparse_reward,
 }

@@ -31,9 +31,10 @@ PPO_SETTINGS: dict[str, Any] = dict(
 )
 RECURRENT = dict(policy="iomnav_sb3.policies.IOMLstmPolicy", callback="iomnav_sb3.policies.FastSequenceBuffer")
 FEEDFORWARD = dict(policy="iomnav_sb3.policies.IOMMultiInputPolicy")
-# The main configs' reward: the paper's RM with a cost on the collisions the IOM already knows (ours; the env's
-# default stays the paper's RM). It won on val (results/design, docs/method.md "Known collisions").
-MAIN_ENV_KWARGS: dict[str, Any] = dict(reward="iom_repeat")
+# The main configs' reward: the paper's RM with costs on the collisions the IOM already knows and on wrong Dones
+# (ours; the env's default stays the paper's RM). Each won on val (results/design, docs/method.md "Known
+# collisions" and "Wrong Dones").
+MAIN_ENV_KWARGS: dict[str, Any] = dict(reward="iom_repeat_done")
 
 
 @dataclass(frozen=True)
@@ -79,9 +80,10 @@ def _row(
 # Table 2 (the baseline, each module added, all together), the rows with the paper's IOM encoding, and
 # Tables 3 and 4 (one module of the baseline swapped: the grid map for the IOM, TAMSA for NTMA; the tentative
 # policy network of ORG added to the baseline, as the paper's Table 3 compares it with the IOM). The turn
-# memory and the repeat cost of the reward (ours, not the paper's) are on in the full row only:
-# full_no_repeat_cost is the full row before the cost, full_no_turn_memory the one before both (what
-# results/table2 and results/dagger call full).
+# memory and the reward's repeat and wrong-Done costs (ours, not the paper's) are on in the full row only:
+# full_no_done_cost is the full row before the wrong-Done cost, full_no_repeat_cost the one before both costs,
+# full_no_turn_memory the one before the turn memory and the costs (what results/table2 and results/dagger
+# call full).
 ROWS: dict[str, Row] = {
     "baseline": _row("none", "mean", "sparse", "baseline", "no obstacle memory, mean target memory, sparse reward"),
     "iom": _row("iom", "mean", "sparse", "iom", "+ IOM (our encoding)"),
@@ -93,9 +95,17 @@ ROWS: dict[str, Row] = {
     "full": _row(
         "iom",
         "ntma",
+        "iom_repeat_done",
+        "full",
+        "IOM + NTMA + RM with the repeat and wrong-Done costs + the turn memory (all ours): the full model",
+        "cell",
+    ),
+    "full_no_done_cost": _row(
+        "iom",
+        "ntma",
         "iom_repeat",
         "full",
-        "IOM + NTMA + RM with the repeat cost + the turn memory (both ours): the full model",
+        "IOM + NTMA + RM with the repeat cost + the turn memory: the full model without the wrong-Done cost",
         "cell",
     ),
     "full_no_repeat_cost": _row(
