@@ -14,10 +14,11 @@ optimising (profiling) executor ran these steps no faster (decision steps at bat
 at batch 8: 1.00 of the recorded run's time, median of 30 paired rounds) and its first two runs cost
 ~65 ms. A trace runs with the module's parameters and buffers put in as constants, and every operation on
 them alone (weight products, reshapes, transposes) computed once (:func:`with_constant_tensors`, as
-``torch.jit.freeze`` does; measured here: the batch-1 decision step's trace 142 operations, 133 with
-constants, ~15% less time, the same results bit for bit); it is made again whenever one of those tensors
-was changed in place (their version counters: optimizer steps and ``load_state_dict``), at ~4 ms, once
-per update of a rollout's batch size and never during an evaluation.
+``torch.jit.freeze`` does; measured here: the batch-1 decision step's trace has 133 operations instead of
+142, the same results bit for bit, and ``predict`` at batch 1 was 1.14-1.19x faster in two runs of
+``benchmarks/speed.py``); it is made again whenever one of those tensors was changed in place (their
+version counters: optimizer steps and ``load_state_dict``), at ~4 ms, once per update for a rollout's
+batch size and never during an evaluation.
 
 A trace holds one path through the code, so a traced method must take only branches fixed by its inputs'
 shapes and the policy's configuration: the callers trace forward-only steps of one row per sequence, where
