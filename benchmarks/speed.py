@@ -4,7 +4,9 @@
   architecture, stock RecurrentPPO's default policy and PPO, all in that same run).
 * Inference at batch 1 (ms per decision, median over whole episodes), evaluation (seconds per episode
   over the quick run's 200 test episodes), one imitation epoch (episodes/s), one DAgger round (learner
-  episodes collected, then its epochs over all episodes so far; seconds), and with ``--headline`` the
+  episodes collected, then its epochs over all episodes so far; seconds), our RecurrentPPO's training speed
+  with short and with long episodes (steps/s of whole rollouts, as ``train_speed.py`` times them: what
+  a change of our passes buys, tree against tree), and with ``--headline`` the
   results/dagger recipe at a tenth of its size (seconds of ``iomnav train``): each measured for this tree
   and for the ``--baseline`` commit (its ``iomnav_sb3`` exported by ``git archive``), the two taking turns
   in fresh processes, round by round, so that both see the same load; medians over the rounds.
@@ -35,8 +37,8 @@ from latency import inference_latency_ms
 
 ROOT = Path(__file__).resolve().parents[1]
 MODEL_RUN = "results/dagger/runs/full_seed0"  # in the tree measured (a worker runs in it)
-FIGURES = ("inference", "startup", "evaluation", "imitation", "dagger", "headline")
-HIGHER_IS_BETTER = {"imitation"}
+FIGURES = ("inference", "startup", "evaluation", "imitation", "dagger", "rollout", "rollout_long", "headline")
+HIGHER_IS_BETTER = {"imitation", "rollout", "rollout_long"}
 NO_RATIO = {"startup"}  # nothing to record in the baseline where it has no traces
 UNITS = {
     "inference": "ms per decision (batch 1, median over 10 episodes, after 1,100 calls)",
@@ -44,6 +46,8 @@ UNITS = {
     "evaluation": "s per episode (200 test episodes)",
     "imitation": "episodes/s (one epoch over 1,000 expert episodes)",
     "dagger": "s per DAgger round (300 learner episodes, 2 epochs over 1,300)",
+    "rollout": "steps/s of RecurrentPPO(IOMLstmPolicy), rollouts with updates, train_speed.py's settings",
+    "rollout_long": "steps/s of the same with train_speed.py's --long-episodes",
     "headline": "s of the results/dagger recipe at a tenth of its size",
 }
 WORKER_TIMEOUT = 1200  # seconds for one measurement; a hung worker stops the run with a message
@@ -64,6 +68,8 @@ def measure(figure: str) -> float:
     )
     from iomnav_sb3.training.trainer import load_run_model
 
+    if figure in ("rollout", "rollout_long"):
+        return rollout_steps_per_second(long_episodes=figure == "rollout_long")
     model, env_kwargs, _ = load_run_model(MODEL_RUN)
     if figure == "inference":
         return inference_latency_ms(model, ObjectNavEnv(**env_kwargs), episodes=10)[0]
@@ -84,6 +90,30 @@ def measure(figure: str) -> float:
     episodes.extend(model_keys(model, collect_learner_episodes(model.policy, envs, 300, seed=10_000)))
     pretrain(model.policy, episodes, ImitationConfig(episodes=1000, epochs=2, seed=1))
     return time.perf_counter() - begin
+
+
+def rollout_steps_per_second(long_episodes: bool) -> float:
+    """Steps/s of RecurrentPPO(IOMLstmPolicy) over whole rollouts (collection and update), with the settings,
+    VecEnv, callback and warm-up of ``train_speed.py`` (its defaults); the median of 4 rollouts."""
+    import gymnasium as gym
+    import numpy as np
+    from sb3_contrib import RecurrentPPO
+    from stable_baselines3.common.env_util import make_vec_env
+    from train_speed import NoDone, rollout_seconds
+
+    from iomnav_sb3.policies import FastSequenceBuffer, IOMLstmPolicy
+    from iomnav_sb3.policies.traced import TRACE_AFTER
+    from iomnav_sb3.training.vec_env import InProcessVecEnv
+
+    gym.make("ObjectNav-IOM-v0").unwrapped.load_scenes()
+    wrapper = NoDone if long_episodes else None
+    env = make_vec_env("ObjectNav-IOM-v0", n_envs=8, seed=0, wrapper_class=wrapper, vec_env_cls=InProcessVecEnv)
+    model = RecurrentPPO(IOMLstmPolicy, env, n_steps=128, batch_size=256, n_epochs=4, seed=0, device="cpu")
+    callback = FastSequenceBuffer()
+    for _ in range(1 + -(-(TRACE_AFTER + 2) // model.n_steps)):  # until its rollout steps are traced
+        rollout_seconds(model, callback)
+    seconds = [rollout_seconds(model, callback) for _ in range(4)]
+    return model.n_steps * model.n_envs / float(np.median(seconds))
 
 
 def model_keys(model: Any, episodes: list[tuple[dict[str, Any], Any]]) -> list[tuple[dict[str, Any], Any]]:
