@@ -16,7 +16,7 @@ The inference, evaluation and DAgger figures use the committed model results/dag
 each tree its own copy of it (the baseline's is exported with its code: a model file's format follows
 the code).
 
-    python benchmarks/speed.py --baseline fa81fd1            # every figure (about 15 min on 2 idle cores)
+    python benchmarks/speed.py --baseline fa81fd1            # every figure (about 20 min on 2 idle cores)
     python benchmarks/speed.py --baseline fa81fd1 --only imitation dagger --rounds 3
 """
 
