@@ -104,17 +104,3 @@ def test_a_step_is_traced_after_its_eager_calls_at_any_batch_size(model, monkeyp
     assert all((each == actions[0]).all() for each in actions) and single == actions[0][0]
     model.predict(obs, deterministic=True)  # a new batch size: recorded at its first call
     assert isinstance(traces["_decision_step", 3], traced.TracedStep) and traces["_decision_step"] == 3
-
-
-def test_a_trace_is_made_again_only_after_its_parameters_change(model):
-    policy = model.policy
-    obs = observations(model.env.envs[0].unwrapped, 1)
-    policy.predict(obs, deterministic=True)
-    trace = _TRACES[policy]["_decision_step", 1]
-    first = trace._run
-    policy.predict(obs, deterministic=True)
-    assert trace._run is first
-    with th.no_grad():
-        policy.action_net.bias.add_(1.0)
-    policy.predict(obs, deterministic=True)
-    assert trace._run is not first

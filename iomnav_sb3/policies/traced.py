@@ -12,13 +12,8 @@ size's trace is recorded at its first call (a step called that often at one batc
 evaluation or ``predict``, is called often at the others too), then always runs as recorded: TorchScript's
 optimising (profiling) executor ran these steps no faster (decision steps at batch 1 and 16, rollout steps
 at batch 8: 1.00 of the recorded run's time, median of 30 paired rounds) and its first two runs cost
-~65 ms. A trace runs with the module's parameters and buffers put in as constants, and every operation on
-them alone (weight products, reshapes, transposes) computed once (:func:`with_constant_tensors`, as
-``torch.jit.freeze`` does; measured here: the batch-1 decision step's trace has 133 operations instead of
-142, the same results bit for bit, and ``predict`` at batch 1 was 1.14-1.19x faster in two runs of
-``benchmarks/speed.py``); it is made again whenever one of those tensors was changed in place (their
-version counters: optimizer steps and ``load_state_dict``), at ~4 ms, once per update for a rollout's
-batch size and never during an evaluation.
+~65 ms. Every call passes the tensors the module held when it was recorded, so optimizer steps and
+``load_state_dict`` (both in place) reach it.
 
 A trace holds one path through the code, so a traced method must take only branches fixed by its inputs'
 shapes and the policy's configuration: the callers trace forward-only steps of one row per sequence, where
@@ -63,35 +58,10 @@ class TracedStep:
             warnings.simplefilter("ignore", th.jit.TracerWarning)  # the shape-fixed branches it warns about
             warnings.simplefilter("ignore", DeprecationWarning)  # torch 2.13 points to torch.compile (see above)
             self.trace = th.jit.trace(step, (self.tensors, *inputs), check_trace=False, strict=False)
-        self._versions: list[int] | None = None  # the tensors' versions when ``self._run`` was made
-        self._run: Any = None
 
     def __call__(self, *inputs: Any) -> Any:
-        versions = [tensor._version for tensor in self.tensors]  # an in-place change (optimizer, loading) counts
-        if versions != self._versions:
-            self._run, self._versions = with_constant_tensors(self.trace.graph, self.tensors), versions
         with th.jit.optimized_execution(False):  # as recorded (see the module's docstring)
-            return self._run(*inputs)
-
-
-def with_constant_tensors(graph: th.Graph, tensors: list[th.Tensor]) -> th.ScriptFunction:
-    """A function of ``graph``'s inputs after its first, the list ``tensors``: those are put in as constants
-    and every operation on them alone is computed once, here (as ``torch.jit.freeze`` does for a module's
-    attributes); the same results, bit for bit.
-
-    :param graph: a trace's graph whose first input is a list of tensors, unpacked once.
-    :param tensors: the values of that list.
-    """
-    graph = graph.copy()
-    (unpack,) = [use.user for use in next(graph.inputs()).uses()]
-    for value, tensor in zip(unpack.outputs(), tensors, strict=True):
-        constant = graph.insertConstant(tensor.detach())
-        constant.node().moveBefore(unpack)
-        value.replaceAllUsesWith(constant)
-    unpack.destroy()
-    graph.eraseInput(0)
-    th._C._jit_pass_constant_propagation(graph)
-    return th._C._create_function_from_graph("step_with_constant_tensors", graph)
+            return self.trace(self.tensors, *inputs)
 
 
 # per module: (method, batch size) -> its trace; method -> the count of its eager calls so far
