@@ -14,7 +14,13 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
-from iomnav_sb3.policies.actions import categorical_actions, categorical_log_prob_entropy, draw_categorical
+from iomnav_sb3.policies.actions import (
+    KNOWN_BLOCKED_KEYS,
+    categorical_actions,
+    categorical_log_prob_entropy,
+    draw_categorical,
+    mask_known_blocked,
+)
 from iomnav_sb3.policies.extractor import IOMNavExtractor
 from iomnav_sb3.policies.inference import FastPredictMixin
 from iomnav_sb3.policies.layers import ONE, finite, lstm_step
@@ -40,7 +46,14 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
     * with a Discrete action space, actions and log-probabilities come from the logits without
       distribution objects (:mod:`~iomnav_sb3.policies.actions`).
 
-    Parameters: as :class:`RecurrentMultiInputActorCriticPolicy`, with the defaults above.
+    With ``known_blocked_mask`` (ours, off by default), MoveAhead gets no probability where the agent's own
+    IOM marks the heading it faces impassable at its cell (:func:`~iomnav_sb3.policies.actions.mask_known_blocked`),
+    in every pass alike (rollouts, training, ``predict``), as an invalid-action mask: the policy learns the
+    masked distribution, and a known collision is never repeated.
+
+    :param known_blocked_mask: mask MoveAhead where the IOM knows it is blocked (a Discrete action space and
+        the observation keys ``iom``, ``iom_current`` and ``heading``; training batches as :class:`SequenceBatch`).
+    Other parameters: as :class:`RecurrentMultiInputActorCriticPolicy`, with the defaults above.
     """
 
     def __init__(
@@ -54,8 +67,15 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
         enable_critic_lstm: bool = False,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
+        known_blocked_mask: bool = False,
         **kwargs: Any,
     ) -> None:
+        missing = [key for key in KNOWN_BLOCKED_KEYS if key not in getattr(observation_space, "spaces", {})]
+        if known_blocked_mask and (missing or not isinstance(action_space, spaces.Discrete)):
+            raise ValueError(
+                f"known_blocked_mask=True needs a Discrete action space and the observation keys {KNOWN_BLOCKED_KEYS} "
+                f"(missing: {missing}, actions: {action_space}); use the env of this package or known_blocked_mask=False."
+            )
         if optimizer_kwargs is None and optimizer_class in (th.optim.Adam, th.optim.AdamW):
             optimizer_kwargs = dict(fused=True)
         super().__init__(
@@ -70,6 +90,15 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
             optimizer_kwargs=optimizer_kwargs,
             **kwargs,
         )
+        self.known_blocked_mask = known_blocked_mask
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        return dict(super()._get_constructor_parameters(), known_blocked_mask=self.known_blocked_mask)
+
+    def _logits(self, latent_pi: th.Tensor, obs: dict[str, th.Tensor]) -> th.Tensor:
+        """The action head's logits for the actor's latents of ``obs``, masked by ``known_blocked_mask``."""
+        logits = self.action_net(latent_pi)
+        return mask_known_blocked(logits, obs) if self.known_blocked_mask else logits
 
     @property
     def _discrete(self) -> bool:
@@ -99,7 +128,7 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
             latent_vf, states_vf = latent_pi.detach(), (states_pi[0].detach(), states_pi[1].detach())
         else:
             latent_vf, states_vf = self.critic(vf_features), states_pi
-        logits = self.action_net(self.mlp_extractor.forward_actor(latent_pi))
+        logits = self._logits(self.mlp_extractor.forward_actor(latent_pi), obs)
         return logits, self.value_net(self.mlp_extractor.forward_critic(latent_vf)), states_pi, states_vf
 
     def evaluate_actions(  # type: ignore[override]
@@ -113,6 +142,11 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
         buckets; the padding rows get zero values, log-probabilities and entropies (RecurrentPPO masks them
         out of its losses). A padded dict of observations takes the parent's pass."""
         if not isinstance(obs, SequenceBatch):
+            if self.known_blocked_mask:
+                raise ValueError(
+                    "known_blocked_mask=True trains on SequenceBatch observations only: give RecurrentPPO the "
+                    "iomnav_sb3.policies.FastSequenceBuffer callback."
+                )
             return super().evaluate_actions(obs, actions, lstm_states, episode_starts)
         buckets = obs.buckets
         pi_features, vf_features = self._features(obs.observations)
@@ -126,7 +160,7 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
         latent_pi = self.mlp_extractor.forward_actor(latent_pi)
         actions = actions.index_select(0, buckets.rows)
         if self._discrete:
-            log_prob, entropy = categorical_log_prob_entropy(self.action_net(latent_pi), actions)
+            log_prob, entropy = categorical_log_prob_entropy(self._logits(latent_pi, obs.observations), actions)
         else:
             distribution = self._get_action_dist_from_latent(latent_pi)
             log_prob, entropy = distribution.log_prob(actions), distribution.entropy()
@@ -173,7 +207,7 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
     ) -> tuple[th.Tensor, tuple[th.Tensor, th.Tensor]]:
         """Action logits and the actor's LSTM states of a ``predict`` step."""
         latent_pi, lstm_states = self._actor_latent_step(observation, lstm_states, episode_starts)
-        return self.action_net(latent_pi), lstm_states
+        return self._logits(latent_pi, observation), lstm_states
 
     def _actor_latent_step(
         self, observation: dict[str, th.Tensor], lstm_states: tuple[th.Tensor, th.Tensor], episode_starts: th.Tensor
