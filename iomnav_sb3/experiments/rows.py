@@ -46,7 +46,6 @@ class Row:
     :param env: env kwargs.
     :param paper: the key of the paper's figures for this row (None: the paper has no such row).
     :param policy: the recurrent policy's class path.
-    :param policy_kwargs: the policy's kwargs besides the extractor's.
     """
 
     description: str
@@ -54,14 +53,13 @@ class Row:
     env: dict[str, Any] = field(default_factory=dict)
     paper: str | None = None
     policy: str = RECURRENT["policy"]
-    policy_kwargs: dict[str, Any] = field(default_factory=dict)
 
     def hyperparams(self) -> dict[str, Any]:
         """The row's rl_zoo3 entry for RecurrentPPO (``--algo ppo_lstm``)."""
         return dict(
             RECURRENT,
             policy=self.policy,
-            policy_kwargs=dict(features_extractor_kwargs=dict(self.extractor), **self.policy_kwargs),
+            policy_kwargs=dict(features_extractor_kwargs=dict(self.extractor)),
             env_kwargs=dict(self.env),
             **PPO_SETTINGS,
         )
@@ -121,11 +119,6 @@ ROWS: dict[str, Row] = {
     "grid_map": _row("grid_map", "mean", "sparse", "grid_map", "the baseline with a grid map for the IOM"),
     "tamsa": _row("none", "tamsa", "sparse", "tamsa", "the baseline with TAMSA for the mean"),
 }
-ROWS["full_masked"] = replace(
-    ROWS["full"],
-    description="the full model with MoveAhead masked where its IOM knows it is blocked (design candidate)",
-    policy_kwargs=dict(known_blocked_mask=True),
-)
 ROWS["tpn"] = replace(
     ROWS["baseline"],
     description="the baseline with the tentative policy network of ORG (TPN)",
