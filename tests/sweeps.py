@@ -8,6 +8,8 @@ import socket
 import subprocess
 import sys
 import tempfile
+import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -32,12 +34,8 @@ FAST = [
     "lstm_hidden_size=32",
 ]
 TINY_ROWS = ("tiny_full", "tiny_none")
-# `iomnav ablate` with the tiny rows, their files read from argv[1] (instead of zoo_configs/ablations).
-ABLATE = (
-    "import sys; from pathlib import Path; import iomnav_sb3.experiments.ablation as a; import iomnav_sb3.experiments.rows as r; "
-    f"r.ROWS.update(dict.fromkeys({TINY_ROWS}, r.Row('tiny'))); "
-    "a.ABLATION_DIR = Path(sys.argv[1]); from iomnav_sb3.cli import main; sys.exit(main(sys.argv[2:]))"
-)
+# `iomnav ablate` with the tiny rows, as a worker process (see its docstring).
+TINY_ABLATE = Path(__file__).parent / "tiny_ablate.py"
 WORKER_TIMEOUT_S = 240
 GRACE_S = 5  # the tests' grace period (heartbeat every second): a worker owns its trial for 4 s without a beat
 
@@ -111,10 +109,20 @@ def postgres():
     shutil.rmtree(root, ignore_errors=True)
 
 
-def start(args: list[str], log: Path) -> subprocess.Popen:
-    return subprocess.Popen(
-        args, stdout=log.open("w"), stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"}
-    )
+def start(args: list[str], log: Path, gate: Path | None = None) -> subprocess.Popen:
+    """A worker process writing to ``log``; with ``gate``, its trainings wait after each checkpoint
+    until that file exists (see tiny_ablate.py)."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", **({"IOMNAV_TEST_GATE": str(gate)} if gate else {})}
+    return subprocess.Popen(args, stdout=log.open("w"), stderr=subprocess.STDOUT, env=env)
+
+
+def wait_for(condition: Callable[[], bool], workers: list[subprocess.Popen], logs: list[Path]) -> None:
+    """Poll ``condition`` until it holds; fail with the workers' logs if one exits or time runs out."""
+    deadline = time.monotonic() + WORKER_TIMEOUT_S
+    while not condition():
+        alive = all(worker.poll() is None for worker in workers)
+        assert alive and time.monotonic() < deadline, [log.read_text()[-2000:] for log in logs]
+        time.sleep(0.2)
 
 
 def finish(workers: list[subprocess.Popen], logs: list[Path]) -> list[str]:
@@ -132,8 +140,7 @@ def finish(workers: list[subprocess.Popen], logs: list[Path]) -> list[str]:
 def ablate(rows_dir: Path, out: Path, url: str, rows: list[str], seeds: list[str], *extra: str) -> list[str]:
     return [
         sys.executable,
-        "-c",
-        ABLATE,
+        str(TINY_ABLATE),
         str(rows_dir),
         "ablate",
         "--rows",

@@ -11,11 +11,11 @@ from optuna.trial import TrialState
 from sweeps import (
     GRACE_S,
     TINY,
-    WORKER_TIMEOUT_S,
     ablate,
     finish,
     start,
     tiny_ablation,
+    wait_for,
 )
 
 from iomnav_sb3.cli import main
@@ -30,13 +30,6 @@ from iomnav_sb3.training.trainer import TrainSettings, load_run_model, resolved_
 OUTAGE_S = 20  # how long the database is stopped under two training workers
 
 
-def _wait_for(condition, logs: list[Path]) -> None:
-    deadline = time.monotonic() + WORKER_TIMEOUT_S
-    while not condition():
-        assert time.monotonic() < deadline, [log.read_text()[-2000:] for log in logs]
-        time.sleep(0.2)
-
-
 def test_workers_ride_out_a_database_outage(postgres, tmp_path, rows_dir):
     """The server stops for 20 s under two training workers (grace period 5 s): each worker stops its
     job at a checkpoint once its lease runs out, waits for the server, then the jobs are taken over
@@ -46,15 +39,17 @@ def test_workers_ride_out_a_database_outage(postgres, tmp_path, rows_dir):
     jobs = ["tiny_full_seed0", "tiny_none_seed0"]
     command = ablate(rows_dir, out, url, ["tiny_full", "tiny_none"], ["0"], "--timesteps", "512", "--eval-freq", "256")
     logs = [tmp_path / f"worker{i}.log" for i in range(2)]
-    workers = [start(command, log) for log in logs]
+    gate = tmp_path / "gate"  # each job waits at its first checkpoint until the outage begins
+    workers = [start(command, log, gate) for log in logs]
     study = load_study(StorageSettings(url, "ablation"))
 
     def both_training() -> bool:
         running = study.get_trials(states=(TrialState.RUNNING,))
         return len(running) == 2 and all(list((out / "runs" / job / "checkpoints").glob("model_*.zip")) for job in jobs)
 
-    _wait_for(both_training, logs)
+    wait_for(both_training, workers, logs)
     postgres.stop()
+    gate.touch()
     time.sleep(OUTAGE_S)
     assert all(worker.poll() is None for worker in workers)  # nobody died waiting
     postgres.start()
@@ -88,7 +83,7 @@ def test_a_worker_with_other_settings_is_refused_atstart(postgres, tmp_path, row
     out = tmp_path / "out"
     recorded = tiny_ablation(out)
     join_study(StorageSettings(url, "ablation", 1, GRACE_S), recorded)  # the study's first worker
-    arguments = ablate(rows_dir, out, url, ["tiny_none"], ["0"])[4:]
+    arguments = ablate(rows_dir, out, url, ["tiny_none"], ["0"])[3:]
     for extra, field, theirs, ours in (
         (["--timesteps", "2048"], "base.timesteps", 64, 2048),
         (["--episodes", "7"], "per_room_type", 1, 7),

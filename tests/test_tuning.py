@@ -21,6 +21,7 @@ from sweeps import (
     free_port,
     start,
     tiny_ablation,
+    wait_for,
 )
 
 from iomnav_sb3.cli import main
@@ -88,11 +89,20 @@ def test_two_tune_workers_share_a_study(postgres, tmp_path):
 
 def test_two_ablation_workers_run_each_job_once(postgres, tmp_path, rows_dir, monkeypatch, capsys):
     url = postgres("ablation")
-    command = ablate(rows_dir, tmp_path / "out", url, ["tiny_full", "tiny_none"], ["0", "1"])
+    command = ablate(rows_dir, tmp_path / "out", url, ["tiny_full", "tiny_none"], ["0", "1"], "--eval-freq", "32")
     logs = [tmp_path / f"worker{i}.log" for i in range(2)]
-    outputs = finish([start(command, log) for log in logs], logs)
-
+    gate = tmp_path / "gate"  # each job waits at its first checkpoint until both workers hold a job
+    workers = [start(command, log, gate) for log in logs]
     study = load_study(StorageSettings(url, "ablation"))
+
+    def both_holding_a_job() -> bool:
+        running = study.get_trials(states=(TrialState.RUNNING,))
+        return len({t.user_attrs.get("worker") for t in running} - {None}) == 2
+
+    wait_for(both_holding_a_job, workers, logs)
+    gate.touch()
+    outputs = finish(workers, logs)
+
     done = [t for t in study.get_trials() if t.state == TrialState.COMPLETE]
     assert sorted(t.user_attrs["job"] for t in done) == [
         "tiny_full_seed0",
@@ -107,7 +117,7 @@ def test_two_ablation_workers_run_each_job_once(postgres, tmp_path, rows_dir, mo
     assert "| tiny_full | 2 |" in table and "| tiny_none | 2 |" in table
 
     monkeypatch.setattr(ablation, "ABLATION_DIR", rows_dir)  # a rerun, in this process
-    settings = tiny_ablation(tmp_path / "out")
+    settings = tiny_ablation(tmp_path / "out", eval_freq=32, checkpoint_freq=32)
     assert (
         run_ablation_worker(settings, ["tiny_full", "tiny_none"], [0, 1], StorageSettings(url, "ablation", 1, GRACE_S))
         == table
