@@ -131,7 +131,8 @@ def test_killed_worker_job_is_retried_by_another(postgres, tmp_path, rows_dir):
     out = tmp_path / "out"
     command = ablate(rows_dir, out, url, ["tiny_full"], ["0"], "--timesteps", "512", "--eval-freq", "128")
     logs = [tmp_path / f"worker{i}.log" for i in range(2)]
-    workers = [start(command, log) for log in logs]
+    gate = tmp_path / "gate"  # the job waits at its first checkpoint until its worker is killed
+    workers = [start(command, log, gate) for log in logs]
     study = load_study(StorageSettings(url, "ablation"))
     checkpoints = out / "runs" / "tiny_full_seed0" / "checkpoints"
     deadline = time.monotonic() + WORKER_TIMEOUT_S
@@ -144,6 +145,7 @@ def test_killed_worker_job_is_retried_by_another(postgres, tmp_path, rows_dir):
     assert holder is not None, [log.read_text()[-2000:] for log in logs]
     holder.send_signal(signal.SIGKILL)
     holder.wait()
+    gate.touch()
     [survivor] = [w for w in workers if w is not holder]
     [output] = finish([survivor], [logs[workers.index(survivor)]])
 
