@@ -21,7 +21,6 @@ from iomnav_sb3.policies import (
     IOMLstmPolicy,
     IOMNavExtractor,
 )
-from iomnav_sb3.policies.objects import box_scale
 
 VARIANTS = [(o, t) for o in OBSTACLE_MEMORIES for t in TARGET_AGGREGATIONS]
 
@@ -117,26 +116,3 @@ def test_a_part_registered_by_one_line_trains_saves_and_loads(tmp_path, monkeypa
     th.testing.assert_close(
         loaded.obstacle_memory.scale.weight, model.policy.features_extractor.obstacle_memory.scale.weight
     )
-
-
-def test_box_scale_is_the_log_pixel_size_of_each_box_and_zero_without_one():
-    objects = th.zeros(2, 3, 6)
-    objects[0, 0, :4] = th.tensor([0.10, 0.20, 0.13, 0.30])  # 9 x 30 pixels
-    objects[0, 1, :4] = th.tensor([0.10, 0.20, 0.1225, 0.275])  # a quarter smaller
-    scale = box_scale(objects)
-    assert scale.shape == (2, 3, 2) and th.all(scale[0, 2] == 0) and th.all(scale[1] == 0)
-    assert th.allclose(scale[0, 0], th.log1p(th.tensor([9.0, 30.0])), atol=1e-5)
-    assert th.allclose(scale[0, 0] - scale[0, 1], th.tensor([math.log(10 / 7.75), math.log(31 / 23.5)]), atol=1e-5)
-
-
-def test_a_model_with_box_scale_trains_saves_and_loads_it(tmp_path):
-    kwargs = dict(features_extractor_kwargs=dict(box_scale=True))
-    model = RecurrentPPO(IOMLstmPolicy, make_env(), n_steps=32, batch_size=32, seed=0, policy_kwargs=kwargs)
-    before = model.policy.features_extractor.objects.embed.weight[:, -2:].clone()
-    model.learn(64, callback=FastSequenceBuffer())
-    trained = model.policy.features_extractor.objects
-    assert not th.equal(trained.embed.weight[:, -2:], before)  # the scale columns are learnt
-    model.save(tmp_path / "model.zip")
-    loaded = RecurrentPPO.load(tmp_path / "model.zip", device="cpu").policy.features_extractor.objects
-    assert loaded.box_scale and loaded.embed.in_features == trained.embed.in_features == 6 + 2
-    th.testing.assert_close(loaded.embed.weight, trained.embed.weight)

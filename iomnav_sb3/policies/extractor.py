@@ -83,8 +83,6 @@ class IOMNavExtractor(BaseFeaturesExtractor):
         load as they were).
     :param image_dim: size of the image embedding.
     :param object_dim: size of the weighted object embedding.
-    :param box_scale: the object embedding also reads the log size of each detection's box (ours:
-        :class:`~iomnav_sb3.policies.objects.ObjectAttention`).
     """
 
     def __init__(
@@ -97,7 +95,6 @@ class IOMNavExtractor(BaseFeaturesExtractor):
         turn_memory: str | None = None,
         image_dim: int = 64,
         object_dim: int = 64,
-        box_scale: bool = False,
     ) -> None:
         obstacle = build_part(OBSTACLE_MEMORIES, obstacle_memory, observation_space, "obstacle_memory")
         target = build_part(TARGET_AGGREGATIONS, target_aggregation, observation_space, "target_aggregation")
@@ -111,7 +108,7 @@ class IOMNavExtractor(BaseFeaturesExtractor):
         turns = build_part(TURN_MEMORIES, turn_memory, observation_space, "turn_memory")
         super().__init__(observation_space, features_dim)
         self.image = ImageEncoder.from_space(observation_space, out_dim=image_dim)
-        self.objects = ObjectAttention.from_space(observation_space, out_dim=object_dim, box_scale=box_scale)
+        self.objects = ObjectAttention.from_space(observation_space, out_dim=object_dim)
         self.obstacle_memory, self.target_memory = obstacle, target
         self.heading = HeadingFeatures() if heading_features else None
         self.turn_memory = turns

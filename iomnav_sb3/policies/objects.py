@@ -8,7 +8,6 @@ import torch as th
 from gymnasium import spaces
 from torch import nn
 
-from iomnav_sb3.constants import IMAGE_SIZE
 from iomnav_sb3.policies.parts import ExtractorPart
 
 
@@ -23,19 +22,14 @@ class ObjectAttention(ExtractorPart):
     :param row_size: values per row.
     :param out_dim: size of the embedding.
     :param embed_dim: size of each row's embedding.
-    :param box_scale: also embed :func:`box_scale` of each row (ours, not the paper's): how near a detected
-        object is shows in its box's size, which for small objects differs by a few thousandths of the frame
-        between in and out of reach.
     """
 
     keys = ("objects", "goal")
 
-    def __init__(
-        self, num_categories: int, row_size: int, out_dim: int = 64, embed_dim: int = 16, box_scale: bool = False
-    ) -> None:
+    def __init__(self, num_categories: int, row_size: int, out_dim: int = 64, embed_dim: int = 16) -> None:
         super().__init__()
-        self.out_dim, self.box_scale = out_dim, box_scale
-        self.embed = nn.Linear(row_size + 2 * box_scale, embed_dim)
+        self.out_dim = out_dim
+        self.embed = nn.Linear(row_size, embed_dim)
         self.relation = nn.Parameter(th.zeros(num_categories, num_categories))
         self.project = nn.Linear(num_categories * embed_dim, out_dim)
 
@@ -48,14 +42,5 @@ class ObjectAttention(ExtractorPart):
         return th.softmax(goal @ self.relation, -1)
 
     def forward(self, objects: th.Tensor, goal: th.Tensor) -> th.Tensor:
-        if self.box_scale:
-            objects = th.cat((objects, box_scale(objects)), -1)
         rows = th.relu(self.embed(objects)) * self.weights(goal)[..., None]
         return th.relu(self.project(rows.reshape(len(rows), -1)))
-
-
-def box_scale(objects: th.Tensor) -> th.Tensor:
-    """log(1 + width) and log(1 + height) of each row's box (``[x1, y1, x2, y2, ...]`` in frame fractions) in
-    detector pixels (:data:`~iomnav_sb3.constants.IMAGE_SIZE`): 0 for no box, and a box a quarter smaller
-    lower by about 0.25 for small boxes, where the fractions differ by a few thousandths."""
-    return th.log1p((objects[..., 2:4] - objects[..., 0:2]).clamp(min=0.0) * IMAGE_SIZE)
