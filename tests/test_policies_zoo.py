@@ -12,9 +12,10 @@ from rl_zoo3.utils import get_class_by_name
 from sb3_contrib import RecurrentPPO
 
 import iomnav_sb3  # noqa: F401  (registers the envs)
-from iomnav_sb3.experiments.rows import ROWS
+from iomnav_sb3.experiments.rows import ROWS, hyperparams
 from iomnav_sb3.experiments.zoo_files import write_zoo_files, zoo_files
 from iomnav_sb3.policies import OBSTACLE_MEMORIES, TARGET_AGGREGATIONS, IOMLstmPolicy
+from iomnav_sb3.training.trainer import TrainSettings, env_kwargs_of
 from iomnav_sb3.training.zoo_config import load_zoo_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -25,6 +26,17 @@ def test_committed_zoo_files_are_the_generated_ones():
     generated = zoo_files()
     committed = {str(path.relative_to(CONFIGS)): path.read_text() for path in CONFIGS.rglob("*.yml")}
     assert committed == generated, "zoo_configs/ is stale: run `python -m iomnav_sb3.experiments.zoo_files`"
+
+
+def test_the_main_configs_train_each_env_with_the_reward_that_won_on_its_val_split(tmp_path):
+    """The wrong-Done cost won on val in the rooms and lost in the apartments (results/design)."""
+    won = {"ObjectNav-IOM-v0": "iom_repeat_done", "ObjectNav-IOM-RoboTHOR-v0": "iom_repeat"}
+    for env_id, reward in won.items():
+        for name in ("ppo_lstm.yml", "ppo.yml"):
+            assert load_zoo_config(name, env_id).env_kwargs == {"reward": reward}
+        assert hyperparams[env_id]["env_kwargs"] == {"reward": reward}  # the Python form, iomnav_configs.py
+        assert env_kwargs_of(TrainSettings(str(tmp_path), env_id=env_id))["reward"] == reward  # `iomnav train --env`
+    assert load_zoo_config("ablations/full.yml", "ObjectNav-IOM-RoboTHOR-v0").env_kwargs["reward"] == "iom_repeat_done"
 
 
 def test_generator_refuses_a_file_of_no_row(tmp_path):

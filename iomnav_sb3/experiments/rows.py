@@ -31,10 +31,14 @@ PPO_SETTINGS: dict[str, Any] = dict(
 )
 RECURRENT = dict(policy="iomnav_sb3.policies.IOMLstmPolicy", callback="iomnav_sb3.policies.FastSequenceBuffer")
 FEEDFORWARD = dict(policy="iomnav_sb3.policies.IOMMultiInputPolicy")
-# The main configs' reward: the paper's RM with costs on the collisions the IOM already knows and on wrong Dones
-# (ours; the env's default stays the paper's RM). Each won on val (results/design, docs/method.md "Known
-# collisions" and "Wrong Dones").
-MAIN_ENV_KWARGS: dict[str, Any] = dict(reward="iom_repeat_done")
+# The main configs' reward per env (ours; the env's default stays the paper's RM): the paper's RM with a cost on
+# the collisions the IOM already knows, and in the rooms on wrong Dones too. Each won on val in its env
+# (results/design, docs/method.md "Known collisions" and "Wrong Dones"); in the apartments the wrong-Done cost
+# lost on val (results/design "apartments_wrong_done_val"), so their main config trains the `full_no_done_cost` row.
+MAIN_ENV_KWARGS: dict[str, dict[str, Any]] = {
+    "ObjectNav-IOM-v0": dict(reward="iom_repeat_done"),
+    "ObjectNav-IOM-RoboTHOR-v0": dict(reward="iom_repeat"),
+}
 
 
 @dataclass(frozen=True)
@@ -128,5 +132,5 @@ ROWS["tpn"] = replace(
 
 # rl_zoo3's Python config form: ``--conf-file zoo_configs/iomnav_configs.py`` reads ``hyperparams``.
 hyperparams: dict[str, dict[str, Any]] = {
-    env_id: dict(RECURRENT, env_kwargs=MAIN_ENV_KWARGS, **PPO_SETTINGS) for env_id in ENV_IDS
+    env_id: dict(RECURRENT, env_kwargs=MAIN_ENV_KWARGS[env_id], **PPO_SETTINGS) for env_id in ENV_IDS
 }

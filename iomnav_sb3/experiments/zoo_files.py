@@ -39,40 +39,48 @@ def _entry_yaml(entry: dict[str, Any]) -> str:
     return "".join(f"  {line}\n" for line in text.splitlines())
 
 
-def zoo_file(description: str, algo: str, name: str, entry: dict[str, Any]) -> str:
-    """The text of one config file: the same entry for every env id."""
-    anchor = "entry"
+def zoo_file(description: str, algo: str, name: str, entries: dict[str, dict[str, Any]]) -> str:
+    """The text of one config file: each env id's entry (one of :data:`ENV_IDS` each); an entry equal to the
+    first env's is written as an alias of it."""
+    first, others = entries[ENV_IDS[0]], ENV_IDS[1:]
+    aliased = any(entries[env_id] == first for env_id in others)
     lines = [
         GENERATED,
         f"# {description}",
         f"#   python -m rl_zoo3.train --algo {algo} --env {ENV_IDS[0]} --gym-packages iomnav_sb3 \\",
         f"#     --conf-file zoo_configs/{name} --num-threads 1",
-        f"{ENV_IDS[0]}: &{anchor}",
+        f"{ENV_IDS[0]}:" + (" &entry" if aliased else ""),
     ]
-    text = "\n".join(lines) + "\n" + _entry_yaml(entry)
-    return text + "".join(f"\n{env_id}: *{anchor}\n" for env_id in ENV_IDS[1:])
+    text = "\n".join(lines) + "\n" + _entry_yaml(first)
+    for env_id in others:
+        text += "\n" + (
+            f"{env_id}: *entry\n" if entries[env_id] == first else f"{env_id}:\n" + _entry_yaml(entries[env_id])
+        )
+    return text
 
 
 def zoo_files() -> dict[str, str]:
     """Every generated file's text, by its path relative to the configs folder."""
     files = {
         "ppo_lstm.yml": zoo_file(
-            "RecurrentPPO + IOMLstmPolicy (the extractor's defaults, the IOM reward with the repeat cost), tuned for "
+            "RecurrentPPO + IOMLstmPolicy (the extractor's defaults; the IOM reward with the repeat cost, and in the rooms "
+            "the wrong-Done cost), tuned for "
             "CPU. The policy's defaults hold the architecture, so `-optimize` (which replaces policy_kwargs) keeps it.",
             "ppo_lstm",
             "ppo_lstm.yml",
-            dict(RECURRENT, env_kwargs=MAIN_ENV_KWARGS, **PPO_SETTINGS),
+            {env_id: dict(RECURRENT, env_kwargs=MAIN_ENV_KWARGS[env_id], **PPO_SETTINGS) for env_id in ENV_IDS},
         ),
         "ppo.yml": zoo_file(
             "Feed-forward PPO + IOMMultiInputPolicy (no LSTM), the same settings as ppo_lstm.yml.",
             "ppo",
             "ppo.yml",
-            dict(FEEDFORWARD, env_kwargs=MAIN_ENV_KWARGS, **PPO_SETTINGS),
+            {env_id: dict(FEEDFORWARD, env_kwargs=MAIN_ENV_KWARGS[env_id], **PPO_SETTINGS) for env_id in ENV_IDS},
         ),
     }
     for name, row in ROWS.items():
         path = f"ablations/{name}.yml"
-        files[path] = zoo_file(f'Ablation row "{name}": {row.description}.', "ppo_lstm", path, row.hyperparams())
+        entries = dict.fromkeys(ENV_IDS, row.hyperparams())  # every row is run the same way on both
+        files[path] = zoo_file(f'Ablation row "{name}": {row.description}.', "ppo_lstm", path, entries)
     return files
 
 
