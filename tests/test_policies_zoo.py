@@ -12,7 +12,7 @@ from rl_zoo3.utils import get_class_by_name
 from sb3_contrib import RecurrentPPO
 
 import iomnav_sb3  # noqa: F401  (registers the envs)
-from iomnav_sb3.experiments.rows import ROWS, hyperparams
+from iomnav_sb3.experiments.rows import MAIN_ENV_KWARGS, ROWS, hyperparams
 from iomnav_sb3.experiments.zoo_files import write_zoo_files, zoo_files
 from iomnav_sb3.policies import OBSTACLE_MEMORIES, TARGET_AGGREGATIONS, IOMLstmPolicy
 from iomnav_sb3.training.trainer import TrainSettings, env_kwargs_of
@@ -28,14 +28,20 @@ def test_committed_zoo_files_are_the_generated_ones():
     assert committed == generated, "zoo_configs/ is stale: run `python -m iomnav_sb3.experiments.zoo_files`"
 
 
-def test_the_main_configs_train_each_env_with_the_reward_that_won_on_its_val_split(tmp_path):
-    """The wrong-Done cost won on val in the rooms and lost in the apartments (results/design)."""
-    won = {"ObjectNav-IOM-v0": "iom_repeat_done", "ObjectNav-IOM-RoboTHOR-v0": "iom_repeat"}
-    for env_id, reward in won.items():
+def test_the_main_configs_train_each_env_with_what_won_on_its_val_split(tmp_path):
+    """In the rooms the known-blocked mask with twice the wrong-Done cost (the full_masked row); in the apartments,
+    where the wrong-Done cost lost on val, the repeat cost alone (results/design)."""
+    won = {"ObjectNav-IOM-v0": ("iom_repeat_done2", True), "ObjectNav-IOM-RoboTHOR-v0": ("iom_repeat", False)}
+    for env_id, (reward, masked) in won.items():
         for name in ("ppo_lstm.yml", "ppo.yml"):
             assert load_zoo_config(name, env_id).env_kwargs == {"reward": reward}
+        recurrent = load_zoo_config("ppo_lstm.yml", env_id).algo_kwargs.get("policy_kwargs", {})
+        assert recurrent.get("known_blocked_mask", False) is masked
+        assert "policy_kwargs" not in load_zoo_config("ppo.yml", env_id).algo_kwargs  # the mask is the LSTM policy's
         assert hyperparams[env_id]["env_kwargs"] == {"reward": reward}  # the Python form, iomnav_configs.py
         assert env_kwargs_of(TrainSettings(str(tmp_path), env_id=env_id))["reward"] == reward  # `iomnav train --env`
+    rooms = ROWS["full_masked"].hyperparams()
+    assert rooms["env_kwargs"] == MAIN_ENV_KWARGS["ObjectNav-IOM-v0"] and rooms["policy_kwargs"]["known_blocked_mask"]
     assert load_zoo_config("ablations/full.yml", "ObjectNav-IOM-RoboTHOR-v0").env_kwargs["reward"] == "iom_repeat_done"
 
 

@@ -6,7 +6,14 @@ from helpers import corridor_env, state_at
 
 from iomnav_sb3.constants import DONE, MOVE_AHEAD, ROTATE_RIGHT
 from iomnav_sb3.envs.metrics import sae, spl, summarize
-from iomnav_sb3.envs.rewards import StepOutcome, iom_repeat_done_reward, iom_repeat_reward, iom_reward, sparse_reward
+from iomnav_sb3.envs.rewards import (
+    StepOutcome,
+    iom_repeat_done2_reward,
+    iom_repeat_done_reward,
+    iom_repeat_reward,
+    iom_reward,
+    sparse_reward,
+)
 
 QUIET = dict(moved=False, collided=False, success=False, target_found=False, approached=False, escaped_obstacle=False)
 
@@ -46,14 +53,15 @@ def test_only_a_done_without_success_costs_more_in_the_done_reward():
     def outcome(**changes: bool) -> StepOutcome:
         return StepOutcome(**{**QUIET, **changes})
 
-    for same in (outcome(moved=True), outcome(collided=True, repeated_collision=True), outcome(success=True)):
-        assert iom_repeat_done_reward(same) == pytest.approx(iom_repeat_reward(same))
-    assert iom_repeat_done_reward(outcome(stopped=True, success=True)) == pytest.approx(4.99)
-    assert iom_repeat_done_reward(outcome(stopped=True)) == pytest.approx(-1.01)
+    for reward, wrong_done in ((iom_repeat_done_reward, -1.01), (iom_repeat_done2_reward, -2.01)):
+        for same in (outcome(moved=True), outcome(collided=True, repeated_collision=True), outcome(success=True)):
+            assert reward(same) == pytest.approx(iom_repeat_reward(same))
+        assert reward(outcome(stopped=True, success=True)) == pytest.approx(4.99)
+        assert reward(outcome(stopped=True)) == pytest.approx(wrong_done)
 
 
 def test_env_charges_a_wrong_done_in_the_done_reward_only():
-    for reward, expected in (("iom_repeat_done", -1.01), ("iom_repeat", -0.01)):
+    for reward, expected in (("iom_repeat_done", -1.01), ("iom_repeat_done2", -2.01), ("iom_repeat", -0.01)):
         env = corridor_env(confidence_threshold=0.99, reward=reward)
         env.reset(seed=0, options={"start_state": state_at(env.scene, 0.25, 0.25, 180), "target": "Sink"})
         _, given, terminated, _, info = env.step(DONE)

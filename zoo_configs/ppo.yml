@@ -5,7 +5,7 @@
 ObjectNav-IOM-v0:
   policy: iomnav_sb3.policies.IOMMultiInputPolicy
   env_kwargs:
-    reward: iom_repeat_done
+    reward: iom_repeat_done2
   monitor_kwargs: dict(info_keywords=('is_success',))
   n_timesteps: 5000000
   n_envs: 8

@@ -73,8 +73,8 @@ class ObjectNavEnv(gym.Env):
     :param room_types: restrict an iTHOR split to these room types.
     :param targets: restrict target categories to these names.
     :param reward: ``"iom"`` (the paper's RM), ``"iom_repeat"`` (ours: the RM, and a repeated collision
-        costs more), ``"iom_repeat_done"`` (ours: ``"iom_repeat"``, and a Done without success costs more) or
-        ``"sparse"`` (the baseline).
+        costs more), ``"iom_repeat_done"`` (ours: ``"iom_repeat"``, and a Done without success costs more),
+        ``"iom_repeat_done2"`` (ours: the same with twice that cost) or ``"sparse"`` (the baseline).
     :param max_steps: step limit; None: 100, or 200 in living rooms and apartments.
     :param iom_rows: e, rows of the implicit obstacle map; None: 14, or 32 in the RoboTHOR apartments.
     :param iom_retention: ``"nearest"`` (the paper) or ``"recent"`` (the reference code).

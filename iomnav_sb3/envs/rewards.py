@@ -14,6 +14,7 @@ AVOIDANCE_BONUS = 0.02
 SUCCESS_REWARD = 5.0
 REPEAT_COLLISION_PENALTY = -0.1  # ours: a bump into an obstacle the IOM already holds
 WRONG_DONE_PENALTY = -1.0  # ours: a Done without the target visible
+MASKED_WRONG_DONE_PENALTY = -2.0  # ours: the same for a policy with the known-blocked mask
 
 
 @dataclass(frozen=True)
@@ -66,8 +67,18 @@ def iom_repeat_reward(outcome: StepOutcome) -> float:
 def iom_repeat_done_reward(outcome: StepOutcome) -> float:
     """Ours (docs/method.md, "Wrong Dones"): :func:`iom_repeat_reward`, and a Done without success costs
     ``WRONG_DONE_PENALTY`` more."""
+    return _with_wrong_done_cost(outcome, WRONG_DONE_PENALTY)
+
+
+def iom_repeat_done2_reward(outcome: StepOutcome) -> float:
+    """Ours (docs/method.md, "The known-blocked mask"): :func:`iom_repeat_reward`, and a Done without success
+    costs ``MASKED_WRONG_DONE_PENALTY`` more: with the mask, -1 left more wrong Dones than without it."""
+    return _with_wrong_done_cost(outcome, MASKED_WRONG_DONE_PENALTY)
+
+
+def _with_wrong_done_cost(outcome: StepOutcome, penalty: float) -> float:
     wrong_done = outcome.stopped and not outcome.success
-    return iom_repeat_reward(outcome) + (WRONG_DONE_PENALTY if wrong_done else 0.0)
+    return iom_repeat_reward(outcome) + (penalty if wrong_done else 0.0)
 
 
 def sparse_reward(outcome: StepOutcome) -> float:
@@ -79,5 +90,6 @@ REWARDS: dict[str, Callable[[StepOutcome], float]] = {
     "iom": iom_reward,
     "iom_repeat": iom_repeat_reward,
     "iom_repeat_done": iom_repeat_done_reward,
+    "iom_repeat_done2": iom_repeat_done2_reward,
     "sparse": sparse_reward,
 }

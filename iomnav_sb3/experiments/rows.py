@@ -36,8 +36,15 @@ FEEDFORWARD = dict(policy="iomnav_sb3.policies.IOMMultiInputPolicy")
 # (results/design, docs/method.md "Known collisions" and "Wrong Dones"); in the apartments the wrong-Done cost
 # lost on val (results/design "apartments_wrong_done_val"), so their main config trains the `full_no_done_cost` row.
 MAIN_ENV_KWARGS: dict[str, dict[str, Any]] = {
-    "ObjectNav-IOM-v0": dict(reward="iom_repeat_done"),
+    "ObjectNav-IOM-v0": dict(reward="iom_repeat_done2"),
     "ObjectNav-IOM-RoboTHOR-v0": dict(reward="iom_repeat"),
+}
+# The main configs' policy kwargs per env (ours): in the rooms the known-blocked mask, which with twice the
+# wrong-Done cost won on val (the `full_masked` row; docs/method.md "The known-blocked mask"); not yet tried in
+# the apartments.
+MAIN_POLICY_KWARGS: dict[str, dict[str, Any]] = {
+    "ObjectNav-IOM-v0": dict(known_blocked_mask=True),
+    "ObjectNav-IOM-RoboTHOR-v0": {},
 }
 
 
@@ -50,6 +57,7 @@ class Row:
     :param env: env kwargs.
     :param paper: the key of the paper's figures for this row (None: the paper has no such row).
     :param policy: the recurrent policy's class path.
+    :param policy_kwargs: the policy's own kwargs besides the extractor's (its defaults for the rest).
     """
 
     description: str
@@ -57,13 +65,14 @@ class Row:
     env: dict[str, Any] = field(default_factory=dict)
     paper: str | None = None
     policy: str = RECURRENT["policy"]
+    policy_kwargs: dict[str, Any] = field(default_factory=dict)
 
     def hyperparams(self) -> dict[str, Any]:
         """The row's rl_zoo3 entry for RecurrentPPO (``--algo ppo_lstm``)."""
         return dict(
             RECURRENT,
             policy=self.policy,
-            policy_kwargs=dict(features_extractor_kwargs=dict(self.extractor)),
+            policy_kwargs=dict(self.policy_kwargs, features_extractor_kwargs=dict(self.extractor)),
             env_kwargs=dict(self.env),
             **PPO_SETTINGS,
         )
@@ -123,6 +132,15 @@ ROWS: dict[str, Row] = {
     "grid_map": _row("grid_map", "mean", "sparse", "grid_map", "the baseline with a grid map for the IOM"),
     "tamsa": _row("none", "tamsa", "sparse", "tamsa", "the baseline with TAMSA for the mean"),
 }
+ROWS["full_masked"] = replace(
+    ROWS["full"],
+    description=(
+        "the full row with the known-blocked mask and twice the wrong-Done cost (both ours): "
+        "the rooms' headline and main config"
+    ),
+    env=dict(reward="iom_repeat_done2"),
+    policy_kwargs=dict(known_blocked_mask=True),
+)
 ROWS["tpn"] = replace(
     ROWS["baseline"],
     description="the baseline with the tentative policy network of ORG (TPN)",
@@ -130,7 +148,15 @@ ROWS["tpn"] = replace(
     policy="iomnav_sb3.policies.TPNLstmPolicy",
 )
 
+
 # rl_zoo3's Python config form: ``--conf-file zoo_configs/iomnav_configs.py`` reads ``hyperparams``.
-hyperparams: dict[str, dict[str, Any]] = {
-    env_id: dict(RECURRENT, env_kwargs=MAIN_ENV_KWARGS[env_id], **PPO_SETTINGS) for env_id in ENV_IDS
-}
+def main_entry(env_id: str, recurrent: bool = True) -> dict[str, Any]:
+    """The main configs' rl_zoo3 entry of ``env_id``: RecurrentPPO's (``ppo_lstm.yml``) or feed-forward PPO's
+    (``ppo.yml``: the same reward; the mask is the recurrent policy's)."""
+    entry = dict(RECURRENT if recurrent else FEEDFORWARD, env_kwargs=MAIN_ENV_KWARGS[env_id])
+    if recurrent and MAIN_POLICY_KWARGS[env_id]:
+        entry["policy_kwargs"] = dict(MAIN_POLICY_KWARGS[env_id])
+    return dict(entry, **PPO_SETTINGS)
+
+
+hyperparams: dict[str, dict[str, Any]] = {env_id: main_entry(env_id) for env_id in ENV_IDS}

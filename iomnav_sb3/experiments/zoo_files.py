@@ -14,7 +14,7 @@ from typing import Any
 
 import yaml
 
-from iomnav_sb3.experiments.rows import ENV_IDS, FEEDFORWARD, MAIN_ENV_KWARGS, PPO_SETTINGS, RECURRENT, ROWS
+from iomnav_sb3.experiments.rows import ENV_IDS, ROWS, main_entry
 from iomnav_sb3.files import write_text_atomic
 from iomnav_sb3.training.zoo_config import PACKAGE_CONFIGS
 
@@ -64,17 +64,18 @@ def zoo_files() -> dict[str, str]:
     files = {
         "ppo_lstm.yml": zoo_file(
             "RecurrentPPO + IOMLstmPolicy (the extractor's defaults; the IOM reward with the repeat cost, and in the rooms "
-            "the wrong-Done cost), tuned for "
-            "CPU. The policy's defaults hold the architecture, so `-optimize` (which replaces policy_kwargs) keeps it.",
+            "the known-blocked mask and twice the wrong-Done cost: the full_masked row), tuned for "
+            "CPU. The policy's defaults hold the architecture, so `-optimize` (which replaces policy_kwargs) keeps it; "
+            "it drops the rooms' mask.",
             "ppo_lstm",
             "ppo_lstm.yml",
-            {env_id: dict(RECURRENT, env_kwargs=MAIN_ENV_KWARGS[env_id], **PPO_SETTINGS) for env_id in ENV_IDS},
+            {env_id: main_entry(env_id) for env_id in ENV_IDS},
         ),
         "ppo.yml": zoo_file(
             "Feed-forward PPO + IOMMultiInputPolicy (no LSTM), the same settings as ppo_lstm.yml.",
             "ppo",
             "ppo.yml",
-            {env_id: dict(FEEDFORWARD, env_kwargs=MAIN_ENV_KWARGS[env_id], **PPO_SETTINGS) for env_id in ENV_IDS},
+            {env_id: main_entry(env_id, recurrent=False) for env_id in ENV_IDS},
         ),
     }
     for name, row in ROWS.items():
