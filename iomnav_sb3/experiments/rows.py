@@ -40,8 +40,8 @@ MAIN_ENV_KWARGS: dict[str, dict[str, Any]] = {
     "ObjectNav-IOM-RoboTHOR-v0": dict(reward="iom_repeat"),
 }
 # The main configs' policy kwargs per env (ours): in the rooms the known-blocked mask, which with twice the
-# wrong-Done cost won on val (the `full_masked` row; docs/method.md "The known-blocked mask"); not yet tried in
-# the apartments.
+# wrong-Done cost won on val (the `full_masked` row; docs/method.md "The known-blocked mask"); in the apartments,
+# with their reward, it cost SR on val (results/design "apartments_masked_val").
 MAIN_POLICY_KWARGS: dict[str, dict[str, Any]] = {
     "ObjectNav-IOM-v0": dict(known_blocked_mask=True),
     "ObjectNav-IOM-RoboTHOR-v0": {},
@@ -149,7 +149,6 @@ ROWS["tpn"] = replace(
 )
 
 
-# rl_zoo3's Python config form: ``--conf-file zoo_configs/iomnav_configs.py`` reads ``hyperparams``.
 def main_entry(env_id: str, recurrent: bool = True) -> dict[str, Any]:
     """The main configs' rl_zoo3 entry of ``env_id``: RecurrentPPO's (``ppo_lstm.yml``) or feed-forward PPO's
     (``ppo.yml``: the same reward; the mask is the recurrent policy's)."""
@@ -159,4 +158,5 @@ def main_entry(env_id: str, recurrent: bool = True) -> dict[str, Any]:
     return dict(entry, **PPO_SETTINGS)
 
 
+# rl_zoo3's Python config form: ``--conf-file zoo_configs/iomnav_configs.py`` reads ``hyperparams``.
 hyperparams: dict[str, dict[str, Any]] = {env_id: main_entry(env_id) for env_id in ENV_IDS}
