@@ -12,7 +12,7 @@ from rl_zoo3.utils import get_class_by_name
 from sb3_contrib import RecurrentPPO
 
 import iomnav_sb3  # noqa: F401  (registers the envs)
-from iomnav_sb3.experiments.rows import MAIN_ENV_KWARGS, ROWS, hyperparams
+from iomnav_sb3.experiments.rows import ROWS, hyperparams
 from iomnav_sb3.experiments.zoo_files import write_zoo_files, zoo_files
 from iomnav_sb3.policies import OBSTACLE_MEMORIES, TARGET_AGGREGATIONS, IOMLstmPolicy
 from iomnav_sb3.training.trainer import TrainSettings, env_kwargs_of
@@ -40,8 +40,13 @@ def test_the_main_configs_train_each_env_with_what_won_on_its_val_split(tmp_path
         assert "policy_kwargs" not in load_zoo_config("ppo.yml", env_id).algo_kwargs  # the mask is the LSTM policy's
         assert hyperparams[env_id]["env_kwargs"] == {"reward": reward}  # the Python form, iomnav_configs.py
         assert env_kwargs_of(TrainSettings(str(tmp_path), env_id=env_id))["reward"] == reward  # `iomnav train --env`
-    rooms = ROWS["full_masked"].hyperparams()
-    assert rooms["env_kwargs"] == MAIN_ENV_KWARGS["ObjectNav-IOM-v0"] and rooms["policy_kwargs"]["known_blocked_mask"]
+    headline = ROWS["full_masked"].hyperparams()["policy_kwargs"]["features_extractor_kwargs"]
+    built = RecurrentPPO(
+        load_zoo_config("ppo_lstm.yml", "ObjectNav-IOM-v0").policy, gym.make("ObjectNav-IOM-v0", scenes=["FloorPlan1"])
+    ).policy.features_extractor  # the main config's extractor defaults are the headline row's parts
+    assert type(built.obstacle_memory) is OBSTACLE_MEMORIES[headline["obstacle_memory"]]
+    assert type(built.target_memory) is TARGET_AGGREGATIONS[headline["target_aggregation"]]
+    assert built.turn_memory is not None and headline["turn_memory"] == "cell"
     assert load_zoo_config("ablations/full.yml", "ObjectNav-IOM-RoboTHOR-v0").env_kwargs["reward"] == "iom_repeat_done"
 
 

@@ -135,14 +135,16 @@ def test_killed_worker_job_is_retried_by_another(postgres, tmp_path, rows_dir):
     workers = [start(command, log, gate) for log in logs]
     study = load_study(StorageSettings(url, "ablation"))
     checkpoints = out / "runs" / "tiny_full_seed0" / "checkpoints"
-    deadline = time.monotonic() + WORKER_TIMEOUT_S
-    holder = None
-    while holder is None and time.monotonic() < deadline:  # until a worker runs the job and has saved a checkpoint
-        time.sleep(0.1)
+    holders = []
+
+    def holder_saved_a_checkpoint() -> bool:  # a worker runs the job and has saved a checkpoint
         running = [t.user_attrs.get("worker", "") for t in study.get_trials(states=(TrialState.RUNNING,))]
         if running and list(checkpoints.glob("model_*[0-9].zip")):
-            holder = next(w for w in workers if running[0].endswith(f":{w.pid}"))
-    assert holder is not None, [log.read_text()[-2000:] for log in logs]
+            holders.extend(w for w in workers if running[0].endswith(f":{w.pid}"))
+        return bool(holders)
+
+    wait_for(holder_saved_a_checkpoint, workers, logs)
+    holder = holders[0]
     holder.send_signal(signal.SIGKILL)
     holder.wait()
     gate.touch()

@@ -31,21 +31,6 @@ PPO_SETTINGS: dict[str, Any] = dict(
 )
 RECURRENT = dict(policy="iomnav_sb3.policies.IOMLstmPolicy", callback="iomnav_sb3.policies.FastSequenceBuffer")
 FEEDFORWARD = dict(policy="iomnav_sb3.policies.IOMMultiInputPolicy")
-# The main configs' reward per env (ours; the env's default stays the paper's RM): the paper's RM with a cost on
-# the collisions the IOM already knows, and in the rooms on wrong Dones too. Each won on val in its env
-# (results/design, docs/method.md "Known collisions" and "Wrong Dones"); in the apartments the wrong-Done cost
-# lost on val (results/design "apartments_wrong_done_val"), so their main config trains the `full_no_done_cost` row.
-MAIN_ENV_KWARGS: dict[str, dict[str, Any]] = {
-    "ObjectNav-IOM-v0": dict(reward="iom_repeat_done2"),
-    "ObjectNav-IOM-RoboTHOR-v0": dict(reward="iom_repeat"),
-}
-# The main configs' policy kwargs per env (ours): in the rooms the known-blocked mask, which with twice the
-# wrong-Done cost won on val (the `full_masked` row; docs/method.md "The known-blocked mask"); in the apartments,
-# with their reward, it cost SR on val (results/design "apartments_masked_val").
-MAIN_POLICY_KWARGS: dict[str, dict[str, Any]] = {
-    "ObjectNav-IOM-v0": dict(known_blocked_mask=True),
-    "ObjectNav-IOM-RoboTHOR-v0": {},
-}
 
 
 @dataclass(frozen=True)
@@ -149,12 +134,20 @@ ROWS["tpn"] = replace(
 )
 
 
+# Each env's headline row, which its entry in the main configs trains (with the extractor's defaults, which are
+# these rows' parts). Both rewards and the rooms' known-blocked mask won on val in their env (results/design;
+# docs/method.md "Known collisions", "Wrong Dones" and "The known-blocked mask"); in the apartments the
+# wrong-Done cost and the mask cost SR on val ("apartments_wrong_done_val", "apartments_masked_val").
+MAIN_ROWS: dict[str, str] = {"ObjectNav-IOM-v0": "full_masked", "ObjectNav-IOM-RoboTHOR-v0": "full_no_done_cost"}
+
+
 def main_entry(env_id: str, recurrent: bool = True) -> dict[str, Any]:
-    """The main configs' rl_zoo3 entry of ``env_id``: RecurrentPPO's (``ppo_lstm.yml``) or feed-forward PPO's
-    (``ppo.yml``: the same reward; the mask is the recurrent policy's)."""
-    entry = dict(RECURRENT if recurrent else FEEDFORWARD, env_kwargs=MAIN_ENV_KWARGS[env_id])
-    if recurrent and MAIN_POLICY_KWARGS[env_id]:
-        entry["policy_kwargs"] = dict(MAIN_POLICY_KWARGS[env_id])
+    """The main configs' rl_zoo3 entry of ``env_id``, its headline row's env and policy kwargs: RecurrentPPO's
+    (``ppo_lstm.yml``) or feed-forward PPO's (``ppo.yml``: the same reward; the mask is the recurrent policy's)."""
+    row = ROWS[MAIN_ROWS[env_id]]
+    entry = dict(RECURRENT if recurrent else FEEDFORWARD, env_kwargs=dict(row.env))
+    if recurrent and row.policy_kwargs:
+        entry["policy_kwargs"] = dict(row.policy_kwargs)
     return dict(entry, **PPO_SETTINGS)
 
 
