@@ -1,6 +1,7 @@
 """The researcher's workflow: evaluation protocol, imitation, training with resume, CLI, plots."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from iomnav_sb3.cli import main
 from iomnav_sb3.constants import DONE
 from iomnav_sb3.envs import ObjectNavEnv
-from iomnav_sb3.evaluation import evaluate, evaluation_episodes, reference_agent, run_episodes
+from iomnav_sb3.evaluation import ModelAgent, evaluate, evaluation_episodes, reference_agent, run_episodes
 from iomnav_sb3.training import trainer
 from iomnav_sb3.training.callbacks import checkpoints_newest_first
 from iomnav_sb3.training.imitation import (
@@ -22,7 +23,9 @@ from iomnav_sb3.training.imitation import (
     expert_accuracy,
     pretrain,
 )
-from iomnav_sb3.training.trainer import TrainSettings, train
+from iomnav_sb3.training.trainer import TrainSettings, load_run_model, train
+
+SHIPPED_RUN = Path(__file__).resolve().parents[1] / "results" / "rooms" / "runs" / "full_masked_seed2"
 
 
 class AlwaysDone:
@@ -47,6 +50,16 @@ def test_episode_lists_are_fixed_and_shared_by_methods():
         env.reset(options=spec.reset_options())
         expected.append((spec.scene, spec.target, env.optimal_length))
     assert played["random"] == played["oracle"] == expected
+
+
+@pytest.mark.skipif(not (SHIPPED_RUN / "model.zip").exists(), reason="the committed results are not in this checkout")
+def test_an_evaluation_ends_each_episode_alike_at_any_batch_size():
+    """The evaluator's batch (EVALUATION_BATCH) only groups the episodes: a committed model plays 24 test episodes
+    to the same endings one env at a time, 5 at a time and all together."""
+    model, env_kwargs, _ = load_run_model(SHIPPED_RUN)
+    episodes = evaluation_episodes("test", 6, 0, env_kwargs)
+    played = [run_episodes(ModelAgent(model), episodes, env_kwargs, batch_size=size) for size in (1, 5, 24)]
+    assert played[0] == played[1] == played[2] and len(played[0]) == 24
 
 
 def test_protocol_figures_for_reference_and_scripted_agents():
