@@ -29,9 +29,8 @@ def test_committed_zoo_files_are_the_generated_ones():
 
 
 def test_the_main_configs_train_each_env_with_what_won_on_its_val_split(tmp_path):
-    """In the rooms the known-blocked mask with twice the wrong-Done cost (the full_masked row); in the apartments,
-    where the wrong-Done cost lost on val, the repeat cost alone (results/design)."""
-    won = {"ObjectNav-IOM-v0": ("iom_repeat_done2", True), "ObjectNav-IOM-RoboTHOR-v0": ("iom_repeat", False)}
+    """In both envs the known-blocked mask with twice the wrong-Done cost (the full_masked row; results/design)."""
+    won = {"ObjectNav-IOM-v0": ("iom_repeat_done2", True), "ObjectNav-IOM-RoboTHOR-v0": ("iom_repeat_done2", True)}
     for env_id, (reward, masked) in won.items():
         for name in ("ppo_lstm.yml", "ppo.yml"):
             assert load_zoo_config(name, env_id).env_kwargs == {"reward": reward}

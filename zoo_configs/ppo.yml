@@ -2,7 +2,7 @@
 # Feed-forward PPO + IOMMultiInputPolicy (no LSTM), the same settings as ppo_lstm.yml.
 #   python -m rl_zoo3.train --algo ppo --env ObjectNav-IOM-v0 --gym-packages iomnav_sb3 \
 #     --conf-file zoo_configs/ppo.yml --num-threads 1
-ObjectNav-IOM-v0:
+ObjectNav-IOM-v0: &entry
   policy: iomnav_sb3.policies.IOMMultiInputPolicy
   env_kwargs:
     reward: iom_repeat_done2
@@ -20,20 +20,4 @@ ObjectNav-IOM-v0:
   vf_coef: 0.5
   max_grad_norm: 0.5
 
-ObjectNav-IOM-RoboTHOR-v0:
-  policy: iomnav_sb3.policies.IOMMultiInputPolicy
-  env_kwargs:
-    reward: iom_repeat
-  monitor_kwargs: dict(info_keywords=('is_success',))
-  n_timesteps: 5000000
-  n_envs: 8
-  n_steps: 128
-  batch_size: 256
-  n_epochs: 4
-  learning_rate: 0.0001
-  gamma: 0.99
-  gae_lambda: 0.95
-  clip_range: 0.2
-  ent_coef: 0.01
-  vf_coef: 0.5
-  max_grad_norm: 0.5
+ObjectNav-IOM-RoboTHOR-v0: *entry

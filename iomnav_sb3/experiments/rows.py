@@ -135,10 +135,9 @@ ROWS["tpn"] = replace(
 
 
 # Each env's headline row, which its entry in the main configs trains (with the extractor's defaults, which are
-# these rows' parts). Both rewards and the rooms' known-blocked mask won on val in their env (results/design;
-# docs/method.md "Known collisions", "Wrong Dones" and "The known-blocked mask"); in the apartments the
-# wrong-Done cost and the mask cost SR on val ("apartments_wrong_done_val", "apartments_masked_val").
-MAIN_ROWS: dict[str, str] = {"ObjectNav-IOM-v0": "full_masked", "ObjectNav-IOM-RoboTHOR-v0": "full_no_done_cost"}
+# these rows' parts). In both envs the known-blocked mask with twice the wrong-Done cost won on val (results/design
+# "rooms_done2_masked_seed*", "apartments_done2_masked_val"; docs/method.md "The known-blocked mask").
+MAIN_ROWS: dict[str, str] = {"ObjectNav-IOM-v0": "full_masked", "ObjectNav-IOM-RoboTHOR-v0": "full_masked"}
 
 
 def main_entry(env_id: str, recurrent: bool = True) -> dict[str, Any]:

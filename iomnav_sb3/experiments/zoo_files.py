@@ -63,10 +63,9 @@ def zoo_files() -> dict[str, str]:
     """Every generated file's text, by its path relative to the configs folder."""
     files = {
         "ppo_lstm.yml": zoo_file(
-            "RecurrentPPO + IOMLstmPolicy (the extractor's defaults; the IOM reward with the repeat cost, and in the rooms "
-            "the known-blocked mask and twice the wrong-Done cost: the full_masked row), tuned for "
-            "CPU. The policy's defaults hold the architecture, so `-optimize` (which replaces policy_kwargs) keeps it; "
-            "it drops the rooms' mask.",
+            "RecurrentPPO + IOMLstmPolicy (the extractor's defaults; the IOM reward with the repeat cost and twice the "
+            "wrong-Done cost, and the known-blocked mask: the full_masked row), tuned for CPU. The policy's defaults "
+            "hold the architecture, so `-optimize` (which replaces policy_kwargs) keeps it; it drops the mask.",
             "ppo_lstm",
             "ppo_lstm.yml",
             {env_id: main_entry(env_id) for env_id in ENV_IDS},
