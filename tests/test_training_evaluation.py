@@ -54,8 +54,8 @@ def test_episode_lists_are_fixed_and_shared_by_methods():
 
 @pytest.mark.skipif(not (SHIPPED_RUN / "model.zip").exists(), reason="the committed results are not in this checkout")
 def test_an_evaluation_ends_each_episode_alike_at_any_batch_size():
-    """The evaluator's batch (EVALUATION_BATCH) only groups the episodes: a committed model plays 24 test episodes
-    to the same endings one env at a time, 5 at a time and all together."""
+    """The evaluator's batch only groups the episodes: a committed model plays 24 test episodes to the same endings
+    one env at a time, 5 at a time and all together."""
     model, env_kwargs, _ = load_run_model(SHIPPED_RUN)
     episodes = evaluation_episodes("test", 6, 0, env_kwargs)
     played = [run_episodes(ModelAgent(model), episodes, env_kwargs, batch_size=size) for size in (1, 5, 24)]

@@ -28,17 +28,13 @@ METRIC_KEYS = (
     *(f"ending_{ending}" for ending in ENDINGS),
     "wrong_done_one_action_short",
 )
-# in-process envs that play an evaluation together. An episode's result does not depend on the batch (a committed
-# model's 1000 test episodes ended identically at 16 and 64); at 64 they took 0.0076-0.0089 s per episode
-# against 0.0095-0.0139 at 16 (two rounds each, beside three trainings)
-EVALUATION_BATCH = 64
 
 
 def run_episodes(
     agent: Agent,
     episodes: list[EpisodeSpec],
     env_kwargs: dict[str, Any] | None = None,
-    batch_size: int = EVALUATION_BATCH,
+    batch_size: int = 16,
     progress: Callable[[int], None] | None = None,
 ) -> list[dict[str, Any]]:
     """Play every episode once with ``agent`` (``batch_size`` in-process envs acting together);
@@ -68,7 +64,7 @@ def evaluate(
     repeats: int = 3,
     seed: int = 0,
     env_kwargs: dict[str, Any] | None = None,
-    batch_size: int = EVALUATION_BATCH,
+    batch_size: int = 16,
     progress: Callable[[int], None] | None = None,
 ) -> dict[str, Any]:
     """Run the protocol: ``repeats`` runs, run r on the episode list of seed ``seed + r`` (the same
