@@ -1,5 +1,4 @@
-"""Recorded forward-only steps (policies/traced.py): the eager step's results at any batch size, parameters
-changed in place, its errors, steps that cannot be recorded."""
+"""Traced forward-only steps (policies/traced.py): the eager step's results, the live parameters, its errors."""
 
 from __future__ import annotations
 
@@ -11,7 +10,6 @@ import pytest
 import torch as th
 from helpers import corridor_env
 from sb3_contrib import RecurrentPPO
-from torch import nn
 
 from iomnav_sb3.policies import IOMLstmPolicy, traced
 from iomnav_sb3.policies.traced import _TRACES
@@ -44,11 +42,11 @@ def test_traced_decision_equals_the_eager_one(model):
     states = tuple(th.randn(1, 6, 64) for _ in range(2))
     starts = th.tensor([1.0, 0, 0, 1, 0, 0])
     with th.no_grad():
-        recorded = policy._step("_decision_step", obs, states, starts)
+        traced = policy._step("_decision_step", obs, states, starts)
         eager = policy._decision_step(obs, states, starts)
-    assert isinstance(_TRACES[policy]["_decision_step"], traced.TracedStep)
-    for ours, expected in zip((recorded[0], *recorded[1]), (eager[0], *eager[1]), strict=True):
-        th.testing.assert_close(ours, expected, rtol=0, atol=1e-5)  # float32 rounding: another runtime
+    assert ("_decision_step", 6) in _TRACES[policy]
+    for ours, expected in zip((traced[0], *traced[1]), (eager[0], *eager[1]), strict=True):
+        th.testing.assert_close(ours, expected, rtol=0, atol=0)
 
 
 def test_traced_step_reads_the_parameters_updated_in_place(model):
@@ -63,9 +61,8 @@ def test_traced_step_reads_the_parameters_updated_in_place(model):
             states = tuple(th.zeros(1, 1, 64) for _ in range(2))
             args = (tensors, states, th.ones(1))
             logits[name] = step("_decision_step", *args)[0] if step else policy._decision_step(*args)[0]
-    th.testing.assert_close(logits["traced"], logits["eager"], rtol=0, atol=1e-5)
+    th.testing.assert_close(logits["traced"], logits["eager"], rtol=0, atol=0)
     assert policy.predict(obs, deterministic=True)[0] == 5 != before
-    assert _TRACES[policy]["_decision_step"].live  # recorded again, the parameters as inputs
 
 
 def test_traced_predict_names_a_non_finite_observation(model):
@@ -88,45 +85,22 @@ def test_a_traced_policy_is_freed_with_its_model():
     model = RecurrentPPO(IOMLstmPolicy, corridor_env(), n_steps=16, batch_size=16, seed=0, device="cpu")
     model.predict(observations(model.env.envs[0].unwrapped, 1), deterministic=True)
     policy = weakref.ref(model.policy)
-    assert isinstance(_TRACES[model.policy]["_decision_step"], traced.TracedStep)
+    assert isinstance(_TRACES[model.policy][("_decision_step", 1)], traced.TracedStep)
     del model
     gc.collect()
     assert policy() is None
 
 
-def test_a_step_is_recorded_once_after_its_eager_calls_for_every_batch_size(model, monkeypatch):
+def test_a_step_is_traced_after_its_eager_calls_at_any_batch_size(model, monkeypatch):
     monkeypatch.setattr(traced, "TRACE_AFTER", 3)
     obs = observations(model.env.envs[0].unwrapped, 3)
     pair = {key: value[:2] for key, value in obs.items()}
     actions = [model.predict(pair, deterministic=True)[0] for _ in range(2)]
     single = model.predict({key: value[:1] for key, value in obs.items()}, deterministic=True)[0]
     traces = _TRACES[model.policy]
-    assert traces["_decision_step"] == 3  # eager so far, both sizes counted
+    assert traces["_decision_step"] == 3 and ("_decision_step", 2) not in traces  # eager so far, both sizes
     actions.append(model.predict(pair, deterministic=True)[0])
-    recorded = traces["_decision_step"]
-    assert isinstance(recorded, traced.TracedStep) and not recorded.live
+    assert isinstance(traces["_decision_step", 2], traced.TracedStep) and ("_decision_step", 1) not in traces
     assert all((each == actions[0]).all() for each in actions) and single == actions[0][0]
-    assert (model.predict(obs, deterministic=True)[0][:2] == actions[0]).all()  # a new batch size, same recording
-    assert model.predict({key: value[:1] for key, value in obs.items()}, deterministic=True)[0] == single
-    assert traces["_decision_step"] is recorded
-
-
-class BatchFixedStep(nn.Module):
-    """A step whose shapes hold the batch size as a constant (``reshape(len(x), -1)``): its graph would serve
-    that batch size only."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.weight = nn.Parameter(th.ones(6))
-
-    def step(self, obs: dict[str, th.Tensor]) -> th.Tensor:
-        return obs["x"].reshape(len(obs["x"]), -1) * self.weight
-
-
-def test_a_step_whose_graph_fixes_the_batch_stays_eager_with_a_warning():
-    module, x = BatchFixedStep(), th.arange(12.0).reshape(2, 3, 2)
-    with th.no_grad(), pytest.warns(UserWarning, match=r"BatchFixedStep.step runs eagerly: recording it failed"):
-        out = traced.traced_call(module, "step", {"x": x})
-    assert _TRACES[module]["step"] is None
-    with th.no_grad():
-        th.testing.assert_close(traced.traced_call(module, "step", {"x": x[:1]}), x[:1].reshape(1, 6))
+    model.predict(obs, deterministic=True)  # a new batch size: recorded at its first call
+    assert isinstance(traces["_decision_step", 3], traced.TracedStep) and traces["_decision_step"] == 3
