@@ -17,10 +17,9 @@ from typing import Any
 import torch as th
 
 from iomnav_sb3.constants import DONE
+from iomnav_sb3.envs.metrics import ENDINGS
 from iomnav_sb3.evaluation import ModelAgent, evaluate
 from iomnav_sb3.training.trainer import load_run_model
-
-ENDINGS = ("success", "wrong_done", "timeout_spinning", "timeout_wandering", "timeout_collision_loop")
 
 
 def offset_model(run: str, offset: float) -> tuple[Any, dict[str, Any]]:

@@ -28,13 +28,16 @@ METRIC_KEYS = (
     *(f"ending_{ending}" for ending in ENDINGS),
     "wrong_done_one_action_short",
 )
+# in-process envs that play an evaluation together; an episode's result does not depend on it, and 64 measured no
+# faster (0.97x: the episode lists end in a tail where most of the batch only pads; README, Performance)
+EVALUATION_BATCH = 16
 
 
 def run_episodes(
     agent: Agent,
     episodes: list[EpisodeSpec],
     env_kwargs: dict[str, Any] | None = None,
-    batch_size: int = 16,
+    batch_size: int = EVALUATION_BATCH,
     progress: Callable[[int], None] | None = None,
 ) -> list[dict[str, Any]]:
     """Play every episode once with ``agent`` (``batch_size`` in-process envs acting together);
@@ -64,7 +67,7 @@ def evaluate(
     repeats: int = 3,
     seed: int = 0,
     env_kwargs: dict[str, Any] | None = None,
-    batch_size: int = 16,
+    batch_size: int = EVALUATION_BATCH,
     progress: Callable[[int], None] | None = None,
 ) -> dict[str, Any]:
     """Run the protocol: ``repeats`` runs, run r on the episode list of seed ``seed + r`` (the same
