@@ -1,12 +1,12 @@
-"""Where a batch-1 decision's time goes: the traced step against the ``predict`` call around it.
+"""Where a batch-1 decision's time goes: the recorded step against the ``predict`` call around it, and
+against the eager step.
 
 For the committed model results/dagger/runs/full_seed0 (one torch thread), after 1,100 warm-up calls (the
-step traced after 50: policies/traced.py), on the observations of one episode recorded beforehand:
+step recorded after 50: policies/traced.py), on the observations of one episode recorded beforehand:
 
-* ``predict``: ms per call, observations to tensors, the trace, the action and states back to arrays;
-* the trace alone: ms per call of the traced step on the same inputs, already tensors;
-* the trace's operations (``aten::`` nodes of its graph) and the mean cost of one (the trace over them);
-* with ``--profile``: ``torch.profiler``'s table of the trace's operations (self CPU time).
+* ``predict``: ms per call, observations to tensors, the recorded step, the action and states back to arrays;
+* the recorded step alone: ms per call on the same inputs, already tensors;
+* the eager step alone: ms per call of the policy's own step code on the same inputs.
 
 Each figure is the median of ``--rounds`` rounds, the two taking turns; the best round is printed beside it
 (on a shared machine the best is the closer to the code's own cost). No baseline: this splits one tree's
@@ -20,6 +20,8 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -30,7 +32,6 @@ MODEL_RUN = "results/dagger/runs/full_seed0"
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=15, help="rounds of each measurement, taken in turns")
-    parser.add_argument("--profile", action="store_true", help="also torch.profiler's table of the trace's operations")
     args = parser.parse_args()
     th.set_num_threads(1)
     from iomnav_sb3.envs import ObjectNavEnv
@@ -50,7 +51,7 @@ def main() -> None:
         )
         obs, _, terminated, truncated, _ = env.step(int(action))
         done = terminated or truncated
-    trace = _TRACES[policy]["_decision_step", 1]
+    recorded = _TRACES[policy]["_decision_step"].recorded
     with th.inference_mode():
         inputs = [policy.obs_to_tensor(each)[0] for each in episode]
     lstm_size = policy.lstm_actor.hidden_size
@@ -62,34 +63,26 @@ def main() -> None:
             _, state = model.predict(each, state, episode_start=np.array([step == 0]), deterministic=True)
         return (time.perf_counter() - begin) / len(episode) * 1e3
 
-    def trace_ms() -> float:
+    def step_ms(step: Callable[..., Any]) -> float:
         with th.inference_mode():
             begin = time.perf_counter()
             for each in inputs:
-                trace(each, zeros, starts)
+                step(each, zeros, starts)
             return (time.perf_counter() - begin) / len(inputs) * 1e3
 
-    rounds: dict[str, list[float]] = {"predict": [], "trace": []}
+    rounds: dict[str, list[float]] = {"predict": [], "recorded": [], "eager": []}
     for _ in range(args.rounds):
         rounds["predict"].append(predict_ms())
-        rounds["trace"].append(trace_ms())
-    (predict, best_predict), (traced, best_trace) = ((statistics.median(v), min(v)) for v in rounds.values())
-    operations = sum(node.kind().startswith("aten::") for node in trace.trace.graph.nodes())
+        rounds["recorded"].append(step_ms(recorded))
+        rounds["eager"].append(step_ms(policy._decision_step))
+    (predict, best_predict), (step, best_step), (eager, best_eager) = (
+        (statistics.median(v), min(v)) for v in rounds.values()
+    )
     print(f"episode of {len(episode)} steps, LSTM {lstm_size} units, {args.rounds} rounds (median, best)")
     print(f"predict: {predict:.3f} ms, best {best_predict:.3f}")
-    print(f"trace alone: {traced:.3f} ms, best {best_trace:.3f} ({traced / predict:.0%} of predict)")
-    print(f"around the trace: {predict - traced:.3f} ms, best {best_predict - best_trace:.3f}")
-    print(
-        f"trace operations: {operations}, {traced / operations * 1e3:.2f} us each (best {best_trace / operations * 1e3:.2f})"
-    )
-    if args.profile:
-        from torch.profiler import ProfilerActivity, profile
-
-        with th.inference_mode(), profile(activities=[ProfilerActivity.CPU]) as profiler:
-            for _ in range(20):
-                for each in inputs:
-                    trace(each, zeros, starts)
-        print(profiler.key_averages().table(sort_by="self_cpu_time_total", row_limit=25))
+    print(f"recorded step alone: {step:.3f} ms, best {best_step:.3f} ({step / predict:.0%} of predict)")
+    print(f"around the recorded step: {predict - step:.3f} ms, best {best_predict - best_step:.3f}")
+    print(f"eager step alone: {eager:.3f} ms, best {best_eager:.3f} ({eager / step:.2f}x the recorded one)")
 
 
 if __name__ == "__main__":

@@ -39,10 +39,10 @@ ROOT = Path(__file__).resolve().parents[1]
 MODEL_RUN = "results/dagger/runs/full_seed0"  # in the tree measured (a worker runs in it)
 FIGURES = ("inference", "startup", "evaluation", "imitation", "dagger", "rollout", "rollout_long", "headline")
 HIGHER_IS_BETTER = {"imitation", "rollout", "rollout_long"}
-NO_RATIO = {"startup"}  # nothing to record in the baseline where it has no traces
+NO_RATIO = {"startup"}  # nothing to record in a baseline without recorded steps
 UNITS = {
     "inference": "ms per decision (batch 1, median over 10 episodes, after 1,100 calls)",
-    "startup": "s the batch-1 trace adds, once per process (the recording call and the two after it)",
+    "startup": "s the first recording adds, once per process (the recording call and the two after it)",
     "evaluation": "s per episode (200 test episodes)",
     "imitation": "episodes/s (one epoch over 1,000 expert episodes)",
     "dagger": "s per DAgger round (300 learner episodes, 2 epochs over 1,300)",
@@ -110,7 +110,9 @@ def rollout_steps_per_second(long_episodes: bool) -> float:
     env = make_vec_env("ObjectNav-IOM-v0", n_envs=8, seed=0, wrapper_class=wrapper, vec_env_cls=InProcessVecEnv)
     model = RecurrentPPO(IOMLstmPolicy, env, n_steps=128, batch_size=256, n_epochs=4, seed=0, device="cpu")
     callback = FastSequenceBuffer()
-    for _ in range(1 + -(-(TRACE_AFTER + 2) // model.n_steps)):  # until its rollout steps are traced
+    for _ in range(
+        1 + -(-(TRACE_AFTER + 2) // model.n_steps)
+    ):  # until its rollout step is recorded with live parameters
         rollout_seconds(model, callback)
     seconds = [rollout_seconds(model, callback) for _ in range(4)]
     return model.n_steps * model.n_envs / float(np.median(seconds))
@@ -124,8 +126,8 @@ def model_keys(model: Any, episodes: list[tuple[dict[str, Any], Any]]) -> list[t
 
 
 def trace_startup_seconds(model: Any, env: Any) -> float:
-    """Seconds the batch-1 trace adds to ``predict`` calls: the call that records it and the two after it, over
-    the median traced call (this tree's ``policies/traced.py``)."""
+    """Seconds the first recorded step adds to ``predict`` calls at batch 1: the call that records it and the two
+    after it, over the median call after them (this tree's ``policies/traced.py``)."""
     import numpy as np
 
     from iomnav_sb3.policies.traced import TRACE_AFTER

@@ -1,4 +1,5 @@
-"""Traced forward-only steps (policies/traced.py): the eager step's results, the live parameters, its errors."""
+"""Recorded forward-only steps (policies/traced.py): the eager step's results at any batch size, weights
+changed in place or by fused optimizers, tensors of equal values, its errors, steps that cannot be recorded."""
 
 from __future__ import annotations
 
@@ -10,6 +11,8 @@ import pytest
 import torch as th
 from helpers import corridor_env
 from sb3_contrib import RecurrentPPO
+from sb3_contrib.common.recurrent.type_aliases import RNNStates
+from torch import nn
 
 from iomnav_sb3.policies import IOMLstmPolicy, traced
 from iomnav_sb3.policies.traced import _TRACES
@@ -17,7 +20,7 @@ from iomnav_sb3.policies.traced import _TRACES
 
 @pytest.fixture(autouse=True)
 def trace_at_once(monkeypatch):
-    """Traced from the first call."""
+    """Recorded from the first call."""
     monkeypatch.setattr(traced, "TRACE_AFTER", 0)
 
 
@@ -36,38 +39,80 @@ def observations(env, steps: int = 6) -> dict[str, np.ndarray]:
     return {key: np.stack([o[key] for o in seen]) for key in seen[0]}
 
 
-def test_traced_decision_equals_the_eager_one(model):
+def recorded_and_eager(policy, obs: dict[str, np.ndarray], name: str = "_decision_step"):
+    """``policy``'s step ``name`` on ``obs`` (zero LSTM states, episode starts), recorded and eager, flattened;
+    the recorded one must have run (not the eager step a failed check falls back to)."""
+    tensors = {key: th.as_tensor(value) for key, value in obs.items()}
+    batch = len(next(iter(tensors.values())))
+    states = tuple(th.zeros(1, batch, 64) for _ in range(2))
+    if name == "_rollout_step":
+        states = RNNStates(states, tuple(each.clone() for each in states))
+    args = (tensors, states, th.ones(batch))
+    with th.no_grad():
+        outputs = policy._step(name, *args), getattr(policy, name)(*args)
+    assert _TRACES[policy][name].recorded.current  # the recorded step ran, not the eager fallback
+    return [traced._leaves(traced._layout(each), each) for each in outputs]
+
+
+def test_recorded_decision_equals_the_eager_one(model):
     policy = model.policy.eval()
     obs = {key: th.as_tensor(value) for key, value in observations(model.env.envs[0].unwrapped).items()}
     states = tuple(th.randn(1, 6, 64) for _ in range(2))
     starts = th.tensor([1.0, 0, 0, 1, 0, 0])
     with th.no_grad():
-        traced = policy._step("_decision_step", obs, states, starts)
+        recorded = policy._step("_decision_step", obs, states, starts)
         eager = policy._decision_step(obs, states, starts)
-    assert ("_decision_step", 6) in _TRACES[policy]
-    for ours, expected in zip((traced[0], *traced[1]), (eager[0], *eager[1]), strict=True):
-        th.testing.assert_close(ours, expected, rtol=0, atol=0)
+    assert _TRACES[policy]["_decision_step"].recorded.current
+    for ours, expected in zip((recorded[0], *recorded[1]), (eager[0], *eager[1]), strict=True):
+        th.testing.assert_close(ours, expected, rtol=0, atol=1e-5)  # float32 rounding: another runtime
 
 
-def test_traced_step_reads_the_parameters_updated_in_place(model):
+def test_recorded_step_follows_weights_written_in_place(model):
     policy = model.policy
     obs = observations(model.env.envs[0].unwrapped, 1)
     before, _ = policy.predict(obs, deterministic=True)
-    logits = {}
     with th.no_grad():
         policy.action_net.bias.copy_(th.tensor([-9.0] * 5 + [9.0]))  # Done by far the most likely
-        for name, step in (("traced", policy._step), ("eager", None)):
-            tensors = {key: th.as_tensor(value) for key, value in obs.items()}
-            states = tuple(th.zeros(1, 1, 64) for _ in range(2))
-            args = (tensors, states, th.ones(1))
-            logits[name] = step("_decision_step", *args)[0] if step else policy._decision_step(*args)[0]
-    th.testing.assert_close(logits["traced"], logits["eager"], rtol=0, atol=0)
+    recorded, eager = recorded_and_eager(policy, obs)
+    for ours, expected in zip(recorded, eager, strict=True):
+        th.testing.assert_close(ours, expected, rtol=0, atol=1e-5)
     assert policy.predict(obs, deterministic=True)[0] == 5 != before
 
 
-def test_traced_predict_names_a_non_finite_observation(model):
+def test_recorded_rollout_step_follows_a_fused_adam_step(model):
+    """Fused Adam (the policy's default) leaves the tensors' version counters alone: its steps are counted."""
+    policy = model.policy.eval()
+    assert policy.optimizer.defaults["fused"]
+    obs = observations(model.env.envs[0].unwrapped, 4)
+    recorded_and_eager(policy, obs, "_rollout_step")  # recorded with the initial weights
+    versions = [tensor._version for tensor in policy.parameters()]
+    loss = sum(tensor.square().sum() for tensor in policy.parameters())
+    loss.backward()
+    policy.optimizer.step()
+    assert [tensor._version for tensor in policy.parameters()] == versions  # what the count is for
+    recorded, eager = recorded_and_eager(policy, obs, "_rollout_step")
+    for ours, expected in zip(recorded, eager, strict=True):
+        th.testing.assert_close(ours, expected, rtol=0, atol=1e-5)
+
+
+def test_tensors_equal_when_recorded_stay_apart(model):
+    """The exporter merges inputs of equal values: zero-initialised biases of one shape must not be merged."""
+    policy = model.policy.eval()
     obs = observations(model.env.envs[0].unwrapped, 2)
-    model.predict(obs, deterministic=True)  # records the trace
+    extractor = policy.features_extractor
+    image_bias, objects_bias = extractor.image.linear.bias, extractor.objects.project.bias
+    assert th.equal(image_bias, objects_bias)
+    recorded_and_eager(policy, obs)
+    with th.no_grad():
+        objects_bias.add_(0.5)  # one of the two alone
+    recorded, eager = recorded_and_eager(policy, obs)
+    for ours, expected in zip(recorded, eager, strict=True):
+        th.testing.assert_close(ours, expected, rtol=0, atol=1e-5)
+
+
+def test_recorded_predict_names_a_non_finite_observation(model):
+    obs = observations(model.env.envs[0].unwrapped, 2)
+    model.predict(obs, deterministic=True)  # records the step
     obs["pose"][1, 0] = np.nan
     with pytest.raises(ValueError, match=r"Observation key\(s\) \['pose'\] hold NaN"):
         model.predict(obs, deterministic=True)
@@ -81,26 +126,84 @@ def test_training_mode_and_gradients_take_the_eager_step(model):
     assert logits.requires_grad and policy not in _TRACES
 
 
-def test_a_traced_policy_is_freed_with_its_model():
+def test_a_recorded_policy_is_freed_with_its_model():
     model = RecurrentPPO(IOMLstmPolicy, corridor_env(), n_steps=16, batch_size=16, seed=0, device="cpu")
     model.predict(observations(model.env.envs[0].unwrapped, 1), deterministic=True)
     policy = weakref.ref(model.policy)
-    assert isinstance(_TRACES[model.policy][("_decision_step", 1)], traced.TracedStep)
+    assert _TRACES[model.policy]["_decision_step"].recorded.current
     del model
     gc.collect()
     assert policy() is None
 
 
-def test_a_step_is_traced_after_its_eager_calls_at_any_batch_size(model, monkeypatch):
+def test_a_step_is_recorded_once_after_its_eager_calls_for_every_batch_size(model, monkeypatch):
     monkeypatch.setattr(traced, "TRACE_AFTER", 3)
     obs = observations(model.env.envs[0].unwrapped, 3)
     pair = {key: value[:2] for key, value in obs.items()}
     actions = [model.predict(pair, deterministic=True)[0] for _ in range(2)]
     single = model.predict({key: value[:1] for key, value in obs.items()}, deterministic=True)[0]
-    traces = _TRACES[model.policy]
-    assert traces["_decision_step"] == 3 and ("_decision_step", 2) not in traces  # eager so far, both sizes
+    method = _TRACES[model.policy]["_decision_step"]
+    assert method.recorded is None and method.steady == 3  # eager so far, both sizes counted
     actions.append(model.predict(pair, deterministic=True)[0])
-    assert isinstance(traces["_decision_step", 2], traced.TracedStep) and ("_decision_step", 1) not in traces
+    recorded = method.recorded
+    assert recorded.current and method.served == 1
     assert all((each == actions[0]).all() for each in actions) and single == actions[0][0]
-    model.predict(obs, deterministic=True)  # a new batch size: recorded at its first call
-    assert isinstance(traces["_decision_step", 3], traced.TracedStep) and traces["_decision_step"] == 3
+    assert (model.predict(obs, deterministic=True)[0][:2] == actions[0]).all()  # a new batch size, same recording
+    assert model.predict({key: value[:1] for key, value in obs.items()}, deterministic=True)[0] == single
+    assert method.recorded is recorded and method.served == 3
+
+
+def test_weights_changing_every_few_calls_take_the_eager_step(model, monkeypatch):
+    """A session that served fewer than TRACE_AFTER calls is not remade until the weights hold that long."""
+    monkeypatch.setattr(traced, "TRACE_AFTER", 3)
+    policy, obs = model.policy, observations(model.env.envs[0].unwrapped, 1)
+    for _ in range(4):
+        model.predict(obs, deterministic=True)  # 3 eager calls, then the first session
+    method = _TRACES[policy]["_decision_step"]
+    assert method.recorded.current and method.served == 1
+    for _ in range(3):  # weights changed before each call
+        with th.no_grad():
+            policy.action_net.bias.add_(0.01)
+        model.predict(obs, deterministic=True)
+    assert not method.recorded.current and method.steady == 1
+    for _ in range(3):
+        model.predict(obs, deterministic=True)
+    assert method.recorded.current and method.served == 1  # held for 3 eager calls, then a new session
+
+
+def test_forget_starts_the_calls_afresh_and_keeps_the_graph(model, monkeypatch):
+    monkeypatch.setattr(traced, "TRACE_AFTER", 2)
+    obs = observations(model.env.envs[0].unwrapped, 1)
+    for _ in range(3):
+        model.predict(obs, deterministic=True)
+    method = _TRACES[model.policy]["_decision_step"]
+    graph = method.recorded.graph
+    traced.forget(model.policy)
+    assert not method.recorded.current
+    for _ in range(2):
+        model.predict(obs, deterministic=True)
+    assert not method.recorded.current  # eager again for TRACE_AFTER calls
+    model.predict(obs, deterministic=True)
+    assert method.recorded.current and method.recorded.graph is graph
+
+
+class BatchFixedStep(nn.Module):
+    """A step whose shapes hold the batch size as a constant (``reshape(len(x), -1)``): its graph would serve
+    that batch size only."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(th.ones(6))
+
+    def step(self, obs: dict[str, th.Tensor]) -> th.Tensor:
+        return obs["x"].reshape(len(obs["x"]), -1) * self.weight
+
+
+def test_a_step_whose_graph_fixes_the_batch_stays_eager_with_a_warning():
+    module, x = BatchFixedStep(), th.arange(12.0).reshape(2, 3, 2)
+    with th.no_grad(), pytest.warns(UserWarning, match=r"BatchFixedStep.step runs eagerly: recording it failed"):
+        out = traced.traced_call(module, "step", {"x": x})
+    th.testing.assert_close(out, x.reshape(2, 6))
+    assert _TRACES[module]["step"].failed
+    with th.no_grad():
+        th.testing.assert_close(traced.traced_call(module, "step", {"x": x[:1]}), x[:1].reshape(1, 6))

@@ -31,4 +31,4 @@ class ImageEncoder(ExtractorPart):
         return cls(observation_space["image"].shape, **kwargs)
 
     def forward(self, image: th.Tensor) -> th.Tensor:
-        return th.relu(self.linear(image.reshape(len(image), -1)))
+        return th.relu(self.linear(image.flatten(1)))  # not reshape(len(image), -1): a recording would fix the batch

@@ -23,6 +23,7 @@ MASKED_SCORE = 1e9
 def softmax(inputs: th.Tensor, dim: int = -1) -> th.Tensor:
     """``th.softmax(inputs, dim)``; along a short axis on CPU, computed along the first axis (same values)."""
     if _short_axis_on_cpu(inputs, dim):
+        dim %= inputs.ndim  # a non-negative axis: the ONNX exporter records a negative one as an invalid Transpose
         return th.softmax(inputs.movedim(dim, 0), dim=0).movedim(0, dim)
     return th.softmax(inputs, dim=dim)
 
@@ -30,7 +31,8 @@ def softmax(inputs: th.Tensor, dim: int = -1) -> th.Tensor:
 def log_softmax(inputs: th.Tensor) -> th.Tensor:
     """``th.log_softmax(inputs, -1)``, along the first axis where the last is short (as :func:`softmax`)."""
     if _short_axis_on_cpu(inputs, -1):
-        return th.log_softmax(inputs.movedim(-1, 0), dim=0).movedim(0, -1)
+        last = inputs.ndim - 1  # non-negative, as in softmax
+        return th.log_softmax(inputs.movedim(last, 0), dim=0).movedim(0, last)
     return th.log_softmax(inputs, dim=-1)
 
 

@@ -43,4 +43,4 @@ class ObjectAttention(ExtractorPart):
 
     def forward(self, objects: th.Tensor, goal: th.Tensor) -> th.Tensor:
         rows = th.relu(self.embed(objects)) * self.weights(goal)[..., None]
-        return th.relu(self.project(rows.reshape(len(rows), -1)))
+        return th.relu(self.project(rows.flatten(1)))  # flatten, as in image.py

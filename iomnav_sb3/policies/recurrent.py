@@ -218,16 +218,22 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
         return self.mlp_extractor.forward_actor(latent_pi), lstm_states
 
     def _step(self, name: str, obs: dict[str, th.Tensor], lstm_states: Any, episode_starts: th.Tensor) -> Any:
-        """``self.<name>(obs, lstm_states, episode_starts)``, by its trace (:mod:`~iomnav_sb3.policies.traced`)
-        for a forward-only step of one row per sequence in evaluation mode; eagerly otherwise, or where the
-        trace's logits are not finite (so the eager step's checks name the problem)."""
+        """``self.<name>(obs, lstm_states, episode_starts)``, by its recorded graph (:mod:`~iomnav_sb3.policies.traced`)
+        for a forward-only step of one row per sequence in evaluation mode on CPU; eagerly otherwise, or where
+        the graph's logits are not finite (so the eager step's checks name the problem)."""
         batch, hidden = (
             episode_starts.shape[0],
             lstm_states[0][0] if isinstance(lstm_states, RNNStates) else lstm_states[0],
         )
-        if self.training or th.is_grad_enabled() or not isinstance(obs, dict) or hidden.shape[1] != batch:
+        if (
+            self.training
+            or th.is_grad_enabled()
+            or not isinstance(obs, dict)
+            or hidden.shape[1] != batch
+            or hidden.device.type != "cpu"  # the graphs run on onnxruntime's CPU executor
+        ):
             return getattr(self, name)(obs, lstm_states, episode_starts)
-        outputs = traced_call(self, name, batch, obs, lstm_states, episode_starts)
+        outputs = traced_call(self, name, obs, lstm_states, episode_starts)
         if not finite(outputs[0]):
             return getattr(self, name)(obs, lstm_states, episode_starts)
         return outputs

@@ -32,6 +32,7 @@ from iomnav_sb3.envs import ObjectNavEnv
 from iomnav_sb3.evaluation.agents import Agent, ModelAgent, observations_for
 from iomnav_sb3.evaluation.playing import play_episodes
 from iomnav_sb3.policies import IOMLstmPolicy, SequenceBatch, TPNLstmPolicy
+from iomnav_sb3.policies.traced import forget
 
 
 @dataclass(frozen=True)
@@ -149,7 +150,9 @@ def collect_learner_episodes(
 ) -> list[Episode]:
     """Roll out ``policy``'s most likely actions for ``episodes`` episodes (``envs`` acting as one batch),
     every step labelled with the optimal action; episode ``i`` is reset with seed ``seed + i`` and is
-    the ``i``-th of the list returned."""
+    the ``i``-th of the list returned. The policy's steps are recorded afresh (``traced.forget``): a round
+    computes the same bits whether its run was resumed or not."""
+    forget(policy)
     return labelled_episodes(ModelAgent(policy, "learner"), envs, [seed + i for i in range(episodes)])
 
 
