@@ -44,8 +44,8 @@ from typing import Any
 
 import numpy as np
 import torch as th
-from torch.optim.optimizer import register_optimizer_step_post_hook
 from torch import nn
+from torch.optim.optimizer import register_optimizer_step_post_hook
 
 TRACE_AFTER = 50  # eager calls of a method before it is recorded (and after fast-changing weights)
 AGREEMENT = 1e-4  # the largest difference from the eager step (absolute, and relative) a check allows
