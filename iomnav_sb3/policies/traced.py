@@ -90,7 +90,8 @@ class TracedStep:
             warnings.simplefilter("ignore")  # the tracer's notes on shape-fixed branches, the exporter's deprecation
             th.onnx.export(
                 _Step(module, name, self.input_layout, self.output_layout),
-                tuple(leaf.clone() for leaf in _leaves(self.input_layout, inputs)),  # no inference tensors
+                # clones: inference tensors cannot be recorded outside inference mode
+                tuple(leaf.clone() for leaf in _leaves(self.input_layout, inputs)),
                 graph,
                 dynamo=False,
                 export_params=False,
