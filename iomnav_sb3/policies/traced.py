@@ -10,8 +10,8 @@ decision took 0.38 ms so, 0.64 ms with the weights fed as inputs at every call, 
 
 How a method goes:
 
-* its first :data:`TRACE_AFTER` calls are eager (the recording, once per policy and method, costs ~0.4 s and
-  the first of a process ~0.6 s more for the imports);
+* its first :data:`TRACE_AFTER` calls are eager (the recording, once per policy and method, costs ~0.35 s, the
+  first of a process ~0.5 s with the imports of onnx and onnxruntime);
 * then it is recorded, with a free batch axis (one graph for every batch size) and the weights as named
   inputs (``keep_initializers_as_inputs``: otherwise the exporter merges weights of equal values into one,
   as the zero-initialised biases of one shape are until training makes them differ);
