@@ -110,6 +110,21 @@ def test_tensors_equal_when_recorded_stay_apart(model):
         th.testing.assert_close(ours, expected, rtol=0, atol=1e-5)
 
 
+def test_a_new_torch_thread_count_makes_a_new_session(model):
+    policy, obs = model.policy, observations(model.env.envs[0].unwrapped, 1)
+    threads = th.get_num_threads()
+    model.predict(obs, deterministic=True)
+    recorded = _TRACES[policy]["_decision_step"].recorded
+    assert recorded.key[0] == threads
+    try:
+        th.set_num_threads(threads + 1)
+        assert not recorded.current
+        model.predict(obs, deterministic=True)
+        assert recorded.current and recorded.key[0] == threads + 1
+    finally:
+        th.set_num_threads(threads)
+
+
 def test_recorded_predict_names_a_non_finite_observation(model):
     obs = observations(model.env.envs[0].unwrapped, 2)
     model.predict(obs, deterministic=True)  # records the step

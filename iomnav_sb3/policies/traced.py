@@ -18,7 +18,8 @@ How a method goes:
 * each call runs a session of that graph with the weights as they were when the session was made, as long as
   they have not changed since: changes are seen by the tensors' version counters (``load_state_dict`` and
   other in-place writes) and by a count of the process's optimizer steps (fused Adam, this package's default,
-  leaves the version counters alone). A changed method makes a new session (~35 ms) at its next call, or,
+  leaves the version counters alone); a session also runs with the torch thread count it was made with, so a
+  change of that count counts too. A changed method makes a new session (~35 ms) at its next call, or,
   where the last session served fewer than :data:`TRACE_AFTER` calls (weights changing at every few steps),
   once the weights have held for that many eager calls. Writes through ``.data`` are seen by neither: after
   them call :func:`forget`;
@@ -111,16 +112,16 @@ class TracedStep:
         self.used = [(n, index) for index, n in enumerate(names) if n in graph_inputs]  # unused ones are dropped
         self.tensors = list(named.values())
         self.session: Any = None
-        self.key: tuple[int, list[int]] | None = None
+        self.key: tuple[int, int, list[int]] | None = None
 
-    def weights_key(self) -> tuple[int, list[int]]:
-        """What changes whenever the module's weights may have: the optimizer steps and the version counters."""
-        return _optimizer_steps, [tensor._version for tensor in self.tensors]
+    def state_key(self) -> tuple[int, int, list[int]]:
+        """What a session depends on besides the graph: :func:`state_key` of the module's tensors."""
+        return state_key(self.tensors)
 
     @property
     def current(self) -> bool:
         """Whether the session computes with the module's weights as they are now."""
-        return self.session is not None and self.weights_key() == self.key
+        return self.session is not None and self.state_key() == self.key
 
     def bake(self) -> None:
         """Make the session, with the module's weights as they are now as the graph's constants."""
@@ -139,7 +140,7 @@ class TracedStep:
         options = onnxruntime.SessionOptions()
         options.intra_op_num_threads = options.inter_op_num_threads = th.get_num_threads()
         options.log_severity_level = 3  # errors only
-        self.key = self.weights_key()
+        self.key = self.state_key()
         self.session = onnxruntime.InferenceSession(
             graph.SerializeToString(), options, providers=["CPUExecutionProvider"]
         )
@@ -225,7 +226,7 @@ class _Method:
     def __init__(self) -> None:
         self.recorded: TracedStep | None = None
         self.failed = False  # recording or checking failed: eager from now on
-        self.key: Any = None  # the weights' key at the last eager call
+        self.key: Any = None  # the state key at the last eager call
         self.steady = 0  # eager calls since the weights last changed
         self.served = 0  # calls the current session has served
         self.wait: int | None = None  # eager calls at the same weights before a session; None: TRACE_AFTER
@@ -239,7 +240,7 @@ class _Method:
         if recorded is not None and recorded.session is not None:  # stale: the weights changed under it
             self.wait = 0 if self.served >= TRACE_AFTER else None
             recorded.session = None
-        key = recorded.weights_key() if recorded is not None else (_optimizer_steps, _versions(module))
+        key = recorded.state_key() if recorded is not None else state_key([*module.parameters(), *module.buffers()])
         if key != self.key:
             self.key, self.steady = key, 0
         self.steady += 1
@@ -266,8 +267,10 @@ class _Method:
         self.key, self.steady, self.served, self.wait = None, 0, 0, None
 
 
-def _versions(module: nn.Module) -> list[int]:
-    return [tensor._version for tensor in (*module.parameters(), *module.buffers())]
+def state_key(tensors: list[th.Tensor]) -> tuple[int, int, list[int]]:
+    """What changes whenever a session of weights ``tensors`` must be remade: the torch thread count (a session
+    runs with the count it was made with), the process's optimizer steps and the tensors' version counters."""
+    return th.get_num_threads(), _optimizer_steps, [tensor._version for tensor in tensors]
 
 
 # per module: method name -> its recording and call counts
