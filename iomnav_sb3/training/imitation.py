@@ -150,7 +150,7 @@ def collect_learner_episodes(
 ) -> list[Episode]:
     """Roll out ``policy``'s most likely actions for ``episodes`` episodes (``envs`` acting as one batch),
     every step labelled with the optimal action; episode ``i`` is reset with seed ``seed + i`` and is
-    the ``i``-th of the list returned. The policy's steps are recorded afresh (``traced.forget``): a round
+    the ``i``-th of the list returned. The policy's recorded steps start afresh (``traced.forget``): a round
     computes the same bits whether its run was resumed or not."""
     forget(policy)
     return labelled_episodes(ModelAgent(policy, "learner"), envs, [seed + i for i in range(episodes)])
