@@ -115,8 +115,8 @@ class TracedStep:
         self.key: tuple[int, int, list[int]] | None = None
 
     def state_key(self) -> tuple[int, int, list[int]]:
-        """What a session depends on besides the graph: :func:`state_key` of the module's tensors."""
-        return state_key(self.tensors)
+        """What a session depends on besides the graph: :func:`_state_key` of the module's tensors."""
+        return _state_key(self.tensors)
 
     @property
     def current(self) -> bool:
@@ -240,7 +240,7 @@ class _Method:
         if recorded is not None and recorded.session is not None:  # stale: the weights changed under it
             self.wait = 0 if self.served >= TRACE_AFTER else None
             recorded.session = None
-        key = recorded.state_key() if recorded is not None else state_key([*module.parameters(), *module.buffers()])
+        key = recorded.state_key() if recorded is not None else _state_key([*module.parameters(), *module.buffers()])
         if key != self.key:
             self.key, self.steady = key, 0
         self.steady += 1
@@ -267,7 +267,7 @@ class _Method:
         self.key, self.steady, self.served, self.wait = None, 0, 0, None
 
 
-def state_key(tensors: list[th.Tensor]) -> tuple[int, int, list[int]]:
+def _state_key(tensors: list[th.Tensor]) -> tuple[int, int, list[int]]:
     """What changes whenever a session of weights ``tensors`` must be remade: the torch thread count (a session
     runs with the count it was made with), the process's optimizer steps and the tensors' version counters."""
     return th.get_num_threads(), _optimizer_steps, [tensor._version for tensor in tensors]
