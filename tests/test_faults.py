@@ -147,6 +147,9 @@ def test_a_dying_or_hanging_player_fails_fast_with_its_cause(fault, timeout, tmp
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.setenv("STAND_IN_FAULT", fault)
     player = write_launcher(tmp_path)
+    import ai2thor.controller  # noqa: F401  (the backend imports it lazily: its ~0.5 s of CPU is no spinning)
+    import ai2thor.fifo_server  # noqa: F401
+
     start, cpu = time.monotonic(), time.process_time()
     expected = (
         "exited with code 3 while starting" if fault == "exit" else "did not start scene .* within start_timeout=3 s"
