@@ -15,6 +15,7 @@ from sb3_contrib.common.recurrent.type_aliases import RNNStates
 from torch import nn
 
 from iomnav_sb3.policies import IOMLstmPolicy, traced
+from iomnav_sb3.policies.actions import draw_categorical
 from iomnav_sb3.policies.traced import _TRACES
 
 
@@ -65,6 +66,34 @@ def test_recorded_decision_equals_the_eager_one(model):
     assert _TRACES[policy]["_decision_step"].recorded.current
     for ours, expected in zip((recorded[0], *recorded[1]), (eager[0], *eager[1]), strict=True):
         th.testing.assert_close(ours, expected, rtol=0, atol=1e-5)  # float32 rounding: another runtime
+
+
+@pytest.mark.parametrize("deterministic", [True, False])
+def test_recorded_predict_runs_on_arrays_with_the_eager_steps_results(model, monkeypatch, deterministic):
+    """Once recorded, ``predict`` feeds the session arrays, without ``_step`` (and its tensors): the actions
+    the eager step's logits give (the same draws for the same random state) and its states."""
+    policy = model.policy
+    obs = observations(model.env.envs[0].unwrapped)
+    rng = np.random.default_rng(0)
+    states = tuple(rng.standard_normal((1, 6, 64)).astype(np.float32) for _ in "hc")
+    starts = np.array([1, 0, 0, 1, 0, 0], bool)
+    model.predict(obs, deterministic=True)  # records the step
+    method = _TRACES[policy]["_decision_step"]
+    served = method.served
+    with th.no_grad():
+        logits, expected = policy._decision_step(
+            {key: th.as_tensor(value) for key, value in obs.items()},
+            tuple(th.as_tensor(each) for each in states),
+            th.as_tensor(starts, dtype=th.float32),
+        )
+    th.manual_seed(1)
+    expected_actions = draw_categorical(logits, deterministic).numpy()
+    monkeypatch.setattr(policy, "_step", lambda *_: pytest.fail("predict took _step"))
+    th.manual_seed(1)
+    actions, next_states = model.predict(obs, state=states, episode_start=starts, deterministic=deterministic)
+    assert method.served == served + 1 and (actions == expected_actions).all()
+    for ours, theirs in zip(next_states, expected, strict=True):
+        np.testing.assert_allclose(ours, theirs.numpy(), rtol=0, atol=1e-5)
 
 
 def test_recorded_step_follows_weights_written_in_place(model):

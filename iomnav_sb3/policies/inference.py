@@ -31,10 +31,24 @@ class FastPredictMixin:
     def obs_to_tensor(
         self, observation: np.ndarray | dict[str, np.ndarray]
     ) -> tuple[th.Tensor | dict[str, th.Tensor], bool]:
+        arrays = self.obs_to_arrays(observation)
+        if arrays is None:
+            return super().obs_to_tensor(observation)  # type: ignore[misc]
+        return self.arrays_to_tensors(arrays[0]), arrays[1]
+
+    def arrays_to_tensors(self, arrays: dict[str, np.ndarray]) -> dict[str, th.Tensor]:
+        """``obs_to_arrays``' arrays as tensors on the policy's device (on CPU sharing their memory)."""
+        device = self.device
+        tensors = {key: th.from_numpy(array) for key, array in arrays.items()}
+        return tensors if device.type == "cpu" else {key: tensor.to(device) for key, tensor in tensors.items()}
+
+    def obs_to_arrays(self, observation: Any) -> tuple[dict[str, np.ndarray], bool] | None:
+        """A Dict observation of Boxes as ``obs_to_tensor`` gives it, in fresh numpy arrays (batch first, the
+        space's dtype) in place of tensors, and whether it was vectorized; None for other observations."""
         spaces_by_key = self._box_spaces()
         if not isinstance(observation, dict) or spaces_by_key is None:
-            return super().obs_to_tensor(observation)  # type: ignore[misc]
-        tensors, vectorized, device = {}, False, self.device
+            return None
+        arrays, vectorized = {}, False
         for key, space in spaces_by_key.items():
             if key not in observation:
                 raise ValueError(
@@ -50,9 +64,8 @@ class FastPredictMixin:
                 raise ValueError(
                     f"Observation key {key!r} has shape {array.shape}; expected {space.shape} or (n_envs, *{space.shape})."
                 )
-            tensor = th.from_numpy(np.array(array, dtype=space.dtype))
-            tensors[key] = tensor if device.type == "cpu" else tensor.to(device)
-        return tensors, vectorized
+            arrays[key] = np.array(array, dtype=space.dtype)
+        return arrays, vectorized
 
     def _box_spaces(self) -> dict[str, spaces.Box] | None:
         """The Dict observation space's Boxes by key, or None where it is no Dict of non-image Boxes (decided

@@ -25,7 +25,7 @@ from iomnav_sb3.policies.extractor import IOMNavExtractor
 from iomnav_sb3.policies.inference import FastPredictMixin
 from iomnav_sb3.policies.layers import ONE, finite, lstm_step
 from iomnav_sb3.policies.sequences import SequenceBatch
-from iomnav_sb3.policies.traced import traced_call
+from iomnav_sb3.policies.traced import current_recording, traced_call
 
 
 class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
@@ -170,24 +170,58 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
     def _predict_arrays(
         self, observation: Any, state: tuple[np.ndarray, ...] | None, episode_start: Any, deterministic: bool
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
-        """``predict`` as the parent's, with less work per call for Discrete actions: the states and
-        episode starts become tensors without copies, and the results arrays without device moves on CPU."""
+        """``predict`` as the parent's, with less work per call for Discrete actions: the observations, states
+        and episode starts stay arrays for the recorded decision step (:meth:`_recorded_prediction`), and
+        become tensors without copies for the eager one, whose results become arrays without device moves on
+        CPU."""
         if not self._discrete:
             return super()._predict_arrays(observation, state, episode_start, deterministic)
         self.set_training_mode(False)
-        obs, vectorized = self.obs_to_tensor(observation)
+        arrays = self.obs_to_arrays(observation)
+        obs, vectorized = self.obs_to_tensor(observation) if arrays is None else arrays
         n_envs = next(iter(obs.values())).shape[0] if isinstance(obs, dict) else obs.shape[0]
+        lstm = self.lstm_actor
         if state is None:
-            states = tuple(th.zeros(self.lstm_actor.num_layers, n_envs, self.lstm_actor.hidden_size) for _ in "hc")
+            states = tuple(np.zeros((lstm.num_layers, n_envs, lstm.hidden_size), np.float32) for _ in "hc")
         else:
-            states = tuple(th.from_numpy(np.asarray(each, dtype=np.float32)) for each in state[:2])
+            states = tuple(np.asarray(each, dtype=np.float32) for each in state[:2])
         starts = np.zeros(n_envs, np.float32) if episode_start is None else np.asarray(episode_start, np.float32)
-        device = self.device
-        actions, states = self._predict(
-            obs, tuple(each.to(device) for each in states), th.from_numpy(starts).to(device), deterministic
-        )
+        recorded = None if arrays is None else self._recorded_prediction(obs, states, starts, deterministic)
+        if recorded is None:
+            obs = obs if arrays is None else self.arrays_to_tensors(obs)
+            device = self.device
+            actions, next_states = self._predict(
+                obs,
+                tuple(th.from_numpy(each).to(device) for each in states),
+                th.from_numpy(starts).to(device),
+                deterministic,
+            )
+            states = (next_states[0].cpu().numpy(), next_states[1].cpu().numpy())
+        else:
+            actions, states = recorded
         actions = actions.cpu().numpy().reshape((-1, *self.action_space.shape))
-        return (actions if vectorized else actions.squeeze(axis=0)), (states[0].cpu().numpy(), states[1].cpu().numpy())
+        return (actions if vectorized else actions.squeeze(axis=0)), states
+
+    def _recorded_prediction(
+        self, obs: dict[str, np.ndarray], states: tuple[np.ndarray, ...], starts: np.ndarray, deterministic: bool
+    ) -> tuple[th.Tensor, tuple[np.ndarray, np.ndarray]] | None:
+        """``_predict``'s actions and next states, by the recorded ``_decision_step`` run on arrays (no tensors
+        in or out), where its session is current, the observations are a
+        dict on CPU and the states and starts fit them; None otherwise, and where the logits are not finite
+        (``_predict`` takes the call, and its eager step's checks name the problem)."""
+        if self.device.type != "cpu":
+            return None
+        lstm, n_envs = self.lstm_actor, next(iter(obs.values())).shape[0]
+        if starts.shape != (n_envs,) or any(
+            each.shape != (lstm.num_layers, n_envs, lstm.hidden_size) for each in states
+        ):
+            return None
+        recorded = current_recording(self, "_decision_step")
+        if recorded is None:
+            return None
+        logits, next_states = recorded.run_arrays(obs, states, starts)
+        logits = th.from_numpy(logits)
+        return (draw_categorical(logits, deterministic), next_states) if finite(logits) else None
 
     def _predict(
         self,

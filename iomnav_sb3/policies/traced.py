@@ -146,10 +146,17 @@ class TracedStep:
         )
 
     def __call__(self, *inputs: Any) -> Any:
-        leaves = _leaves(self.input_layout, inputs)
-        feed = {n: np.ascontiguousarray(leaves[index].numpy(), self.dtypes[index]) for n, index in self.used}
-        outputs = iter([th.from_numpy(each) for each in self.session.run(None, feed)])
-        return _rebuild(self.output_layout, outputs)
+        leaves = [leaf.numpy() for leaf in _leaves(self.input_layout, inputs)]
+        return _rebuild(self.output_layout, iter([th.from_numpy(each) for each in self._run(leaves)]))
+
+    def run_arrays(self, *inputs: Any) -> Any:
+        """As a call, with numpy arrays in place of the tensors, in and out (no tensors made: the cheaper
+        way for a caller that holds arrays)."""
+        return _rebuild(self.output_layout, iter(self._run(_leaves(self.input_layout, inputs))))
+
+    def _run(self, leaves: list[np.ndarray]) -> list[np.ndarray]:
+        feed = {n: np.ascontiguousarray(leaves[index], self.dtypes[index]) for n, index in self.used}
+        return self.session.run(None, feed)
 
     def check(self, eager: Any, inputs: tuple[Any, ...], other_batch: bool = False) -> None:
         """Raise where this step differs from ``eager`` by more than :data:`AGREEMENT` on ``inputs`` (and, with
@@ -231,11 +238,20 @@ class _Method:
         self.served = 0  # calls the current session has served
         self.wait: int | None = None  # eager calls at the same weights before a session; None: TRACE_AFTER
 
-    def __call__(self, module: nn.Module, name: str, inputs: tuple[Any, ...]) -> Any:
+    def serving(self) -> TracedStep | None:
+        """The recording, counted as serving a call, where its session computes with the weights as they are
+        now; None otherwise."""
         recorded = self.recorded
-        if recorded is not None and recorded.current:
-            self.served += 1
-            return recorded(*inputs)
+        if recorded is None or not recorded.current:
+            return None
+        self.served += 1
+        return recorded
+
+    def __call__(self, module: nn.Module, name: str, inputs: tuple[Any, ...]) -> Any:
+        serving = self.serving()
+        if serving is not None:
+            return serving(*inputs)
+        recorded = self.recorded
         eager = getattr(module, name)
         if recorded is not None and recorded.session is not None:  # stale: the weights changed under it
             self.wait = 0 if self.served >= TRACE_AFTER else None
@@ -285,6 +301,14 @@ def traced_call(module: nn.Module, name: str, *inputs: Any) -> Any:
     if method is None:
         method = methods[name] = _Method()
     return method(module, name, inputs)
+
+
+def current_recording(module: nn.Module, name: str) -> TracedStep | None:
+    """``module.<name>``'s recording where its session computes with the weights as they are now (the call
+    the caller makes with it, by :meth:`TracedStep.run_arrays`, counts as one of the method's calls); None
+    where :func:`traced_call` must take the call (to record, to make a session, or to run eagerly)."""
+    method = _TRACES.get(module, {}).get(name)
+    return None if method is None else method.serving()
 
 
 def forget(module: nn.Module) -> None:
