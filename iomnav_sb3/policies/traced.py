@@ -24,7 +24,9 @@ How a method goes:
   once the weights have held for that many eager calls. Writes through ``.data`` are seen by neither: after
   them call :func:`forget`;
 * each new graph is checked against the eager step at its call's batch and at one row more, each new
-  session at its call; a method that cannot be recorded, or whose check fails, stays eager (with a warning).
+  session at its call; a method that cannot be recorded, or whose check fails, stays eager (with a warning);
+* a caller that holds numpy arrays (``predict``) may skip the tensors: :func:`current_recording` gives the
+  recording where its session is current, and :meth:`TracedStep.run_arrays` runs it on arrays.
 
 A recording holds one path through the code, so a recorded method must take only branches fixed by its
 inputs' shapes other than the batch size and by the policy's configuration (no ``len(batch)`` in shapes:
