@@ -206,9 +206,9 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
         self, obs: dict[str, np.ndarray], states: tuple[np.ndarray, ...], starts: np.ndarray, deterministic: bool
     ) -> tuple[th.Tensor, tuple[np.ndarray, np.ndarray]] | None:
         """``_predict``'s actions and next states, by the recorded ``_decision_step`` run on arrays (no tensors
-        in or out), where its session is current, the observations are a
-        dict on CPU and the states and starts fit them; None otherwise, and where the logits are not finite
-        (``_predict`` takes the call, and its eager step's checks name the problem)."""
+        in or out), where its session is current, the policy is on CPU and the states and starts fit the
+        observations; None otherwise, and where the logits are not finite (``_predict`` takes the call, and
+        its eager step's checks name the problem)."""
         if self.device.type != "cpu":
             return None
         lstm, n_envs = self.lstm_actor, next(iter(obs.values())).shape[0]
