@@ -15,7 +15,7 @@ from sb3_contrib.common.recurrent.type_aliases import RNNStates
 from torch import nn
 
 from iomnav_sb3.policies import IOMLstmPolicy, traced
-from iomnav_sb3.policies.actions import draw_categorical
+from iomnav_sb3.policies.actions import categorical_actions, draw_categorical
 from iomnav_sb3.policies.traced import _TRACES
 
 
@@ -40,18 +40,15 @@ def observations(env, steps: int = 6) -> dict[str, np.ndarray]:
     return {key: np.stack([o[key] for o in seen]) for key in seen[0]}
 
 
-def recorded_and_eager(policy, obs: dict[str, np.ndarray], name: str = "_decision_step"):
-    """``policy``'s step ``name`` on ``obs`` (zero LSTM states, episode starts), recorded and eager, flattened;
+def recorded_and_eager(policy, obs: dict[str, np.ndarray]):
+    """``policy``'s decision step on ``obs`` (zero LSTM states, episode starts), recorded and eager, flattened;
     the recorded one must have run (not the eager step a failed check falls back to)."""
     tensors = {key: th.as_tensor(value) for key, value in obs.items()}
     batch = len(next(iter(tensors.values())))
-    states = tuple(th.zeros(1, batch, 64) for _ in range(2))
-    if name == "_rollout_step":
-        states = RNNStates(states, tuple(each.clone() for each in states))
-    args = (tensors, states, th.ones(batch))
+    args = (tensors, tuple(th.zeros(1, batch, 64) for _ in range(2)), th.ones(batch))
     with th.no_grad():
-        outputs = policy._step(name, *args), getattr(policy, name)(*args)
-    assert _TRACES[policy][name].recorded.current  # the recorded step ran, not the eager fallback
+        outputs = policy._traced_decision_step(*args), policy._decision_step(*args)
+    assert _TRACES[policy]["_decision_step"].recorded.current  # the recorded step ran, not the eager fallback
     return [traced._leaves(traced._layout(each), each) for each in outputs]
 
 
@@ -61,7 +58,7 @@ def test_recorded_decision_equals_the_eager_one(model):
     states = tuple(th.randn(1, 6, 64) for _ in range(2))
     starts = th.tensor([1.0, 0, 0, 1, 0, 0])
     with th.no_grad():
-        recorded = policy._step("_decision_step", obs, states, starts)
+        recorded = policy._traced_decision_step(obs, states, starts)
         eager = policy._decision_step(obs, states, starts)
     assert _TRACES[policy]["_decision_step"].recorded.current
     for ours, expected in zip((recorded[0], *recorded[1]), (eager[0], *eager[1]), strict=True):
@@ -70,7 +67,7 @@ def test_recorded_decision_equals_the_eager_one(model):
 
 @pytest.mark.parametrize("deterministic", [True, False])
 def test_recorded_predict_runs_on_arrays_with_the_eager_steps_results(model, monkeypatch, deterministic):
-    """Once recorded, ``predict`` feeds the session arrays, without ``_step`` (and its tensors): the actions
+    """Once recorded, ``predict`` feeds the session arrays, without ``_traced_decision_step`` (and its tensors): the actions
     the eager step's logits give (the same draws for the same random state) and its states."""
     policy = model.policy
     obs = observations(model.env.envs[0].unwrapped)
@@ -88,7 +85,7 @@ def test_recorded_predict_runs_on_arrays_with_the_eager_steps_results(model, mon
         )
     th.manual_seed(1)
     expected_actions = draw_categorical(logits, deterministic).numpy()
-    monkeypatch.setattr(policy, "_step", lambda *_: pytest.fail("predict took _step"))
+    monkeypatch.setattr(policy, "_traced_decision_step", lambda *_: pytest.fail("predict took the tensors' path"))
     th.manual_seed(1)
     actions, next_states = model.predict(obs, state=states, episode_start=starts, deterministic=deterministic)
     assert method.served == served + 1 and (actions == expected_actions).all()
@@ -108,18 +105,41 @@ def test_recorded_step_follows_weights_written_in_place(model):
     assert policy.predict(obs, deterministic=True)[0] == 5 != before
 
 
-def test_recorded_rollout_step_follows_a_fused_adam_step(model):
+def test_rollout_steps_are_eager_bit_for_bit(model):
+    """RecurrentPPO's rollout steps are not recorded: training computes the eager step's bits."""
+    policy = model.policy.eval()
+    obs = {key: th.as_tensor(value) for key, value in observations(model.env.envs[0].unwrapped, 4).items()}
+    states = tuple(th.randn(1, 4, 64) for _ in range(2))
+    lstm_states, starts = RNNStates(states, tuple(each.clone() for each in states)), th.tensor([1.0, 0, 0, 1])
+    with th.no_grad():
+        for _ in range(3):  # more calls than TRACE_AFTER (0 here)
+            th.manual_seed(0)
+            actions, values, log_prob, next_states = policy(obs, lstm_states, starts)
+        logits, expected_values, expected_pi, expected_vf = policy._rollout_step(obs, lstm_states, starts)
+    th.manual_seed(0)
+    expected_actions, expected_log_prob = categorical_actions(logits, deterministic=False)
+    for ours, expected in [
+        (actions, expected_actions),
+        (values, expected_values),
+        (log_prob, expected_log_prob),
+        (th.cat((*next_states.pi, *next_states.vf)), th.cat((*expected_pi, *expected_vf))),
+    ]:
+        assert th.equal(ours, expected)
+    assert "_rollout_step" not in _TRACES.get(policy, {})
+
+
+def test_recorded_decision_step_follows_a_fused_adam_step(model):
     """Fused Adam (the policy's default) leaves the tensors' version counters alone: its steps are counted."""
     policy = model.policy.eval()
     assert policy.optimizer.defaults["fused"]
     obs = observations(model.env.envs[0].unwrapped, 4)
-    recorded_and_eager(policy, obs, "_rollout_step")  # recorded with the initial weights
+    recorded_and_eager(policy, obs)  # recorded with the initial weights
     versions = [tensor._version for tensor in policy.parameters()]
     loss = sum(tensor.square().sum() for tensor in policy.parameters())
     loss.backward()
     policy.optimizer.step()
     assert [tensor._version for tensor in policy.parameters()] == versions  # what the count is for
-    recorded, eager = recorded_and_eager(policy, obs, "_rollout_step")
+    recorded, eager = recorded_and_eager(policy, obs)
     for ours, expected in zip(recorded, eager, strict=True):
         th.testing.assert_close(ours, expected, rtol=0, atol=1e-5)
 
@@ -166,7 +186,7 @@ def test_training_mode_and_gradients_take_the_eager_step(model):
     policy = model.policy.train()
     obs = {key: th.as_tensor(value) for key, value in observations(model.env.envs[0].unwrapped, 2).items()}
     states = tuple(th.zeros(1, 2, 64) for _ in range(2))
-    logits, _ = policy._step("_decision_step", obs, states, th.ones(2))
+    logits, _ = policy._traced_decision_step(obs, states, th.ones(2))
     assert logits.requires_grad and policy not in _TRACES
 
 

@@ -108,10 +108,13 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
     def forward(
         self, obs: dict[str, th.Tensor], lstm_states: RNNStates, episode_starts: th.Tensor, deterministic: bool = False
     ) -> tuple[th.Tensor, th.Tensor, th.Tensor, RNNStates]:
-        """As the parent (RecurrentPPO's rollout steps), without distribution objects for Discrete actions."""
+        """As the parent (RecurrentPPO's rollout steps), without distribution objects for Discrete actions.
+        Eager, not recorded as ``predict``'s step is: with the recorded step (float rounding of another
+        runtime, ~1e-5), PPO trained worse models on each of 5 val seeds (issue #23's note), for no reason
+        found; eagerly, training computes the bits of the committed runs."""
         if not self._discrete:
             return super().forward(obs, lstm_states, episode_starts, deterministic)
-        logits, values, states_pi, states_vf = self._step("_rollout_step", obs, lstm_states, episode_starts)
+        logits, values, states_pi, states_vf = self._rollout_step(obs, lstm_states, episode_starts)
         actions, log_prob = categorical_actions(logits, deterministic)
         return actions, values, log_prob, RNNStates(states_pi, states_vf)
 
@@ -119,7 +122,7 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
         self, obs: dict[str, th.Tensor], lstm_states: RNNStates, episode_starts: th.Tensor
     ) -> tuple[th.Tensor, th.Tensor, tuple[th.Tensor, th.Tensor], tuple[th.Tensor, th.Tensor]]:
         """Action logits, values and the actor's and critic's LSTM states of a rollout step."""
-        pi_states, vf_states = lstm_states  # by position: a trace passes a plain tuple
+        pi_states, vf_states = lstm_states
         pi_features, vf_features = self._features(obs)
         latent_pi, states_pi = self._process_sequence(pi_features, pi_states, episode_starts, self.lstm_actor)
         if self.lstm_critic is not None:
@@ -233,7 +236,7 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
         """As the parent (``predict``'s step), without distribution objects for Discrete actions."""
         if not self._discrete:
             return super()._predict(observation, lstm_states, episode_starts, deterministic)
-        logits, lstm_states = self._step("_decision_step", observation, lstm_states, episode_starts)
+        logits, lstm_states = self._traced_decision_step(observation, lstm_states, episode_starts)
         return draw_categorical(logits, deterministic), lstm_states
 
     def _decision_step(
@@ -251,25 +254,24 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
         latent_pi, lstm_states = self._process_sequence(features, lstm_states, episode_starts, self.lstm_actor)
         return self.mlp_extractor.forward_actor(latent_pi), lstm_states
 
-    def _step(self, name: str, obs: dict[str, th.Tensor], lstm_states: Any, episode_starts: th.Tensor) -> Any:
-        """``self.<name>(obs, lstm_states, episode_starts)``, by its recorded graph (:mod:`~iomnav_sb3.policies.traced`)
-        for a forward-only step of one row per sequence in evaluation mode on CPU; eagerly otherwise, or where
-        the graph's logits are not finite (so the eager step's checks name the problem)."""
-        batch, hidden = (
-            episode_starts.shape[0],
-            lstm_states[0][0] if isinstance(lstm_states, RNNStates) else lstm_states[0],
-        )
+    def _traced_decision_step(
+        self, obs: dict[str, th.Tensor], lstm_states: tuple[th.Tensor, th.Tensor], episode_starts: th.Tensor
+    ) -> tuple[th.Tensor, tuple[th.Tensor, th.Tensor]]:
+        """:meth:`_decision_step`, by its recorded graph (:mod:`~iomnav_sb3.policies.traced`) for a forward-only
+        step of one row per sequence in evaluation mode on CPU; eagerly otherwise, or where the graph's logits
+        are not finite (so the eager step's checks name the problem)."""
+        hidden = lstm_states[0]
         if (
             self.training
             or th.is_grad_enabled()
             or not isinstance(obs, dict)
-            or hidden.shape[1] != batch
+            or hidden.shape[1] != episode_starts.shape[0]
             or hidden.device.type != "cpu"  # the graphs run on onnxruntime's CPU executor
         ):
-            return getattr(self, name)(obs, lstm_states, episode_starts)
-        outputs = traced_call(self, name, obs, lstm_states, episode_starts)
+            return self._decision_step(obs, lstm_states, episode_starts)
+        outputs = traced_call(self, "_decision_step", obs, lstm_states, episode_starts)
         if not finite(outputs[0]):
-            return getattr(self, name)(obs, lstm_states, episode_starts)
+            return self._decision_step(obs, lstm_states, episode_starts)
         return outputs
 
     def _features(self, obs: dict[str, th.Tensor]) -> tuple[th.Tensor, th.Tensor]:
