@@ -110,7 +110,8 @@ def rollout_steps_per_second(long_episodes: bool) -> float:
     env = make_vec_env("ObjectNav-IOM-v0", n_envs=8, seed=0, wrapper_class=wrapper, vec_env_cls=InProcessVecEnv)
     model = RecurrentPPO(IOMLstmPolicy, env, n_steps=128, batch_size=256, n_epochs=4, seed=0, device="cpu")
     callback = FastSequenceBuffer()
-    for _ in range(1 + -(-(TRACE_AFTER + 2) // model.n_steps)):  # until its rollout step is recorded
+    warm_up = 1 + -(-(TRACE_AFTER + 2) // model.n_steps)  # until a tree that records its rollout step has
+    for _ in range(warm_up):
         rollout_seconds(model, callback)
     seconds = [rollout_seconds(model, callback) for _ in range(4)]
     return model.n_steps * model.n_envs / float(np.median(seconds))

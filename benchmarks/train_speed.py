@@ -6,9 +6,8 @@ and its *default* policy (MultiInputLstmPolicy: SB3's extractor, two 256-unit LS
 comes from the smaller architecture).
 
 Every model trains on the same env with the same n_envs / n_steps / batch_size / n_epochs; each is timed
-over whole rollouts (collection + update) after a warm-up rollout per thread count (for IOMLstmPolicy, as many as
-its rollout steps take to be traced, ``policies/traced.py``: what any training past its first rollout runs),
-with the env's scenes compiled beforehand. Ours uses the FastSequenceBuffer callback, as zoo_configs/ppo_lstm.yml does, and the VecEnv
+over whole rollouts (collection + update) after a warm-up rollout per thread count, with the env's scenes
+compiled beforehand. Ours uses the FastSequenceBuffer callback, as zoo_configs/ppo_lstm.yml does, and the VecEnv
 ``iomnav train`` steps its envs with (InProcessVecEnv: SB3's DummyVecEnv without its deep copies); the
 others SB3's DummyVecEnv. The models take
 turns, one rollout each per round and thread count (the models are built once; the thread count is switched
@@ -46,7 +45,6 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 import iomnav_sb3  # noqa: F401  (registers the envs)
 from iomnav_sb3.constants import DONE, ROTATE_RIGHT
 from iomnav_sb3.policies import FastSequenceBuffer, IOMLstmPolicy, IOMMultiInputPolicy, IOMNavExtractor
-from iomnav_sb3.policies.traced import TRACE_AFTER
 from iomnav_sb3.training.vec_env import InProcessVecEnv
 
 # sb3-contrib's policy built as IOMLstmPolicy's defaults build it
@@ -112,12 +110,10 @@ def main() -> None:
     for name, (algo, policy, policy_kwargs, _, vec_env_cls) in runs.items():
         env = make_vec_env(args.env, n_envs=args.n_envs, seed=0, wrapper_class=wrapper, vec_env_cls=vec_env_cls)
         models[name] = algo(policy, env, policy_kwargs=policy_kwargs, **hyper)
-    for threads in args.threads:  # warm-up rollouts per model and thread count
+    for threads in args.threads:  # a warm-up rollout per model and thread count
         th.set_num_threads(threads)
-        for name, (_, policy, _, callback, _) in runs.items():
-            traced_after = -(-(TRACE_AFTER + 2) // args.n_steps) if policy is IOMLstmPolicy else 0
-            for _ in range(1 + traced_after):
-                rollout_seconds(models[name], callback)
+        for name, (*_, callback, _) in runs.items():
+            rollout_seconds(models[name], callback)
     seconds: dict[tuple[int, str], list[float]] = {(threads, name): [] for threads in args.threads for name in runs}
     for _ in range(args.rounds):
         for threads in args.threads:

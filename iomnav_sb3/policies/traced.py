@@ -2,11 +2,12 @@
 once by ``torch.onnx.export`` (its TorchScript-based tracer), then run by onnxruntime's CPU executor with
 the weights of the moment folded in.
 
-At rollout and ``predict`` batch sizes (1-16 rows) a step is about 140 small operations, and most of its
-time is dispatch around them. onnxruntime runs the graph with less of it, most of all where the weights are
+At ``predict`` batch sizes (1-16 rows: one decision, or one step of an evaluation's or a DAgger collection's
+envs) a step is about 140 small operations, and most of its time is dispatch around them. onnxruntime runs the graph with less of it, most of all where the weights are
 constants of the graph, which it folds and pre-packs: measured in one process on 2 shared cores, a batch-1
 decision took 0.38 ms so, 0.64 ms with the weights fed as inputs at every call, 1.1 ms as a
-``torch.jit.trace`` (what this module used before) and 2.2 ms eagerly.
+``torch.jit.trace`` (what this module used before) and 2.2 ms eagerly. RecurrentPPO's rollout steps are not
+recorded (``IOMLstmPolicy.forward`` says why).
 
 How a method goes:
 
