@@ -110,8 +110,9 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
     ) -> tuple[th.Tensor, th.Tensor, th.Tensor, RNNStates]:
         """As the parent (RecurrentPPO's rollout steps), without distribution objects for Discrete actions.
         Eager, not recorded as ``predict``'s step is: with the recorded step (float rounding of another
-        runtime, ~1e-5), PPO trained worse models on each of 5 val seeds (issue #23's note), for no reason
-        found; eagerly, training computes the bits of the committed runs."""
+        runtime, ~1e-5), the headline recipe trained worse models on 5 of 6 val seeds (SR 89.4 against 91.8
+        on average, wrong Dones 8.3 against 5.5%; issue #23's note), for no reason found; eagerly, training
+        computes the bits of the committed runs."""
         if not self._discrete:
             return super().forward(obs, lstm_states, episode_starts, deterministic)
         logits, values, states_pi, states_vf = self._rollout_step(obs, lstm_states, episode_starts)
