@@ -110,8 +110,8 @@ class IOMLstmPolicy(FastPredictMixin, RecurrentMultiInputActorCriticPolicy):
     ) -> tuple[th.Tensor, th.Tensor, th.Tensor, RNNStates]:
         """As the parent (RecurrentPPO's rollout steps), without distribution objects for Discrete actions.
         Eager, not recorded as ``predict``'s step is: with the recorded step (float rounding of another
-        runtime, ~1e-5), the headline recipe trained worse models on 5 of 6 val seeds (SR 89.4 against 91.8
-        on average, wrong Dones 8.3 against 5.5%; issue #23's note), for no reason found; eagerly, training
+        runtime, ~1e-5), the headline recipe trained worse models on 6 of 7 val seeds (SR 89.7 against 91.8
+        on average, wrong Dones 7.8 against 5.5%; issue #23's note), for no reason found; eagerly, training
         computes the bits of the committed runs."""
         if not self._discrete:
             return super().forward(obs, lstm_states, episode_starts, deterministic)
